@@ -1,0 +1,1 @@
+"""Plant models with their known parts, references and ground truths."""

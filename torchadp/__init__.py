@@ -1,0 +1,22 @@
+"""torchadp: online adaptive optimal tracking control (Na & Herrmann, 2014) in PyTorch.
+
+The public surface: bases for the identifier regressor and the critic, the
+parameter-estimation-error law as a non-gradient optimizer, the identifier,
+critic and tracking controller modules, the online loop, and loggers.
+"""
+
+from . import bases, optim
+from .critic import Critic
+from .identifier import Identifier
+from .loggers import Logger, MemoryLogger, NullLogger, TensorBoardLogger
+from .loop import Trajectory, rk4_step, simulate
+from .optim import ParameterEstimationError
+from .signals import HeldUniformNoise
+from .tracking import ControlSample, TrackingController
+
+__all__ = [
+    "bases", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
+    "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "ParameterEstimationError",
+    "HeldUniformNoise", "ControlSample", "TrackingController",
+]
+__version__ = "0.1.0"

@@ -1,0 +1,64 @@
+"""Checks at the public boundary: each raises ValueError naming the argument."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def positive_float(name: str, value) -> float:
+    """``value`` as a float that is finite and > 0."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
+            math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def matrix(name: str, value, shape: tuple, dtype=None, device=None) -> torch.Tensor:
+    """``value`` as a finite float tensor of exactly ``shape`` (``None`` entries: any size)."""
+    t = torch.as_tensor(value, device=device)
+    if not t.is_floating_point():
+        t = t.to(torch.get_default_dtype())
+    if dtype is not None:
+        t = t.to(dtype)
+    want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
+    if t.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, t.shape)):
+        raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} must be finite, got non-finite entries")
+    return t
+
+
+def spd(name: str, value, size: int, dtype=None, device=None) -> torch.Tensor:
+    """``value`` as a symmetric positive definite ``(size, size)`` tensor."""
+    t = matrix(name, value, (size, size), dtype, device)
+    if not torch.allclose(t, t.mT):
+        raise ValueError(f"{name} must be symmetric positive definite, got a non-symmetric matrix")
+    if torch.linalg.eigvalsh(t)[0] <= 0:
+        raise ValueError(f"{name} must be symmetric positive definite, got eigenvalues "
+                         f"{torch.linalg.eigvalsh(t).tolist()}")
+    return t
+
+
+def batched(name: str, value, batch_size: int, tail: tuple, dtype=None, device=None) -> torch.Tensor:
+    """``value`` of shape ``tail`` or ``(batch_size, *tail)``, returned as the latter."""
+    t = torch.as_tensor(value, device=device)
+    if not t.is_floating_point():
+        t = t.to(torch.get_default_dtype())
+    if dtype is not None:
+        t = t.to(dtype)
+    if tuple(t.shape) == tuple(tail):
+        t = t.expand(batch_size, *tail)
+    elif tuple(t.shape) != (batch_size, *tail):
+        raise ValueError(f"{name} must have shape {tuple(tail)} or {(batch_size, *tail)}, "
+                         f"got {tuple(t.shape)}")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} must be finite, got non-finite entries")
+    return t.clone()
+
+
+def batch_size(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {value!r}")
+    return value

@@ -1,0 +1,10 @@
+"""Pluggable feature maps for the identifier regressor ``f(x)`` and the critic ``Phi(e)``."""
+
+from .base import Basis
+from .concat import Concatenated
+from .custom import Custom
+from .fourier import RandomFourier
+from .polynomial import Polynomial
+from .rbf import GaussianRBF
+
+__all__ = ["Basis", "Concatenated", "Custom", "GaussianRBF", "Polynomial", "RandomFourier"]

@@ -1,0 +1,87 @@
+"""The basis contract: identifier regressors ``f(x)`` and critic bases ``Phi(e)``."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.func import jacrev, vmap
+
+
+class Basis(nn.Module):
+    """A fixed feature map ``R^n -> R^F``, batch-first.
+
+    This is the extension point for both the identifier's regressor ``f(x)`` of
+    eq. (3) and the critic's activation vector ``Phi(e)`` of eq. (25).
+
+    Contract for a subclass:
+
+    * call ``super().__init__(n_inputs)``;
+    * implement :meth:`_features` mapping ``(B, n) -> (B, F)`` with torch
+      operations only (so :mod:`torch.func` can differentiate it);
+    * set :attr:`n_features` and implement :meth:`feature_names`;
+    * keep any fixed tensors (centres, frequencies) as buffers, so they follow
+      ``.to()`` and ``state_dict()``.
+
+    :meth:`jacobian` (``grad Phi`` of eq. (26), shape ``(B, F, n)``) is computed
+    by ``vmap(jacrev(...))``; a family overrides :meth:`_jacobian` with a closed
+    form when that is cheaper. ``a + b`` concatenates two bases.
+
+    Parameters
+    ----------
+    n_inputs : int
+        Dimension ``n`` of the input vector.
+    """
+
+    n_features: int
+
+    def __init__(self, n_inputs: int):
+        super().__init__()
+        if isinstance(n_inputs, bool) or not isinstance(n_inputs, int) or n_inputs < 1:
+            raise ValueError(f"n_inputs must be a positive integer, got {n_inputs!r}")
+        self.n_inputs = n_inputs
+
+    # -- to implement -----------------------------------------------------
+    def _features(self, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def feature_names(self, input_names: list[str] | None = None) -> list[str]:
+        """Human-readable names of the ``F`` features, e.g. ``'x0^2'``."""
+        raise NotImplementedError
+
+    # -- provided ---------------------------------------------------------
+    def _input_names(self, input_names):
+        if input_names is None:
+            return [f"x{i}" for i in range(self.n_inputs)]
+        if len(input_names) != self.n_inputs:
+            raise ValueError(
+                f"input_names must have {self.n_inputs} entries, got {len(input_names)}")
+        return list(input_names)
+
+    def _check(self, x: torch.Tensor) -> torch.Tensor:
+        if not isinstance(x, torch.Tensor) or x.ndim != 2 or x.shape[1] != self.n_inputs:
+            shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+            raise ValueError(
+                f"{type(self).__name__} expects x of shape (B, {self.n_inputs}), got {shape}")
+        return x
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Features ``(B, n) -> (B, F)``."""
+        return self._features(self._check(x))
+
+    def jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        """Jacobian ``d features / d x`` of shape ``(B, F, n)`` (``grad Phi``, eq. (26))."""
+        return self._jacobian(self._check(x))
+
+    def _jacobian(self, x: torch.Tensor) -> torch.Tensor:
+        def single(xi):
+            return self._features(xi.unsqueeze(0)).squeeze(0)
+
+        return vmap(jacrev(single))(x)
+
+    def __add__(self, other: "Basis") -> "Basis":
+        from .concat import Concatenated
+
+        return Concatenated(self, other)
+
+    def extra_repr(self) -> str:
+        return f"n_inputs={self.n_inputs}, n_features={self.n_features}"

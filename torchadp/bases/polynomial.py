@@ -1,0 +1,82 @@
+"""Monomial features, the usual critic basis (e.g. ``Phi(e) = [e1^2, e1 e2, e2^2]``)."""
+
+from __future__ import annotations
+
+from itertools import combinations_with_replacement
+
+import torch
+
+from .base import Basis
+
+
+class Polynomial(Basis):
+    """All monomials of the inputs with total degree in ``[min_degree, degree]``.
+
+    Monomials are ordered by degree, then lexicographically, so
+    ``Polynomial(2, degree=2, min_degree=2)`` is ``[x0^2, x0 x1, x1^2]``, the
+    critic basis of the paper's example (Section V). The Jacobian is the
+    closed form ``d/dx_j prod_i x_i^a_i = a_j x^(a - e_j)``.
+
+    Parameters
+    ----------
+    n_inputs : int
+        Input dimension ``n``.
+    degree : int
+        Highest total degree (>= 1).
+    min_degree : int, default 1
+        Lowest total degree; 1 leaves out the constant, which carries no
+        information for a value function or its gradient.
+    cross_terms : bool, default True
+        If False, keep only pure powers ``x_i^d``.
+
+    Examples
+    --------
+    >>> Polynomial(2, degree=2, min_degree=2).feature_names(["e1", "e2"])
+    ['e1^2', 'e1 e2', 'e2^2']
+    """
+
+    def __init__(self, n_inputs: int, degree: int = 2, min_degree: int = 1,
+                 cross_terms: bool = True):
+        super().__init__(n_inputs)
+        for name, value in (("degree", degree), ("min_degree", min_degree)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        if degree < 1 or min_degree > degree:
+            raise ValueError(
+                f"need 1 <= degree and min_degree <= degree, got degree={degree}, "
+                f"min_degree={min_degree}")
+        exponents = []
+        for d in range(min_degree, degree + 1):
+            for combo in combinations_with_replacement(range(n_inputs), d):
+                if not cross_terms and len(set(combo)) > 1:
+                    continue
+                row = [0] * n_inputs
+                for i in combo:
+                    row[i] += 1
+                exponents.append(row)
+        self.degree, self.min_degree, self.cross_terms = degree, min_degree, cross_terms
+        self.n_features = len(exponents)
+        E = torch.tensor(exponents, dtype=torch.get_default_dtype())
+        self.register_buffer("exponents", E)  # (F, n)
+        # exponents of d/dx_j: E - e_j, clamped (the factor a_j kills the clamped ones)
+        self.register_buffer(
+            "d_exponents", (E[:, None, :] - torch.eye(n_inputs)).clamp(min=0))  # (F, n, n)
+
+    def _features(self, x):
+        return torch.pow(x[:, None, :], self.exponents).prod(-1)
+
+    def _jacobian(self, x):
+        return self.exponents * torch.pow(x[:, None, None, :], self.d_exponents).prod(-1)
+
+    def feature_names(self, input_names=None):
+        names = self._input_names(input_names)
+        out = []
+        for row in self.exponents.tolist():
+            parts = [names[i] if int(a) == 1 else f"{names[i]}^{int(a)}"
+                     for i, a in enumerate(row) if a]
+            out.append(" ".join(parts) if parts else "1")
+        return out
+
+    def extra_repr(self):
+        return (f"n_inputs={self.n_inputs}, degree={self.degree}, "
+                f"min_degree={self.min_degree}, cross_terms={self.cross_terms}")

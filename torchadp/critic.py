@@ -1,0 +1,85 @@
+"""The critic of Section IV: ``V(e) ~ W^T Phi(e)`` and the control it gives, (27)-(28), (33)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from . import _validation as check
+from .bases import Basis
+
+
+class Critic(nn.Module):
+    """Critic ``V_hat(e) = W_hat^T Phi(e)`` (eq. (27)) for the cost (2).
+
+    There is no actor: the critic's weights give the control directly,
+    ``ue = -1/2 R^-1 B^T grad Phi(e)^T W_hat`` (eq. (28), Remark 5). The HJB
+    equation (32) is linear in the ideal weights, ``Theta = -W*^T Xi - eps_HJB``
+    (eq. (33)), with
+
+    ``Xi = grad Phi(e) e_dot``,  ``Theta = e^T Q e + ue^T R ue``,
+
+    where ``e_dot = A e + C_hat^T (f(x) - f(xd)) + B ue`` is the identified
+    error dynamics (19). :meth:`hjb_regression` returns that sample
+    ``(Xi, -Theta)`` for a :class:`~torchadp.optim.ParameterEstimationError`
+    law (eq. (38)).
+
+    Parameters
+    ----------
+    basis : Basis
+        ``Phi: R^n -> R^l``.
+    B : array-like (n, m)
+        Known input matrix.
+    Q : array-like (n, n)
+        State weight, symmetric positive definite.
+    R : array-like (m, m)
+        Control weight, symmetric positive definite.
+    W0 : array-like (l,) or (B, l), optional
+        Initial weights; zero by default. Choose weights whose control is
+        admissible (stabilising): a zero critic gives no feedback at all.
+    batch_size : int, default 1
+    """
+
+    def __init__(self, basis: Basis, B, Q, R, W0=None, batch_size: int = 1):
+        super().__init__()
+        if not isinstance(basis, Basis):
+            raise ValueError(f"basis must be a Basis, got {type(basis).__name__}")
+        B = check.matrix("B", B, (None, None))
+        n, m = B.shape
+        if basis.n_inputs != n:
+            raise ValueError(f"basis takes {basis.n_inputs} inputs but the plant has n = {n} "
+                             f"states (from B)")
+        Q = check.spd("Q", Q, n, dtype=B.dtype)
+        R = check.spd("R", R, m, dtype=B.dtype)
+        bs = check.batch_size(batch_size)
+        l = basis.n_features
+        self.basis, self.n, self.m, self.l = basis, n, m, l
+        self.register_buffer("B", B)
+        self.register_buffer("Q", Q)
+        self.register_buffer("R", R)
+        # ue = -grad Phi^T W @ G^T with G = 1/2 R^-1 B^T, precomputed once
+        self.register_buffer("G", 0.5 * torch.linalg.solve(R, B.mT))
+        W0 = torch.zeros(l, dtype=B.dtype) if W0 is None else W0
+        self.W_hat = nn.Parameter(check.batched("W0", W0, bs, (l,), dtype=B.dtype),
+                                  requires_grad=False)
+
+    @property
+    def batch_size(self) -> int:
+        return self.W_hat.shape[0]
+
+    def value(self, e: torch.Tensor) -> torch.Tensor:
+        """``V_hat(e) = W_hat^T Phi(e)``, shape ``(B,)`` (eq. (27))."""
+        return (self.basis(e) * self.W_hat).sum(-1)
+
+    def control(self, e: torch.Tensor, grad_phi: torch.Tensor | None = None) -> torch.Tensor:
+        """``ue = -1/2 R^-1 B^T grad Phi(e)^T W_hat``, shape ``(B, m)`` (eq. (28))."""
+        grad_phi = self.basis.jacobian(e) if grad_phi is None else grad_phi
+        dV = (self.W_hat.unsqueeze(1) @ grad_phi).squeeze(1)  # (B, n): dV/de
+        return -dV @ self.G.mT
+
+    def hjb_regression(self, e, e_dot, ue, grad_phi=None):
+        """Sample ``(Xi, -Theta)`` of the HJB relation (33), shapes ``(B, l)`` and ``(B,)``."""
+        grad_phi = self.basis.jacobian(e) if grad_phi is None else grad_phi
+        xi = (grad_phi @ e_dot.unsqueeze(-1)).squeeze(-1)
+        theta = ((e @ self.Q) * e).sum(-1) + ((ue @ self.R) * ue).sum(-1)
+        return xi, -theta

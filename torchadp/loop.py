@@ -1,0 +1,255 @@
+"""The online loop: plant, identifier, critic and control learning together."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+
+from . import _validation as check
+from .loggers import Logger, NullLogger
+from .optim import ParameterEstimationError
+from .tracking import TrackingController
+
+
+@dataclass
+class Trajectory:
+    """Signals recorded every ``record_every`` steps (time first, then batch).
+
+    ``t (K,)``, ``x``, ``xd``, ``e`` ``(K, B, n)`` (true state, not the
+    measurement), ``u (K, B, m)``, ``C_hat (K, B, p, n)``, ``W_hat (K, B, l)``,
+    ``excitation_identifier``, ``excitation_critic`` ``(K, B)`` (``lambda_min``
+    of ``P1``, ``P2``), plus ``steps`` and ``wall_s`` of the run.
+    """
+
+    t: torch.Tensor
+    x: torch.Tensor
+    xd: torch.Tensor
+    e: torch.Tensor
+    u: torch.Tensor
+    C_hat: torch.Tensor
+    W_hat: torch.Tensor
+    excitation_identifier: torch.Tensor
+    excitation_critic: torch.Tensor
+    steps: int = 0
+    wall_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def rk4_step(dynamics, x, u, dt):
+    """One classical Runge-Kutta step of ``x' = dynamics(x, u)`` with ``u`` held."""
+    k1 = dynamics(x, u)
+    k2 = dynamics(x + 0.5 * dt * k1, u)
+    k3 = dynamics(x + 0.5 * dt * k2, u)
+    k4 = dynamics(x + dt * k3, u)
+    return x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _metrics(b, prefix, x, xd, e, u, C_hat, W_hat, ex1, ex2):
+    """Scalars of run ``b`` for the logger (one host transfer per tensor)."""
+    out = {}
+    C = C_hat[b].tolist()
+    for i, row in enumerate(C):
+        for j, v in enumerate(row):
+            out[f"{prefix}C_hat/{i}_{j}"] = v
+    for i, v in enumerate(W_hat[b].tolist()):
+        out[f"{prefix}W_hat/{i}"] = v
+    for name, sig in (("x", x), ("xd", xd), ("e", e), ("u", u)):
+        for i, v in enumerate(sig[b].tolist()):
+            out[f"{prefix}signals/{name}{i}"] = v
+    out[f"{prefix}excitation/lambda_min_P1"] = float(ex1[b])
+    out[f"{prefix}excitation/lambda_min_P2"] = float(ex2[b])
+    return out
+
+
+def _truth_metrics(prefix, truth):
+    out = {}
+    if "C" in truth:
+        for i, row in enumerate(truth["C"].tolist()):
+            for j, v in enumerate(row):
+                out[f"{prefix}C_true/{i}_{j}"] = v
+    if "W" in truth:
+        for i, v in enumerate(truth["W"].tolist()):
+            out[f"{prefix}W_star/{i}"] = v
+    return out
+
+
+def _charts(prefix, p, n, l, n_x, m, truth):
+    charts = {}
+    for i in range(p):
+        for j in range(n):
+            tags = [f"{prefix}C_hat/{i}_{j}"] + ([f"{prefix}C_true/{i}_{j}"] if "C" in truth else [])
+            charts[f"{prefix}identifier C[{i},{j}]"] = tags
+    for i in range(l):
+        tags = [f"{prefix}W_hat/{i}"] + ([f"{prefix}W_star/{i}"] if "W" in truth else [])
+        charts[f"{prefix}critic W[{i}]"] = tags
+    for i in range(n_x):
+        charts[f"{prefix}tracking x{i}"] = [f"{prefix}signals/x{i}", f"{prefix}signals/xd{i}"]
+    charts[f"{prefix}excitation"] = [f"{prefix}excitation/lambda_min_P1",
+                                     f"{prefix}excitation/lambda_min_P2"]
+    return charts
+
+
+def simulate(plant: Callable, controller: TrackingController,
+             identifier_law: ParameterEstimationError | None,
+             critic_law: ParameterEstimationError | None,
+             x0, T: float, dt: float, reference: Callable, *,
+             measurement_noise: Callable | None = None, probing: Callable | None = None,
+             critic_gate: float | None = None, logger: Logger | None = None, log_every: int = 100,
+             log_runs=(0,), record_every: int = 10, truth: dict | None = None) -> Trajectory:
+    """Run plant, identifier, critic and control together from ``t = 0`` to ``T``.
+
+    The controller is sampled every ``dt``: at each sample the (noisy)
+    measurement updates the identifier's filters (4), the identifier law (7)
+    updates ``C_hat``, the control (29) is computed with the new ``C_hat`` and
+    the critic's current ``W_hat``, the critic law (38) takes the HJB sample
+    (33) of that control, and the plant (true dynamics, RK4) moves on with the
+    control held. All ``B`` runs go together along the batch dimension.
+
+    Parameters
+    ----------
+    plant : callable
+        True dynamics ``(x (B, n), u (B, m)) -> x_dot (B, n)``; unknown to the
+        controller.
+    controller : TrackingController
+    identifier_law, critic_law : ParameterEstimationError or None
+        Laws on ``controller.identifier.C_hat`` and ``controller.critic.W_hat``;
+        None freezes that estimate.
+    x0 : array-like (n,) or (B, n)
+        Initial true state.
+    T, dt : float
+        Horizon and sample step (> 0).
+    reference : callable
+        ``t (K,) -> (xd, xd_dot)``, each ``(K, n)`` or ``(K, B, n)``; evaluated
+        once on the whole time grid.
+    measurement_noise : callable, optional
+        ``t -> (B, n)`` added to the measured state (see :class:`HeldUniformNoise`).
+    probing : callable, optional
+        ``t -> (B, m)`` added to the applied control.
+    critic_gate : float, optional
+        If given, a run's critic weights move only while the identifier's
+        online error bound ``||M1||_F / lambda_min(P1)``
+        (:meth:`ParameterEstimationError.error_bound`, Remark 3) is below it, so
+        the critic does not learn the HJB relation (33) through a model that is
+        still far off; while it is closed, the critic's ``P2``, ``Q2`` are held
+        at zero, so they start when learning does. None: learn from the start
+        (the paper).
+    logger : Logger, optional
+        Receives the signals of the runs in ``log_runs`` every ``log_every`` steps.
+    record_every : int, default 10
+        Steps between the samples kept in the returned :class:`Trajectory`.
+    truth : dict, optional
+        ``{'C': (p, n), 'W': (l,)}`` true values, logged beside the estimates.
+
+    Returns
+    -------
+    Trajectory
+    """
+    ident, critic = controller.identifier, controller.critic
+    T = check.positive_float("T", T)
+    dt = check.positive_float("dt", dt)
+    for name, every in (("log_every", log_every), ("record_every", record_every)):
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"{name} must be a positive integer, got {every!r}")
+    for name, law, param in (("identifier_law", identifier_law, ident.C_hat),
+                             ("critic_law", critic_law, critic.W_hat)):
+        if law is not None and law.estimate is not param:
+            raise ValueError(f"{name} must be a law on the controller's own estimate "
+                             f"({'identifier.C_hat' if param is ident.C_hat else 'critic.W_hat'})")
+    dtype, device = ident.A.dtype, ident.A.device
+    B, n, m = ident.batch_size, ident.n, ident.m
+    x = check.batched("x0", x0, B, (n,), dtype=dtype, device=device)
+    logger = logger or NullLogger()
+    truth = {k: torch.as_tensor(v) for k, v in (truth or {}).items()}
+    N = max(1, round(T / dt))
+    ts = torch.arange(N + 1, dtype=torch.float64) * dt
+    xd_all, xd_dot_all = reference(ts.to(dtype=dtype, device=device))
+    for name, r in (("reference xd", xd_all), ("reference xd_dot", xd_dot_all)):
+        if r.shape not in ((N + 1, n), (N + 1, B, n)):
+            raise ValueError(f"{name} must have shape ({N + 1}, {n}) or ({N + 1}, {B}, {n}) "
+                             f"for {N + 1} times, got {tuple(r.shape)}")
+    xd_all, xd_dot_all = (r.to(dtype).unsqueeze(1).expand(N + 1, B, n) if r.ndim == 2
+                          else r.to(dtype) for r in (xd_all, xd_dot_all))
+    log_runs = [b for b in log_runs if b < B]
+    prefixes = {b: (f"run{b}/" if B > 1 else "") for b in log_runs}
+
+    K = N // record_every + 1
+    p, l = ident.p, critic.l
+    rec = Trajectory(
+        t=ts[::record_every][:K].to(dtype),
+        x=x.new_empty(K, B, n), xd=x.new_empty(K, B, n), e=x.new_empty(K, B, n),
+        u=x.new_empty(K, B, m), C_hat=x.new_empty(K, B, p, n), W_hat=x.new_empty(K, B, l),
+        excitation_identifier=x.new_empty(K, B), excitation_critic=x.new_empty(K, B))
+    zeros_B = x.new_zeros(B)
+
+    def excitation(law):
+        return zeros_B if law is None else law.excitation()
+
+    def measure(x, t):
+        return x if measurement_noise is None else x + measurement_noise(t)
+
+    def control(xm, i, f_x):
+        cs = controller(xm, xd_all[i], xd_dot_all[i], f_x=f_x)
+        u = cs.u if probing is None else cs.u + probing(i * dt)
+        return cs, u
+
+    if critic_gate is not None:
+        critic_gate = check.positive_float("critic_gate", critic_gate)
+        if identifier_law is None:
+            raise ValueError("critic_gate needs an identifier_law (it gates on its error bound)")
+
+    def learn_critic(cs):
+        if critic_law is None:
+            return
+        if critic_gate is None:
+            critic_law.step(cs.xi, cs.target, dt)
+            return
+        closed = identifier_law.error_bound() > critic_gate
+        critic_law.step(cs.xi, cs.target, dt, update=~closed)
+        # data seen through a wrong model must not stay in P2, Q2
+        critic_law.restart(closed)
+
+    def record(i, x, u):
+        if i % record_every == 0:
+            k = i // record_every
+            rec.x[k], rec.xd[k], rec.u[k] = x, xd_all[i], u
+            rec.e[k] = x - xd_all[i]
+            rec.C_hat[k], rec.W_hat[k] = ident.C_hat, critic.W_hat
+            rec.excitation_identifier[k] = excitation(identifier_law)
+            rec.excitation_critic[k] = excitation(critic_law)
+        if i % log_every == 0 and log_runs:
+            ex1, ex2 = excitation(identifier_law), excitation(critic_law)
+            metrics = {}
+            for b in log_runs:
+                metrics.update(_metrics(b, prefixes[b], x, xd_all[i], x - xd_all[i], u,
+                                        ident.C_hat, critic.W_hat, ex1, ex2))
+                if i == 0:
+                    metrics.update(_truth_metrics(prefixes[b], truth))
+            logger.log_metrics(metrics, step=i)
+
+    for b in log_runs:
+        logger.group(_charts(prefixes[b], p, n, l, n, m, truth))
+
+    start = time.perf_counter()
+    with torch.no_grad():
+        xm = measure(x, 0.0)
+        cs, u = control(xm, 0, None)
+        ident.start(xm, u)
+        if identifier_law is not None:
+            identifier_law.step(*ident.regression(), dt)
+        learn_critic(cs)
+        record(0, x, u)
+        for i in range(1, N + 1):
+            x = rk4_step(plant, x, u, dt)
+            xm = measure(x, i * dt)
+            ident.update(xm, u, dt)
+            if identifier_law is not None:
+                identifier_law.step(*ident.regression(), dt)
+            cs, u = control(xm, i, ident.f_x)
+            learn_critic(cs)
+            record(i, x, u)
+    rec.steps, rec.wall_s = N, time.perf_counter() - start
+    return rec

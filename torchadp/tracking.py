@@ -1,0 +1,75 @@
+"""The tracking controller of Section IV: ``u = us + ue`` (eqs. (18), (28), (29))."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .critic import Critic
+from .identifier import Identifier
+
+
+@dataclass
+class ControlSample:
+    """Everything the controller computes at one sample (all batch-first)."""
+
+    u: torch.Tensor        # (B, m) applied control, eq. (29)
+    us: torch.Tensor       # (B, m) steady-state control, eq. (18)
+    ue: torch.Tensor       # (B, m) optimal feedback, eq. (28)
+    e: torch.Tensor        # (B, n) tracking error x - xd
+    xi: torch.Tensor       # (B, l) HJB regressor, eq. (33)
+    target: torch.Tensor   # (B,) -Theta, eq. (33)
+
+
+class TrackingController(nn.Module):
+    """Adaptive optimal tracking control from an identifier and a critic.
+
+    * steady-state control (18): ``us = B^+ (xd' - A xd - C_hat^T f(xd))``,
+      ``B^+`` the Moore-Penrose inverse;
+    * feedback (28): ``ue = -1/2 R^-1 B^T grad Phi(e)^T W_hat``;
+    * control (29): ``u = us + ue``.
+
+    Parameters
+    ----------
+    identifier : Identifier
+    critic : Critic
+        Must share ``B``, the state size and the batch size with ``identifier``.
+    """
+
+    def __init__(self, identifier: Identifier, critic: Critic):
+        super().__init__()
+        if not isinstance(identifier, Identifier):
+            raise ValueError(f"identifier must be an Identifier, got {type(identifier).__name__}")
+        if not isinstance(critic, Critic):
+            raise ValueError(f"critic must be a Critic, got {type(critic).__name__}")
+        if critic.B.shape != identifier.B.shape or not torch.allclose(
+                critic.B.to(identifier.B), identifier.B):
+            raise ValueError("critic.B must equal identifier.B (the same known input matrix), got "
+                             f"{critic.B.tolist()} and {identifier.B.tolist()}")
+        if critic.batch_size != identifier.batch_size:
+            raise ValueError(f"critic and identifier must have the same batch_size, got "
+                             f"{critic.batch_size} and {identifier.batch_size}")
+        self.identifier, self.critic = identifier, critic
+        self.register_buffer("B_pinv", torch.linalg.pinv(identifier.B))
+
+    def steady_state(self, xd: torch.Tensor, xd_dot: torch.Tensor,
+                     f_xd: torch.Tensor | None = None) -> torch.Tensor:
+        """``us = B^+ (xd' - A xd - C_hat^T f(xd))``, shape ``(B, m)`` (eq. (18))."""
+        return (xd_dot - self.identifier.drift(xd, f_xd)) @ self.B_pinv.mT
+
+    def forward(self, x, xd, xd_dot, f_x=None) -> ControlSample:
+        """Control and HJB sample at measured state ``x`` and reference ``xd``, ``xd'``."""
+        ident = self.identifier
+        f_x = ident.regressor(x) if f_x is None else f_x
+        f_xd = ident.regressor(xd)
+        e = x - xd
+        us = self.steady_state(xd, xd_dot, f_xd)
+        grad_phi = self.critic.basis.jacobian(e)
+        ue = self.critic.control(e, grad_phi)
+        # identified error dynamics (19) with ue applied (eps terms unknown, left out)
+        e_dot = e @ ident.A.mT + ((f_x - f_xd).unsqueeze(1) @ ident.C_hat).squeeze(1) \
+            + ue @ ident.B.mT
+        xi, target = self.critic.hjb_regression(e, e_dot, ue, grad_phi)
+        return ControlSample(u=us + ue, us=us, ue=ue, e=e, xi=xi, target=target)
