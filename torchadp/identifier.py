@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
 from . import _validation as check
 from .bases import Basis
-from .discretize import foh_coefficients
 
 
 class Identifier(nn.Module):
@@ -15,17 +16,26 @@ class Identifier(nn.Module):
 
     Holds the estimate ``C_hat`` (a parameter of shape ``(B, p, n)``, updated by
     a :class:`~torchadp.optim.ParameterEstimationError` law, eq. (7)) and the
-    filter states ``x_f``, ``u_f``, ``f_f`` of ``k z' + z = input``. It
+    states of the filters ``k z' + z = input`` (4), all starting at zero. It
     produces the sample of the linear regression (11),
 
-    ``phi = f_f``,  ``y = (x - x_f)/k - A x_f - B u_f = C^T f_f + eps_f``,
+    ``phi = f_f``,  ``y = x_f' - A x_f - B u_f = C^T f_f + eps_f``,
 
-    that the law consumes.
+    that the law consumes, where ``x_f' = (x - x_f)/k`` (10) is the filtered
+    derivative of ``x``.
 
-    The filters are integrated exactly between samples with ``x`` and ``f(x)``
-    linear (first-order hold) and ``u`` held (the controller is sampled), see
-    :mod:`torchadp.discretize`; the step may equal ``k`` (the paper's
-    ``k = dt = 1e-3``) or exceed it.
+    **Discretisation.** Only samples of ``x`` are known, every ``dt``. Each
+    filter is discretised exactly for an input held over the interval, and the
+    inputs are the interval's trapezoidal means ``(x_n + x_{n+1})/2`` and
+    ``(f_n + f_{n+1})/2``, the held control ``u_n``, and, for the filtered
+    derivative, the increment ``(x_{n+1} - x_n)/dt``. Integrating the plant
+    over the interval gives ``(x_{n+1} - x_n)/dt = A mean(x) + B u_n +
+    C^T mean(f) + O(dt^2)``; because every term then passes through the same
+    linear filter, (11) holds up to ``O(dt^2)`` and no step limit applies
+    (``dt = k``, the paper's setting, is fine). Computing ``x_f'`` as
+    ``(x - x_f)/k`` from a separately discretised ``x_f`` would leave an
+    ``O(dt)`` error, and with ``x(0) != 0`` the zero initial filter would add
+    a spurious ``x(0)/k`` term; the filtered increment has neither.
 
     Parameters
     ----------
@@ -41,14 +51,9 @@ class Identifier(nn.Module):
         Initial estimate; zero by default (the paper's ``C_hat(0) = 0``).
     batch_size : int, default 1
         Number of independent runs ``B``.
-    filter_init : {'measurement', 'zero'}
-        ``'measurement'`` starts ``x_f, u_f, f_f`` at the first sample, which
-        avoids the spurious ``x(0)/k`` term that zero filters put into ``Q1``
-        when ``x(0) != 0``; ``'zero'`` is the paper's ``x_f(0) = 0``.
     """
 
-    def __init__(self, A, B, regressor: Basis, k: float, C0=None, batch_size: int = 1,
-                 filter_init: str = "measurement"):
+    def __init__(self, A, B, regressor: Basis, k: float, C0=None, batch_size: int = 1):
         super().__init__()
         if not isinstance(regressor, Basis):
             raise ValueError(f"regressor must be a Basis, got {type(regressor).__name__}")
@@ -60,19 +65,18 @@ class Identifier(nn.Module):
         if regressor.n_inputs != n:
             raise ValueError(f"regressor takes {regressor.n_inputs} inputs but the plant has "
                              f"n = {n} states (from A)")
-        if filter_init not in ("measurement", "zero"):
-            raise ValueError(f"filter_init must be 'measurement' or 'zero', got {filter_init!r}")
         self.k = check.positive_float("k", k)
         bs = check.batch_size(batch_size)
         p, m = regressor.n_features, B.shape[1]
-        self.n, self.m, self.p, self.filter_init = n, m, p, filter_init
+        self.n, self.m, self.p = n, m, p
         self.regressor = regressor
         self.register_buffer("A", A)
         self.register_buffer("B", B)
         C0 = torch.zeros(p, n, dtype=A.dtype) if C0 is None else C0
         self.C_hat = nn.Parameter(check.batched("C0", C0, bs, (p, n), dtype=A.dtype),
                                   requires_grad=False)
-        for name, size in (("x", n), ("x_f", n), ("u_f", m), ("f_x", p), ("f_f", p)):
+        for name, size in (("x", n), ("f_x", p), ("x_f", n), ("dx_f", n), ("u_f", m),
+                           ("f_f", p)):
             self.register_buffer(name, torch.zeros(bs, size, dtype=A.dtype))
 
     @property
@@ -80,34 +84,29 @@ class Identifier(nn.Module):
         return self.C_hat.shape[0]
 
     @torch.no_grad()
-    def start(self, x: torch.Tensor, u: torch.Tensor) -> None:
-        """Take the first sample ``x`` ``(B, n)`` and the first control ``u`` ``(B, m)``."""
+    def start(self, x: torch.Tensor) -> None:
+        """Take the first sample ``x`` ``(B, n)``; the filters start at zero."""
         self.x.copy_(x)
         self.f_x.copy_(self.regressor(x))
-        if self.filter_init == "measurement":
-            self.x_f.copy_(x)
-            self.u_f.copy_(u)
-            self.f_f.copy_(self.f_x)
-        else:
-            for buf in (self.x_f, self.u_f, self.f_f):
-                buf.zero_()
+        for buf in (self.x_f, self.dx_f, self.u_f, self.f_f):
+            buf.zero_()
 
     @torch.no_grad()
     def update(self, x: torch.Tensor, u_held: torch.Tensor, dt: float) -> None:
         """Advance the filters (4) to the new sample ``x``; ``u_held`` was applied since the last."""
-        decay, c0, c1 = foh_coefficients(1.0 / self.k, dt)
-        c0, c1 = c0 / self.k, c1 / self.k  # the input of k z' + z = v is v / k
+        decay = math.exp(-dt / self.k)
+        gain = -math.expm1(-dt / self.k)  # 1 - decay, exact for a held input
         f_x = self.regressor(x)
-        self.x_f.mul_(decay).add_(c0 * self.x + c1 * x)
-        self.f_f.mul_(decay).add_(c0 * self.f_x + c1 * f_x)
-        self.u_f.mul_(decay).add_((c0 + c1) * u_held)
+        self.x_f.mul_(decay).add_(self.x + x, alpha=0.5 * gain)
+        self.f_f.mul_(decay).add_(self.f_x + f_x, alpha=0.5 * gain)
+        self.dx_f.mul_(decay).add_(x - self.x, alpha=gain / dt)
+        self.u_f.mul_(decay).add_(u_held, alpha=gain)
         self.x.copy_(x)
         self.f_x.copy_(f_x)
 
     def regression(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The current sample ``(phi, y) = (f_f, (x - x_f)/k - A x_f - B u_f)`` of eq. (11)."""
-        y = (self.x - self.x_f) / self.k - self.x_f @ self.A.mT - self.u_f @ self.B.mT
-        return self.f_f, y
+        """The current sample ``(phi, y) = (f_f, x_f' - A x_f - B u_f)`` of eq. (11)."""
+        return self.f_f, self.dx_f - self.x_f @ self.A.mT - self.u_f @ self.B.mT
 
     def drift(self, x: torch.Tensor, f_x: torch.Tensor | None = None) -> torch.Tensor:
         """The identified drift ``A x + C_hat^T f(x)``, shape ``(B, n)``."""

@@ -93,6 +93,18 @@ def _charts(prefix, p, n, l, n_x, m, truth):
     return charts
 
 
+def _reference_on(reference, ts, B, n, dtype, device):
+    """The reference on the time grid ``ts`` as two ``(K, B, n)`` tensors."""
+    K = ts.shape[0]
+    xd, xd_dot = reference(ts.to(dtype=dtype, device=device))
+    for name, r in (("reference xd", xd), ("reference xd_dot", xd_dot)):
+        if not isinstance(r, torch.Tensor) or r.shape not in ((K, n), (K, B, n)):
+            raise ValueError(f"{name} must have shape ({K}, {n}) or ({K}, {B}, {n}) for {K} "
+                             f"times, got {tuple(getattr(r, 'shape', ()))}")
+    return tuple(r.to(dtype).unsqueeze(1).expand(K, B, n) if r.ndim == 2 else r.to(dtype)
+                 for r in (xd, xd_dot))
+
+
 def simulate(plant: Callable, controller: TrackingController,
              identifier_law: ParameterEstimationError | None,
              critic_law: ParameterEstimationError | None,
@@ -107,7 +119,10 @@ def simulate(plant: Callable, controller: TrackingController,
     updates ``C_hat``, the control (29) is computed with the new ``C_hat`` and
     the critic's current ``W_hat``, the critic law (38) takes the HJB sample
     (33) of that control, and the plant (true dynamics, RK4) moves on with the
-    control held. All ``B`` runs go together along the batch dimension.
+    control held. The steady-state feed-forward (18) is evaluated at the
+    middle of the hold interval, so the held control matches the continuous
+    one to ``O(dt^2)`` (evaluated at the sample it would lag by ``dt/2``). All
+    ``B`` runs go together along the batch dimension.
 
     Parameters
     ----------
@@ -166,13 +181,8 @@ def simulate(plant: Callable, controller: TrackingController,
     truth = {k: torch.as_tensor(v) for k, v in (truth or {}).items()}
     N = max(1, round(T / dt))
     ts = torch.arange(N + 1, dtype=torch.float64) * dt
-    xd_all, xd_dot_all = reference(ts.to(dtype=dtype, device=device))
-    for name, r in (("reference xd", xd_all), ("reference xd_dot", xd_dot_all)):
-        if r.shape not in ((N + 1, n), (N + 1, B, n)):
-            raise ValueError(f"{name} must have shape ({N + 1}, {n}) or ({N + 1}, {B}, {n}) "
-                             f"for {N + 1} times, got {tuple(r.shape)}")
-    xd_all, xd_dot_all = (r.to(dtype).unsqueeze(1).expand(N + 1, B, n) if r.ndim == 2
-                          else r.to(dtype) for r in (xd_all, xd_dot_all))
+    xd_all, xd_dot_all = _reference_on(reference, ts, B, n, dtype, device)
+    xd_mid, xd_dot_mid = _reference_on(reference, ts + 0.5 * dt, B, n, dtype, device)
     log_runs = [b for b in log_runs if b < B]
     prefixes = {b: (f"run{b}/" if B > 1 else "") for b in log_runs}
 
@@ -192,7 +202,8 @@ def simulate(plant: Callable, controller: TrackingController,
         return x if measurement_noise is None else x + measurement_noise(t)
 
     def control(xm, i, f_x):
-        cs = controller(xm, xd_all[i], xd_dot_all[i], f_x=f_x)
+        cs = controller(xm, xd_all[i], xd_dot_all[i], f_x=f_x,
+                        feedforward=(xd_mid[i], xd_dot_mid[i]))
         u = cs.u if probing is None else cs.u + probing(i * dt)
         return cs, u
 
@@ -237,7 +248,7 @@ def simulate(plant: Callable, controller: TrackingController,
     with torch.no_grad():
         xm = measure(x, 0.0)
         cs, u = control(xm, 0, None)
-        ident.start(xm, u)
+        ident.start(xm)
         if identifier_law is not None:
             identifier_law.step(*ident.regression(), dt)
         learn_critic(cs)
