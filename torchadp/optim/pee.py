@@ -10,68 +10,65 @@ from torch.optim import Optimizer
 from ..discretize import foh_coefficients
 
 
-def regressor_filter_step(P, Q, phi0, y0, phi1, y1, decay, c0, c1):
+def sample_products(phi, y):
+    """``phi [phi; y]^T`` of one sample, shape ``(B, p, p + n)``: the inputs of (5)/(34)."""
+    return phi.unsqueeze(-1) * torch.cat([phi, y], dim=-1).unsqueeze(-2)
+
+
+def regressor_filter_step(PQ, products0, products1, decay, c0, c1):
     """Exact step of the filtered regressor matrices, eqs. (5) and (34).
 
-    ``P' = -ell P + phi phi^T`` and ``Q' = -ell Q + phi y^T``, with ``phi`` and
-    ``y`` linear between the samples ``(phi0, y0)`` and ``(phi1, y1)``; the
-    coefficients come from :func:`torchadp.discretize.foh_coefficients` with
-    rate ``ell``. Shapes: ``P (B, p, p)``, ``Q (B, p, n)``, ``phi (B, p)``,
-    ``y (B, n)``.
+    ``P' = -ell P + phi phi^T`` and ``Q' = -ell Q + phi y^T``, packed as
+    ``PQ = [P | Q]`` of shape ``(B, p, p + n)``, with the products linear
+    between two samples (:func:`sample_products` at each end). The coefficients
+    come from :func:`torchadp.discretize.foh_coefficients` with rate ``ell``.
     """
-    P = decay * P + c0 * phi0[:, :, None] * phi0[:, None, :] + c1 * phi1[:, :, None] * phi1[:, None, :]
-    Q = decay * Q + c0 * phi0[:, :, None] * y0[:, None, :] + c1 * phi1[:, :, None] * y1[:, None, :]
-    return P, Q
+    return torch.add(PQ * decay, products0, alpha=c0).add_(products1, alpha=c1)
 
 
-def _phi1(z):
-    """``(1 - exp(-z)) / z``, with its limit 1 at ``z = 0``."""
-    small = z < 1e-8
-    return torch.where(small, 1 - 0.5 * z, -torch.expm1(-z) / torch.where(small, 1.0, z))
-
-
-def law_step(theta, P, Q, gain_sqrt, dt):
+def law_step(theta, P, Q, gain, dt):
     """Exact step of the law ``theta' = -Gamma (P theta - Q)``, eqs. (7) and (38).
 
     With ``Gamma = L L^T`` and ``theta = L z``, ``z' = -S z + L^T Q`` where
-    ``S = L^T P L = V diag(lam) V^T`` is symmetric positive semi-definite. With
-    ``P`` and ``Q`` held at their values at the end of the step, each mode of
-    ``V^T z`` is a scalar linear ODE solved in closed form:
-    ``exp(-lam h) z + h (1 - exp(-lam h)) / (lam h) (V^T L^T Q)``.
-    Stiff modes (``lam h >> 1``) go straight to the least-squares estimate,
-    unexcited modes (``lam = 0``) move only by ``h Gamma Q``; no step is unstable.
+    ``S = L^T P L = V diag(r) V^T`` is symmetric positive semi-definite (for a
+    scalar gain ``g``, ``L = sqrt(g)``). With ``P`` and ``Q`` held at their
+    values at the end of the step, each mode of ``V^T z`` is a scalar linear
+    ODE, solved in closed form:
+    ``exp(-r h) z_i + (1 - exp(-r h)) / r (V^T L^T Q)_i``.
+    Stiff modes (``r h >> 1``) go straight to the least-squares estimate;
+    an unexcited mode (``r = 0``) moves by ``h (L^T Q)_i`` only. No step size
+    is unstable.
 
     Parameters
     ----------
     theta : Tensor (B, p, n)
     P : Tensor (B, p, p)
     Q : Tensor (B, p, n)
-    gain_sqrt : float or Tensor (p, p)
-        ``sqrt(Gamma)`` for a scalar gain, or the lower Cholesky factor ``L``.
+    gain : float or Tensor (p, p)
+        ``Gamma``: a positive scalar, or the lower Cholesky factor ``L`` of a
+        symmetric positive definite matrix.
     dt : float
 
     Returns
     -------
     theta_new : Tensor (B, p, n)
-    lam : Tensor (B, p)
-        Eigenvalues of ``S`` (ascending).
+    rates : Tensor (B, p)
+        Eigenvalues of ``S`` (ascending): the modes' convergence rates.
     """
-    if isinstance(gain_sqrt, torch.Tensor):
-        S = gain_sqrt.mT @ P @ gain_sqrt
-        z = torch.linalg.solve_triangular(gain_sqrt, theta, upper=False)
-        b = gain_sqrt.mT @ Q
-    else:
-        g = gain_sqrt * gain_sqrt
-        S, z, b = g * P, theta / gain_sqrt, gain_sqrt * Q
-    lam, V = torch.linalg.eigh(S)
-    lam = lam.clamp(min=0)  # P is PSD; round-off may leave tiny negatives
-    h = dt * lam
-    zt = V.mT @ z
-    bt = V.mT @ b
-    zt = torch.exp(-h)[..., None] * zt + (dt * _phi1(h))[..., None] * bt
-    z = V @ zt
-    theta_new = gain_sqrt @ z if isinstance(gain_sqrt, torch.Tensor) else gain_sqrt * z
-    return theta_new, lam
+    n = theta.shape[-1]
+    if isinstance(gain, torch.Tensor):
+        S = gain.mT @ P @ gain
+        zb = torch.cat([torch.linalg.solve_triangular(gain, theta, upper=False),
+                        gain.mT @ Q], dim=-1)
+    else:  # z = theta, S = g P, b = g Q: no square roots needed
+        S = gain * P
+        zb = torch.cat([theta, gain * Q], dim=-1)
+    rates, V = torch.linalg.eigh(S)
+    # P is PSD; clamping at eps also makes (1 - exp(-r h)) / r -> h exact as r -> 0
+    r = rates.clamp(min=torch.finfo(rates.dtype).eps).unsqueeze(-1)
+    modes = V.mT @ zb
+    z = V @ (torch.exp(-dt * r) * modes[..., :n] - torch.expm1(-dt * r) / r * modes[..., n:])
+    return (gain @ z if isinstance(gain, torch.Tensor) else z), rates
 
 
 class ParameterEstimationError(Optimizer):
@@ -135,7 +132,8 @@ class ParameterEstimationError(Optimizer):
     """
 
     def __init__(self, params, gain, ell: float = 1.0, lower=None, upper=None):
-        if not (isinstance(ell, (int, float)) and math.isfinite(ell) and ell > 0):
+        if isinstance(ell, bool) or not (isinstance(ell, (int, float)) and math.isfinite(ell)
+                                         and ell > 0):
             raise ValueError(f"ell must be a finite number > 0, got {ell!r}")
         params = list(params)
         if len(params) != 1 or not isinstance(params[0], torch.Tensor):
@@ -145,17 +143,17 @@ class ParameterEstimationError(Optimizer):
         if theta.ndim not in (2, 3):
             raise ValueError(
                 f"the estimate must have shape (B, p, n) or (B, p), got {tuple(theta.shape)}")
-        p = theta.shape[1]
-        gain_sqrt = self._gain_sqrt(gain, p, theta)
+        self._gain = self._checked_gain(gain, theta)
         super().__init__(params, dict(gain=gain, ell=float(ell), lower=lower, upper=upper))
-        self._gain_sqrt_value = gain_sqrt
 
     @staticmethod
-    def _gain_sqrt(gain, p, like):
+    def _checked_gain(gain, like):
+        """The gain as law_step takes it: a float, or the Cholesky factor of a matrix."""
+        p = like.shape[1]
         if isinstance(gain, (int, float)) and not isinstance(gain, bool):
             if not (math.isfinite(gain) and gain > 0):
                 raise ValueError(f"gain must be finite and > 0, got {gain!r}")
-            return math.sqrt(gain)
+            return float(gain)
         G = torch.as_tensor(gain, dtype=like.dtype, device=like.device)
         if G.shape != (p, p) or not torch.isfinite(G).all():
             raise ValueError(f"gain must be a positive scalar or a finite ({p}, {p}) matrix, "
@@ -172,22 +170,35 @@ class ParameterEstimationError(Optimizer):
         """The estimated parameter ``theta_hat`` (the optimizer's one tensor)."""
         return self.param_groups[0]["params"][0]
 
-    def _views(self, phi, y):
-        """Check a sample and return ``theta (B,p,n)``, ``phi (B,p)``, ``y (B,n)``."""
+    def _as_matrix(self, t):
+        return t.unsqueeze(-1) if self.estimate.ndim == 2 else t
+
+    def _checked_sample(self, phi, y):
+        """Check a sample and return ``phi (B, p)``, ``y (B, n)``."""
         theta = self.estimate
         B, p = theta.shape[:2]
-        vector = theta.ndim == 2
-        y_shape = (B,) if vector else (B, theta.shape[2])
+        y_shape = (B,) if theta.ndim == 2 else (B, theta.shape[2])
         if not isinstance(phi, torch.Tensor) or phi.shape != (B, p):
             raise ValueError(f"phi must have shape ({B}, {p}), got {_shape(phi)}")
         if not isinstance(y, torch.Tensor) or y.shape != y_shape:
             raise ValueError(f"y must have shape {y_shape}, got {_shape(y)}")
-        if vector:
-            return theta.unsqueeze(-1), phi, y.unsqueeze(-1)
-        return theta, phi, y
+        return phi, (y.unsqueeze(-1) if theta.ndim == 2 else y)
 
     def _state(self):
         return self.state[self.estimate]
+
+    def filtered_matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(P, Q)`` of eqs. (5)/(34), shapes ``(B, p, p)`` and ``(B, p, n)`` (zero before a step).
+
+        For a vector estimate ``Q`` is ``(B, p, 1)``. These are views of the
+        packed state ``PQ = [P | Q]``.
+        """
+        theta = self._as_matrix(self.estimate)
+        p = theta.shape[1]
+        PQ = self._state().get("PQ")
+        if PQ is None:
+            PQ = theta.new_zeros(theta.shape[0], p, p + theta.shape[2])
+        return PQ[..., :p], PQ[..., p:]
 
     @torch.no_grad()
     def step(self, phi: torch.Tensor, y: torch.Tensor, dt: float, update=True):
@@ -211,40 +222,40 @@ class ParameterEstimationError(Optimizer):
         update : bool or Tensor (B,) of bool, default True
             Whether the estimate moves in this interval.
         """
-        theta, phi, y = self._views(phi, y)
+        phi, y = self._checked_sample(phi, y)
         state = self._state()
-        if "P" not in state:
-            B, p, n = theta.shape
-            state["P"] = theta.new_zeros(B, p, p)
-            state["Q"] = theta.new_zeros(B, p, n)
-            state["lambda_min"] = theta.new_zeros(B)
-        else:
-            if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0):
-                raise ValueError(f"dt must be finite and > 0, got {dt!r}")
-            group = self.param_groups[0]
-            decay, c0, c1 = foh_coefficients(group["ell"], float(dt))
-            state["P"], state["Q"] = regressor_filter_step(
-                state["P"], state["Q"], state["phi"], state["y"], phi, y, decay, c0, c1)
-            mask = update if isinstance(update, torch.Tensor) else None
-            if mask is not None and mask.shape != (theta.shape[0],):
-                raise ValueError(f"update must be a bool or a ({theta.shape[0]},) tensor, "
-                                 f"got shape {tuple(mask.shape)}")
-            if mask is not None or update:
-                new, lam = law_step(theta, state["P"], state["Q"], self._gain_sqrt_value, float(dt))
-                if group["lower"] is not None or group["upper"] is not None:
-                    new = new.clamp(min=_as(group["lower"], new), max=_as(group["upper"], new))
-                if mask is not None:
-                    new = torch.where(mask[:, None, None], new, theta)
-                theta.copy_(new)
-                state["lambda_min"] = self._lambda_min(lam, state["P"])
-            else:
-                state["lambda_min"] = torch.linalg.eigvalsh(state["P"])[:, 0]
-        state["phi"], state["y"] = phi.clone(), y.clone()
-
-    def _lambda_min(self, lam, P):
-        if isinstance(self._gain_sqrt_value, torch.Tensor):
-            return torch.linalg.eigvalsh(P)[:, 0]
-        return lam[:, 0] / self._gain_sqrt_value**2
+        products = sample_products(phi, y)
+        if "PQ" not in state:
+            state["PQ"] = torch.zeros_like(products)
+            state["lambda_min"] = phi.new_zeros(phi.shape[0])
+            state["products"] = products
+            return
+        if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt)
+                                        and dt > 0):
+            raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+        group = self.param_groups[0]
+        decay, c0, c1 = foh_coefficients(group["ell"], float(dt))
+        state["PQ"] = regressor_filter_step(state["PQ"], state["products"], products,
+                                            decay, c0, c1)
+        state["products"] = products
+        P, Q = self.filtered_matrices()
+        mask = update if isinstance(update, torch.Tensor) else None
+        if mask is not None and mask.shape != (phi.shape[0],):
+            raise ValueError(f"update must be a bool or a ({phi.shape[0]},) tensor, "
+                             f"got shape {tuple(mask.shape)}")
+        if mask is None and not update:
+            state["lambda_min"] = torch.linalg.eigvalsh(P)[:, 0]
+            return
+        theta = self.estimate
+        new, rates = law_step(self._as_matrix(theta), P, Q, self._gain, float(dt))
+        new = new.view_as(theta)
+        if group["lower"] is not None or group["upper"] is not None:
+            new = new.clamp(min=_as(group["lower"], new), max=_as(group["upper"], new))
+        if mask is not None:
+            new = torch.where(mask.view(-1, *([1] * (theta.ndim - 1))), new, theta)
+        theta.copy_(new)
+        state["lambda_min"] = (rates[:, 0] / self._gain if isinstance(self._gain, float)
+                               else torch.linalg.eigvalsh(P)[:, 0])
 
     @torch.no_grad()
     def restart(self, runs: torch.Tensor | None = None) -> None:
@@ -254,34 +265,22 @@ class ParameterEstimationError(Optimizer):
         sample, as ``P(0) = Q(0) = 0`` at the start of learning.
         """
         state = self._state()
-        if "P" not in state:
+        if "PQ" not in state:
             return
-        if runs is None:
-            state["P"].zero_()
-            state["Q"].zero_()
-            state["lambda_min"].zero_()
-            return
-        keep = (~runs).to(state["P"].dtype)
-        state["P"].mul_(keep[:, None, None])
-        state["Q"].mul_(keep[:, None, None])
+        keep = (torch.zeros_like(state["lambda_min"]) if runs is None
+                else (~runs).to(state["PQ"].dtype))
+        state["PQ"].mul_(keep[:, None, None])
         state["lambda_min"].mul_(keep)
 
     def excitation(self) -> torch.Tensor:
         """``lambda_min(P)`` per run, shape ``(B,)`` (Remark 3, Lemma 3); 0 before any step."""
-        state = self._state()
-        if "lambda_min" not in state:
-            return self.estimate.new_zeros(self.estimate.shape[0])
-        return state["lambda_min"]
+        lam = self._state().get("lambda_min")
+        return self.estimate.new_zeros(self.estimate.shape[0]) if lam is None else lam.clamp(min=0)
 
     def estimation_error(self) -> torch.Tensor:
         """``M = P theta_hat - Q`` (eqs. (6), (36)), same shape as the estimate."""
-        state = self._state()
-        theta = self.estimate
-        if "P" not in state:
-            return torch.zeros_like(theta)
-        t = theta.unsqueeze(-1) if theta.ndim == 2 else theta
-        M = state["P"] @ t - state["Q"]
-        return M.squeeze(-1) if theta.ndim == 2 else M
+        P, Q = self.filtered_matrices()
+        return (P @ self._as_matrix(self.estimate) - Q).view_as(self.estimate)
 
     def error_bound(self) -> torch.Tensor:
         """``||M||_F / lambda_min(P)`` per run, shape ``(B,)``; ``inf`` before excitation.
@@ -297,9 +296,8 @@ class ParameterEstimationError(Optimizer):
 
     def load_state_dict(self, state_dict):
         super().load_state_dict(state_dict)
-        # the gain lives in param_groups; refresh its factor from what was loaded
-        group = self.param_groups[0]
-        self._gain_sqrt_value = self._gain_sqrt(group["gain"], self.estimate.shape[1], self.estimate)
+        # the gain lives in param_groups; rebuild its checked form from what was loaded
+        self._gain = self._checked_gain(self.param_groups[0]["gain"], self.estimate)
 
 
 def _as(bound, like):
