@@ -1,0 +1,222 @@
+"""The parameter-estimation-error law against exact truths."""
+
+import io
+import math
+
+import pytest
+import scipy.integrate
+import scipy.linalg
+import torch
+
+from torchadp.discretize import foh_coefficients
+from torchadp.optim import ParameterEstimationError, law_step
+
+THETA = torch.tensor([[[2.0, -1.0], [0.5, 3.0], [-1.5, 0.25]]], dtype=torch.float64)  # (1, 3, 2)
+
+
+def regressor(t):
+    return torch.tensor([[math.sin(t), math.cos(2 * t), 1.0]])
+
+
+def run_regression(gain=20.0, T=3.0, dt=1e-3, theta0=None, phi=regressor):
+    theta_hat = torch.zeros_like(THETA) if theta0 is None else theta0.clone()
+    law = ParameterEstimationError([theta_hat], gain=gain, ell=1.0)
+    errors = []
+    for i in range(round(T / dt) + 1):
+        f = phi(i * dt)
+        law.step(f, (f.unsqueeze(1) @ THETA).squeeze(1), dt)
+        errors.append((THETA - theta_hat).norm().item())
+    return law, theta_hat, torch.tensor(errors)
+
+
+@pytest.mark.parametrize("rate,dt", [(1000.0, 1e-3), (1.0, 1e-3), (1.0, 1e-6), (3.0, 0.4)])
+def test_foh_coefficients_are_the_exact_integrals(rate, dt):
+    decay, c0, c1 = foh_coefficients(rate, dt)
+    q = dict(epsabs=0, epsrel=1e-13)
+    e1 = scipy.integrate.quad(lambda s: math.exp(-rate * (dt - s)) * s / dt, 0, dt, **q)[0]
+    e0 = scipy.integrate.quad(lambda s: math.exp(-rate * (dt - s)) * (1 - s / dt), 0, dt, **q)[0]
+    assert decay == pytest.approx(math.exp(-rate * dt), rel=1e-15)
+    assert c0 == pytest.approx(e0, rel=1e-11)
+    assert c1 == pytest.approx(e1, rel=1e-11)
+
+
+def test_filtered_matrices_converge_at_second_order():
+    """P, Q against an accurate ODE solution of (5); halving dt quarters the error."""
+    T = 2.0
+    phi = lambda t: torch.tensor([[math.sin(3 * t), math.cos(t)]])
+    y = lambda t: torch.tensor([[t * t]])
+
+    def rhs(t, z):
+        f, v = phi(t)[0].numpy(), y(t)[0].numpy()
+        P, Q = z[:4].reshape(2, 2), z[4:].reshape(2, 1)
+        return list((-P + f[:, None] * f[None, :]).ravel()) + list((-Q + f[:, None] * v).ravel())
+
+    exact = scipy.integrate.solve_ivp(rhs, (0, T), [0.0] * 6, rtol=1e-12, atol=1e-12).y[:, -1]
+    errors = []
+    for dt in (0.02, 0.01):
+        law = ParameterEstimationError([torch.zeros(1, 2, 1)], gain=1.0)
+        for i in range(round(T / dt) + 1):
+            law.step(phi(i * dt), y(i * dt), dt, update=False)
+        P, Q = law.filtered_matrices()
+        got = torch.cat([P.flatten(), Q.flatten()])
+        errors.append((got - torch.tensor(exact)).abs().max().item())
+    assert errors[1] < 1e-4
+    assert errors[0] / errors[1] == pytest.approx(4.0, rel=0.05)
+
+
+def test_estimation_error_is_minus_P_times_weight_error():
+    """Eqs. (12)/(37): M = P theta_hat - Q = -P (theta - theta_hat) when y = theta^T phi."""
+    law, theta_hat, _ = run_regression(T=0.7)
+    P, _ = law.filtered_matrices()
+    torch.testing.assert_close(law.estimation_error(), -P @ (THETA - theta_hat),
+                               rtol=1e-10, atol=1e-12)
+
+
+def test_error_decays_exponentially_under_excitation():
+    """Lyapunov bound (14): ||theta_tilde(t)|| <= ||theta_tilde(t0)|| exp(-g int lambda_min(P))."""
+    gain, dt = 100.0, 1e-3
+    theta_hat = torch.zeros_like(THETA)
+    law = ParameterEstimationError([theta_hat], gain=gain)
+    integral, start, checked = 0.0, None, 0
+    for i in range(3001):
+        t = i * dt
+        f = torch.tensor([[math.sin(5 * t), math.cos(7 * t), 1.0]])
+        law.step(f, (f.unsqueeze(1) @ THETA).squeeze(1), dt)
+        err = (THETA - theta_hat).norm().item()
+        if i * dt >= 0.5:
+            if start is None:
+                start = err
+            else:
+                integral += gain * law.excitation().item() * dt
+                assert err <= start * math.exp(-integral) * 1.01 + 1e-12
+                checked += 1
+    assert checked > 2000 and integral > 5  # the bound was a real constraint
+    assert (THETA - theta_hat).norm() < 1e-6 * start
+
+
+def test_estimate_stays_put_without_excitation():
+    # no regressor at all: nothing moves
+    theta0 = torch.full_like(THETA, 0.3)
+    _, theta_hat, _ = run_regression(theta0=theta0, phi=lambda t: torch.zeros(1, 3))
+    torch.testing.assert_close(theta_hat, theta0, rtol=0, atol=0)
+    # one unexcited direction: its row keeps its initial value (to round-off)
+    _, theta_hat, _ = run_regression(
+        theta0=theta0, phi=lambda t: torch.tensor([[math.sin(t), 0.0, math.cos(3 * t)]]))
+    torch.testing.assert_close(theta_hat[0, 1], theta0[0, 1], rtol=0, atol=1e-12)
+    torch.testing.assert_close(theta_hat[0, [0, 2]], THETA[0, [0, 2]], rtol=0, atol=1e-4)
+
+
+@pytest.mark.parametrize("gain", [7.0, [[3.0, 1.0, 0.0], [1.0, 2.0, 0.5], [0.0, 0.5, 1.0]]])
+def test_law_step_is_the_matrix_exponential(gain):
+    """With P, Q frozen: theta(h) = theta* + expm(-h Gamma P)(theta0 - theta*) + ..."""
+    g = torch.Generator().manual_seed(0)
+    X = torch.randn(3, 3, generator=g)
+    P = (X @ X.T + 0.1 * torch.eye(3)).unsqueeze(0)
+    Q = torch.randn(1, 3, 2, generator=g)
+    theta0 = torch.randn(1, 3, 2, generator=g)
+    G = torch.as_tensor(gain) * (torch.eye(3) if isinstance(gain, float) else 1)
+    h = 0.3
+    # theta' = -G P theta + G Q, solved exactly via the augmented matrix exponential
+    Aug = torch.zeros(5, 5)
+    Aug[:3, :3], Aug[:3, 3:] = -G @ P[0], G @ Q[0]
+    exact = torch.tensor(scipy.linalg.expm(h * Aug.numpy()))
+    want = exact[:3, :3] @ theta0[0] + exact[:3, 3:]
+    factor = gain if isinstance(gain, float) else torch.linalg.cholesky(G)
+    got, rates = law_step(theta0, P, Q, factor, h)
+    torch.testing.assert_close(got[0], want, rtol=1e-10, atol=1e-12)
+    S = P[0] * gain if isinstance(gain, float) else factor.T @ P[0] @ factor
+    torch.testing.assert_close(rates[0], torch.linalg.eigvalsh(S), rtol=1e-10, atol=1e-12)
+
+
+def test_stable_at_1khz_where_explicit_euler_is_not():
+    """Gamma lambda_max(P) dt = 30 (the paper's example has about 30 at 1 kHz)."""
+    gain, dt = 350.0, 1e-3
+    phi = lambda t: 10 * torch.tensor([[math.sin(t), math.cos(2 * t), 1.0]])
+    law, theta_hat, errors = run_regression(gain=gain, dt=dt, phi=phi)
+    P, _ = law.filtered_matrices()
+    assert gain * torch.linalg.eigvalsh(P).max() * dt > 20
+    assert errors[-1] < 1e-8 and torch.isfinite(errors).all()
+    # explicit Euler on the same P would multiply the stiff mode by |1 - 30| per step
+    assert abs(1 - gain * torch.linalg.eigvalsh(P).max().item() * dt) > 2
+
+
+def test_vector_estimate_and_projection():
+    w = torch.zeros(2, 3)  # (B, l): the critic's shape
+    law = ParameterEstimationError([w], gain=50.0, lower=-0.5, upper=[1.0, 1.0, 0.2])
+    truth = torch.tensor([2.0, -1.0, 0.5])
+    for i in range(3001):
+        t = i * 1e-3
+        f = torch.tensor([[math.sin(t), math.cos(3 * t), 1.0]] * 2)
+        law.step(f, f @ truth, 1e-3)
+    torch.testing.assert_close(w, torch.tensor([[1.0, -0.5, 0.2]] * 2))
+
+
+def test_update_mask_holds_runs_and_restart_zeroes():
+    w = torch.zeros(2, 2)
+    law = ParameterEstimationError([w], gain=10.0)
+    f = torch.tensor([[1.0, 0.5], [1.0, 0.5]])
+    law.step(f, f.sum(-1), 1e-2)
+    for _ in range(10):
+        law.step(f, f.sum(-1), 1e-2, update=torch.tensor([True, False]))
+    assert w[0].abs().sum() > 0 and w[1].abs().sum() == 0
+    law.restart(torch.tensor([False, True]))
+    P, Q = law.filtered_matrices()
+    assert P[1].abs().sum() == 0 and Q[1].abs().sum() == 0 and P[0].abs().sum() > 0
+
+
+def test_state_dict_round_trip_continues_identically():
+    law, theta_hat, _ = run_regression(T=0.5)
+    buf = io.BytesIO()
+    torch.save({"theta": theta_hat, "law": law.state_dict()}, buf)
+    buf.seek(0)
+    saved = torch.load(buf)
+    theta2 = saved["theta"].clone()
+    law2 = ParameterEstimationError([theta2], gain=1.0)  # the gain comes back from the file
+    law2.load_state_dict(saved["law"])
+    for i in range(501, 600):
+        f = regressor(i * 1e-3)
+        for lw in (law, law2):
+            lw.step(f, (f.unsqueeze(1) @ THETA).squeeze(1), 1e-3)
+    assert torch.equal(theta_hat, theta2)
+    assert law2.param_groups[0]["gain"] == 20.0
+
+
+def test_error_bound_bounds_the_error():
+    law, theta_hat, _ = run_regression(T=1.0)
+    bound = law.error_bound()
+    assert (THETA - theta_hat).norm() <= bound.item() * (1 + 1e-9)
+    fresh = ParameterEstimationError([torch.zeros(1, 3, 2)], gain=1.0)
+    assert math.isinf(fresh.error_bound().item())
+
+
+BAD = [
+    (dict(gain=0.0), "gain"),
+    (dict(gain=-1.0), "gain"),
+    (dict(gain=float("inf")), "gain"),
+    (dict(gain=[[1.0, 2.0], [2.0, 1.0]]), "gain"),  # wrong size for p = 3
+    (dict(gain=[[1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]]), "positive definite"),
+    (dict(gain=[[1.0, 1.0, 0], [0, 1.0, 0], [0, 0, 1.0]]), "symmetric"),
+    (dict(gain=1.0, ell=0.0), "ell"),
+    (dict(gain=1.0, ell=float("nan")), "ell"),
+]
+
+
+@pytest.mark.parametrize("kwargs,word", BAD, ids=[str(k) for k, _ in BAD])
+def test_bad_settings_raise(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        ParameterEstimationError([torch.zeros(1, 3, 2)], **kwargs)
+
+
+def test_bad_samples_raise():
+    with pytest.raises(ValueError, match="exactly one tensor"):
+        ParameterEstimationError([torch.zeros(1, 3, 2), torch.zeros(1, 3)], gain=1.0)
+    with pytest.raises(ValueError, match="shape"):
+        ParameterEstimationError([torch.zeros(3)], gain=1.0)
+    law = ParameterEstimationError([torch.zeros(1, 3, 2)], gain=1.0)
+    with pytest.raises(ValueError, match="phi must have shape \\(1, 3\\)"):
+        law.step(torch.zeros(1, 2), torch.zeros(1, 2), 1e-3)
+    with pytest.raises(ValueError, match="y must have shape \\(1, 2\\)"):
+        law.step(torch.zeros(1, 3), torch.zeros(1, 3), 1e-3)
+    law.step(torch.zeros(1, 3), torch.zeros(1, 2), 1e-3)
+    with pytest.raises(ValueError, match="dt"):
+        law.step(torch.zeros(1, 3), torch.zeros(1, 2), 0.0)
