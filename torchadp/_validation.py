@@ -62,3 +62,16 @@ def batch_size(value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"batch_size must be a positive integer, got {value!r}")
     return value
+
+
+def basis_follows(name: str, basis, like: torch.Tensor) -> None:
+    """Check that ``basis`` maps a ``like``-typed input to a ``like``-typed output."""
+    probe = like.new_zeros(1, basis.n_inputs)
+    try:
+        out = basis(probe)
+    except RuntimeError as err:  # e.g. buffers of another dtype or device
+        raise ValueError(f"{name} cannot take a {like.dtype} input on {like.device}: {err}. "
+                         f"Move it with .to(dtype=..., device=...)") from None
+    if out.dtype != like.dtype or out.device != like.device:
+        raise ValueError(f"{name} maps {like.dtype} on {like.device} to {out.dtype} on "
+                         f"{out.device}; move it with .to(dtype=..., device=...)")

@@ -49,8 +49,9 @@ class Critic(nn.Module):
         if basis.n_inputs != n:
             raise ValueError(f"basis takes {basis.n_inputs} inputs but the plant has n = {n} "
                              f"states (from B)")
-        Q = check.spd("Q", Q, n, dtype=B.dtype)
-        R = check.spd("R", R, m, dtype=B.dtype)
+        check.basis_follows("basis", basis, B)
+        Q = check.spd("Q", Q, n, dtype=B.dtype, device=B.device)
+        R = check.spd("R", R, m, dtype=B.dtype, device=B.device)
         bs = check.batch_size(batch_size)
         l = basis.n_features
         self.basis, self.n, self.m, self.l = basis, n, m, l
@@ -59,9 +60,10 @@ class Critic(nn.Module):
         self.register_buffer("R", R)
         # ue = -grad Phi^T W @ G^T with G = 1/2 R^-1 B^T, precomputed once
         self.register_buffer("G", 0.5 * torch.linalg.solve(R, B.mT))
-        W0 = torch.zeros(l, dtype=B.dtype) if W0 is None else W0
-        self.W_hat = nn.Parameter(check.batched("W0", W0, bs, (l,), dtype=B.dtype),
-                                  requires_grad=False)
+        W0 = torch.zeros(l) if W0 is None else W0
+        self.W_hat = nn.Parameter(
+            check.batched("W0", W0, bs, (l,), dtype=B.dtype, device=B.device),
+            requires_grad=False)
 
     @property
     def batch_size(self) -> int:

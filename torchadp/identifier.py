@@ -61,10 +61,11 @@ class Identifier(nn.Module):
         n = A.shape[0]
         if A.shape != (n, n):
             raise ValueError(f"A must be square (n, n), got {tuple(A.shape)}")
-        B = check.matrix("B", B, (n, None), dtype=A.dtype)
+        B = check.matrix("B", B, (n, None), dtype=A.dtype, device=A.device)
         if regressor.n_inputs != n:
             raise ValueError(f"regressor takes {regressor.n_inputs} inputs but the plant has "
                              f"n = {n} states (from A)")
+        check.basis_follows("regressor", regressor, A)
         self.k = check.positive_float("k", k)
         bs = check.batch_size(batch_size)
         p, m = regressor.n_features, B.shape[1]
@@ -72,12 +73,13 @@ class Identifier(nn.Module):
         self.regressor = regressor
         self.register_buffer("A", A)
         self.register_buffer("B", B)
-        C0 = torch.zeros(p, n, dtype=A.dtype) if C0 is None else C0
-        self.C_hat = nn.Parameter(check.batched("C0", C0, bs, (p, n), dtype=A.dtype),
-                                  requires_grad=False)
+        C0 = torch.zeros(p, n) if C0 is None else C0
+        self.C_hat = nn.Parameter(
+            check.batched("C0", C0, bs, (p, n), dtype=A.dtype, device=A.device),
+            requires_grad=False)
         for name, size in (("x", n), ("f_x", p), ("x_f", n), ("dx_f", n), ("u_f", m),
                            ("f_f", p)):
-            self.register_buffer(name, torch.zeros(bs, size, dtype=A.dtype))
+            self.register_buffer(name, A.new_zeros(bs, size))
 
     @property
     def batch_size(self) -> int:

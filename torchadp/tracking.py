@@ -44,8 +44,11 @@ class TrackingController(nn.Module):
             raise ValueError(f"identifier must be an Identifier, got {type(identifier).__name__}")
         if not isinstance(critic, Critic):
             raise ValueError(f"critic must be a Critic, got {type(critic).__name__}")
-        if critic.B.shape != identifier.B.shape or not torch.allclose(
-                critic.B.to(identifier.B), identifier.B):
+        if (critic.B.dtype, critic.B.device) != (identifier.B.dtype, identifier.B.device):
+            raise ValueError(
+                f"critic and identifier must share dtype and device, got "
+                f"{critic.B.dtype}/{critic.B.device} and {identifier.B.dtype}/{identifier.B.device}")
+        if critic.B.shape != identifier.B.shape or not torch.allclose(critic.B, identifier.B):
             raise ValueError("critic.B must equal identifier.B (the same known input matrix), got "
                              f"{critic.B.tolist()} and {identifier.B.tolist()}")
         if critic.batch_size != identifier.batch_size:

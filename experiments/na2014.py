@@ -1,0 +1,280 @@
+"""The example of Na & Herrmann (2014), Section V, run end to end.
+
+    python -m experiments.na2014 --scenario noise-free --out runs/na2014
+    python -m experiments.na2014 --scenario noise --batch 16 --out runs/na2014-noise
+
+Writes ``OUT/summary.json``, TensorBoard events under ``OUT/tb/`` and, when
+matplotlib is installed, the paper's Figs. 1-6 as ``OUT/fig*.png``; prints the
+results beside the paper's reported values.
+
+Settings the paper gives: ``k = 0.001``, ``ell = 1``, ``Gamma1 = 350``,
+``C_hat(0) = 0``, ``Q = I``, ``R = 1``, noise of amplitude 0.1 on the measured
+``x1``, ``x2``, removed after 4 s. Settings it leaves open, and our choices:
+
+* ``x(0) = [0, 0]``; ``T = 20`` s (the length of its figures);
+* ``W_hat(0) = [1, 1, 1]``: an admissible initial control
+  (``ue = -(e1 + 2 e2)``); ``W_hat(0) = 0`` gives no feedback on an open loop
+  that is unstable near ``x1 = 0``;
+* ``Gamma2 = 0.2``: the critic adapts far slower than the identifier;
+* ``critic_gate = 0.05``: the critic's weights move only while the
+  identifier's online error bound ``||M1||_F / lambda_min(P1)`` (Remark 3) is
+  below 0.05 (4% of ``||C||_F``). Learning from t = 0 through the still-wrong
+  model, as the paper does, diverged in most noise seeds (``--critic-gate
+  none`` runs it);
+* noise: a new uniform draw every 1 ms (each sample of a 1 kHz sampler);
+* a sampled controller: ``dt = 1e-3`` (1 kHz), the control held between
+  samples, the plant integrated by RK4; the filters and laws are discretised
+  exactly (see ``torchadp.discretize`` and ``ParameterEstimationError``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import torch
+
+import torchadp as ta
+from models import na2014 as model
+
+DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
+                w0=[1.0, 1.0, 1.0], noise_until=4.0, noise_hold=1e-3, seed=0, batch=1,
+                critic_gate=0.05, device="cpu", dtype="float64", log_every=100)
+NOISE = {"noise-free": 0.0, "noise": 0.1}
+
+PAPER = {  # what the paper reports (Section V, Figs. 1-6)
+    "c_settle_s": "3.5 (noise-free; slightly faster with noise)",
+    "c_err_final": "C_hat reaches C",
+    "W_hat": "converges in about 1.5 s; W2 -> 0, W3 -> 1 (W* = [0.5, 0, 1])",
+    "e_rms_last_5s": "tracking error converges",
+    "lambda_min_P1_min_after_0_5s": "> 0 at all times",
+    "lambda_min_P2_final": "large until 2 s (noise-free) / 4 s (noise), then small",
+}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit status 2, no usage dump
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        sys.exit(2)
+
+
+def _gate(text):
+    return None if text.lower() == "none" else float(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="na2014", description=__doc__.split("\n")[0])
+    d = DEFAULTS
+    p.add_argument("--scenario", choices=sorted(NOISE), default="noise-free")
+    p.add_argument("--T", type=float, default=d["T"], help="horizon in s")
+    p.add_argument("--dt", type=float, default=d["dt"], help="sample step in s")
+    p.add_argument("--k", type=float, default=d["k"], help="filter constant of (4)")
+    p.add_argument("--ell", type=float, default=d["ell"], help="forgetting rate of (5), (34)")
+    p.add_argument("--gamma1", type=float, default=d["gamma1"], help="identifier gain (7)")
+    p.add_argument("--gamma2", type=float, default=d["gamma2"], help="critic gain (38)")
+    p.add_argument("--x0", type=float, nargs=2, metavar=("X1", "X2"), default=d["x0"])
+    p.add_argument("--w0", type=float, nargs=3, metavar=("W1", "W2", "W3"), default=d["w0"])
+    p.add_argument("--noise", type=float, default=None,
+                   help="noise amplitude (default: 0 noise-free, 0.1 noise)")
+    p.add_argument("--noise-until", type=float, default=d["noise_until"])
+    p.add_argument("--noise-hold", type=float, default=d["noise_hold"],
+                   help="how long each noise draw is held, s")
+    p.add_argument("--seed", type=int, default=d["seed"])
+    p.add_argument("--batch", type=int, default=d["batch"],
+                   help="independent runs (noise realisations) at once")
+    p.add_argument("--critic-gate", type=_gate, default=d["critic_gate"],
+                   help="identifier error bound below which the critic learns; 'none': always")
+    p.add_argument("--device", default=d["device"])
+    p.add_argument("--dtype", choices=["float32", "float64"], default=d["dtype"])
+    p.add_argument("--log-every", type=int, default=d["log_every"],
+                   help="steps between TensorBoard points")
+    p.add_argument("--out", default="runs/na2014", help="output folder")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    return p
+
+
+def settings_from_args(args) -> dict:
+    s = {key: getattr(args, key) for key in DEFAULTS}
+    s["scenario"] = args.scenario
+    s["noise"] = NOISE[args.scenario] if args.noise is None else args.noise
+    if s["noise"] < 0 or not math.isfinite(s["noise"]):
+        raise ValueError(f"noise must be a finite amplitude >= 0, got {s['noise']!r}")
+    if s["batch"] < 1:
+        raise ValueError(f"batch must be >= 1, got {s['batch']!r}")
+    return s
+
+
+def run(settings: dict, logger: ta.Logger | None = None):
+    """Build and run the experiment; returns ``(summary, trajectory)``."""
+    s = settings
+    dtype = getattr(torch, s["dtype"])
+    try:
+        device = torch.device(s["device"])
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as err:
+        raise ValueError(f"device {s['device']!r} is not available here: {err}") from None
+    like = dict(dtype=dtype, device=device)
+    A, B = torch.tensor(model.A, **like), torch.tensor(model.B, **like)
+    Bn = s["batch"]
+    identifier = ta.Identifier(A, B, model.regressor().to(**like), k=s["k"], batch_size=Bn)
+    critic = ta.Critic(model.critic_basis().to(**like), B, model.Q, model.R, W0=s["w0"],
+                       batch_size=Bn)
+    controller = ta.TrackingController(identifier, critic)
+    id_law = ta.ParameterEstimationError([identifier.C_hat], gain=s["gamma1"], ell=s["ell"])
+    critic_law = ta.ParameterEstimationError([critic.W_hat], gain=s["gamma2"], ell=s["ell"])
+    noise = None
+    if s["noise"] > 0:
+        noise = ta.HeldUniformNoise(s["noise"], s["noise_hold"], s["noise_until"], (Bn, 2),
+                                    seed=s["seed"], **like)
+    record_every = max(1, round(0.01 / s["dt"]))
+    truth = {"C": torch.tensor(model.C_TRUE), "W": torch.tensor(model.W_STAR)}
+    tr = ta.simulate(model.dynamics, controller, id_law, critic_law, s["x0"], s["T"], s["dt"],
+                     model.reference, measurement_noise=noise, critic_gate=s["critic_gate"],
+                     logger=logger, log_every=s["log_every"], record_every=record_every,
+                     truth=truth)
+    return summarize(tr, s), tr
+
+
+def summarize(tr: ta.Trajectory, settings: dict) -> dict:
+    """The figures of merit of the paper's example, per run."""
+    C = torch.tensor(model.C_TRUE, dtype=tr.C_hat.dtype, device=tr.C_hat.device)
+    t = tr.t.to(tr.C_hat.device)
+    c_err = (tr.C_hat - C).flatten(2).norm(dim=-1)  # (K, B)
+    above = c_err >= 0.05 * C.norm()
+    # first time after which the error stays below 5% of ||C||_F
+    last_above = torch.where(above.any(0), (above * torch.arange(len(t), device=t.device)[:, None])
+                             .max(0).values, torch.full_like(above[0], -1, dtype=torch.long))
+    settle = [float(t[i + 1]) if i + 1 < len(t) else math.inf for i in last_above.tolist()]
+    window = t >= t[-1] - 5.0 - 1e-9
+    e_rms = tr.e[window].pow(2).sum(-1).mean(0).sqrt()
+    after = t >= 0.5 - 1e-9
+    per_run = {
+        "C_hat": tr.C_hat[-1].tolist(),
+        "W_hat": tr.W_hat[-1].tolist(),
+        "c_err_final": c_err[-1].tolist(),
+        "c_settle_s": settle,
+        "e_rms_last_5s": e_rms.tolist(),
+        "lambda_min_P1_min_after_0_5s": tr.excitation_identifier[after].min(0).values.tolist(),
+        "lambda_min_P2_final": tr.excitation_critic[-1].tolist(),
+    }
+    if tr.C_hat.shape[1] == 1:
+        per_run = {key: value[0] for key, value in per_run.items()}
+    return {"settings": dict(settings), "C_true": model.C_TRUE, "W_star": model.W_STAR,
+            **per_run, "wall_s": tr.wall_s, "steps": tr.steps}
+
+
+def _fmt(value):
+    if isinstance(value, list):
+        if value and isinstance(value[0], list):
+            return "[" + ", ".join(_fmt(v) for v in value) + "]"
+        return "[" + ", ".join(f"{v:.3g}" for v in value) + "]"
+    return f"{value:.3g}"
+
+
+def table(summary: dict) -> str:
+    rows = [("quantity", "this run", "paper")]
+    for key in ("c_settle_s", "c_err_final", "W_hat", "e_rms_last_5s",
+                "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final"):
+        rows.append((key, _fmt(summary[key]), PAPER[key]))
+    rows.append(("wall_s / steps", f"{summary['wall_s']:.2f} / {summary['steps']}", "-"))
+    width = [max(len(r[i]) for r in rows) for i in range(2)]
+    return "\n".join(f"{a:<{width[0]}}  {b:<{width[1]}}  {c}" for a, b, c in rows)
+
+
+def figures(tr: ta.Trajectory, out: Path) -> list[Path]:
+    """Figs. 1-6 of the paper for run 0 (needs matplotlib)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = tr.t.cpu()
+    C, W = torch.tensor(model.C_TRUE), torch.tensor(model.W_STAR)
+    paths = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        path = out / name
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i in range(C.shape[0]):
+        for j in range(C.shape[1]):
+            line, = ax.plot(t, tr.C_hat[:, 0, i, j].cpu(), label=f"C[{i},{j}]")
+            ax.axhline(C[i, j], ls="--", lw=0.8, color=line.get_color())
+    ax.set(title="Fig. 1: identifier weights C_hat (dashed: C)", xlabel="t [s]")
+    ax.legend(ncol=3, fontsize=8)
+    save(fig, "fig1_identifier.png")
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for i in range(W.shape[0]):
+        line, = ax.plot(t, tr.W_hat[:, 0, i].cpu(), label=f"W{i + 1}")
+        ax.axhline(W[i], ls="--", lw=0.8, color=line.get_color())
+    ax.set(title="Fig. 2: critic weights W_hat (dashed: the paper's W*)", xlabel="t [s]")
+    ax.legend()
+    save(fig, "fig2_critic.png")
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.semilogy(t, tr.excitation_identifier[:, 0].cpu().clamp(min=1e-16), label="lambda_min(P1)")
+    ax.semilogy(t, tr.excitation_critic[:, 0].cpu().clamp(min=1e-16), label="lambda_min(P2)")
+    ax.set(title="Fig. 3: excitation", xlabel="t [s]")
+    ax.legend()
+    save(fig, "fig3_excitation.png")
+
+    for number, name, sig, labels in ((4, "tracking", None, None), (5, "error", tr.e, ["e1", "e2"]),
+                                      (6, "control", tr.u, ["u"])):
+        fig, ax = plt.subplots(figsize=(7, 4))
+        if sig is None:
+            for i in range(tr.x.shape[-1]):
+                line, = ax.plot(t, tr.x[:, 0, i].cpu(), label=f"x{i + 1}")
+                ax.plot(t, tr.xd[:, 0, i].cpu(), "--", color=line.get_color(), label=f"x{i + 1}d")
+            title = "Fig. 4: states and reference"
+        else:
+            for i, label in enumerate(labels):
+                ax.plot(t, sig[:, 0, i].cpu(), label=label)
+            title = f"Fig. {number}: " + ("tracking error e = x - xd" if number == 5 else "control u")
+        ax.set(title=title, xlabel="t [s]")
+        ax.legend()
+        save(fig, f"fig{number}_{name}.png")
+    return paths
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        settings = settings_from_args(args)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        logger = ta.TensorBoardLogger(out / "tb")
+        try:
+            summary, tr = run(settings, logger)
+            finals = {f"final/{key}": float(torch.tensor(summary[key]).float().mean())
+                      for key in ("c_err_final", "e_rms_last_5s")}
+            logger.log_hyperparams(settings, finals)
+        finally:
+            logger.finalize()
+    except ValueError as err:
+        sys.stderr.write(f"{parser.prog}: error: {err}\n")
+        return 2
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    written = []
+    if not args.no_figures:
+        try:
+            written = figures(tr, out)
+        except ImportError:
+            print("matplotlib is not installed: figures skipped (pip install '.[plots]')")
+    print(f"Na & Herrmann (2014), scenario {settings['scenario']}, batch {settings['batch']}, "
+          f"{settings['dtype']} on {settings['device']}")
+    print(table(summary))
+    print(f"wrote {out / 'summary.json'}, {out / 'tb'}" + (f", {len(written)} figures" if written else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
