@@ -129,7 +129,7 @@ def run(settings: dict, logger: ta.Logger | None = None):
     if s["noise"] > 0:
         noise = ta.HeldUniformNoise(s["noise"], s["noise_hold"], s["noise_until"], (Bn, 2),
                                     seed=s["seed"], **like)
-    record_every = max(1, round(0.01 / s["dt"]))
+    record_every = max(1, round(0.01 / ta.positive_float("dt", s["dt"])))
     truth = {"C": torch.tensor(model.C_TRUE), "W": torch.tensor(model.W_STAR)}
     tr = ta.simulate(model.dynamics, controller, id_law, critic_law, s["x0"], s["T"], s["dt"],
                      model.reference, measurement_noise=noise, critic_gate=s["critic_gate"],
@@ -174,11 +174,22 @@ def _fmt(value):
     return f"{value:.3g}"
 
 
+def _spread(values):
+    """``median [min, max]`` over runs, componentwise for vectors."""
+    v = torch.tensor(values, dtype=torch.float64)
+    if v.ndim == 1:
+        return f"{v.median():.3g} [{v.min():.3g}, {v.max():.3g}]"
+    return "[" + ", ".join(_spread(v[:, i].tolist()) for i in range(v.shape[1])) + "]"
+
+
 def table(summary: dict) -> str:
-    rows = [("quantity", "this run", "paper")]
+    """Results beside the paper's; with a batch, the median and range over runs."""
+    batch = summary["settings"]["batch"] > 1
+    head = "this run" if not batch else f"median [min, max] of {summary['settings']['batch']} runs"
+    rows = [("quantity", head, "paper")]
     for key in ("c_settle_s", "c_err_final", "W_hat", "e_rms_last_5s",
                 "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final"):
-        rows.append((key, _fmt(summary[key]), PAPER[key]))
+        rows.append((key, _spread(summary[key]) if batch else _fmt(summary[key]), PAPER[key]))
     rows.append(("wall_s / steps", f"{summary['wall_s']:.2f} / {summary['steps']}", "-"))
     width = [max(len(r[i]) for r in rows) for i in range(2)]
     return "\n".join(f"{a:<{width[0]}}  {b:<{width[1]}}  {c}" for a, b, c in rows)

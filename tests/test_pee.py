@@ -106,26 +106,46 @@ def test_estimate_stays_put_without_excitation():
     torch.testing.assert_close(theta_hat[0, [0, 2]], THETA[0, [0, 2]], rtol=0, atol=1e-4)
 
 
-@pytest.mark.parametrize("gain", [7.0, [[3.0, 1.0, 0.0], [1.0, 2.0, 0.5], [0.0, 0.5, 1.0]]])
-def test_law_step_is_the_matrix_exponential(gain):
-    """With P, Q frozen: theta(h) = theta* + expm(-h Gamma P)(theta0 - theta*) + ..."""
+def _frozen_problem(gain):
     g = torch.Generator().manual_seed(0)
     X = torch.randn(3, 3, generator=g)
     P = (X @ X.T + 0.1 * torch.eye(3)).unsqueeze(0)
     Q = torch.randn(1, 3, 2, generator=g)
     theta0 = torch.randn(1, 3, 2, generator=g)
-    G = torch.as_tensor(gain) * (torch.eye(3) if isinstance(gain, float) else 1)
-    h = 0.3
-    # theta' = -G P theta + G Q, solved exactly via the augmented matrix exponential
+    G = gain * torch.eye(3) if isinstance(gain, float) else torch.tensor(gain)
+    factor = gain if isinstance(gain, float) else torch.linalg.cholesky(G)
+    return P, Q, theta0, G, factor
+
+
+def _exact(P, Q, theta0, G, h):
+    """theta' = -G P theta + G Q with P, Q frozen, via the augmented matrix exponential."""
     Aug = torch.zeros(5, 5)
     Aug[:3, :3], Aug[:3, 3:] = -G @ P[0], G @ Q[0]
-    exact = torch.tensor(scipy.linalg.expm(h * Aug.numpy()))
-    want = exact[:3, :3] @ theta0[0] + exact[:3, 3:]
-    factor = gain if isinstance(gain, float) else torch.linalg.cholesky(G)
-    got, rates = law_step(theta0, P, Q, factor, h)
-    torch.testing.assert_close(got[0], want, rtol=1e-10, atol=1e-12)
-    S = P[0] * gain if isinstance(gain, float) else factor.T @ P[0] @ factor
-    torch.testing.assert_close(rates[0], torch.linalg.eigvalsh(S), rtol=1e-10, atol=1e-12)
+    E = torch.tensor(scipy.linalg.expm(h * Aug.numpy()))
+    return E[:3, :3] @ theta0[0] + E[:3, 3:]
+
+
+@pytest.mark.parametrize("gain", [7.0, [[3.0, 1.0, 0.0], [1.0, 2.0, 0.5], [0.0, 0.5, 1.0]]])
+def test_law_step_is_third_order_against_the_matrix_exponential(gain):
+    P, Q, theta0, G, factor = _frozen_problem(gain)
+    errors = [(law_step(theta0, P, Q, factor, h)[0] - _exact(P, Q, theta0, G, h)).abs().max()
+              for h in (2e-3, 1e-3)]
+    assert errors[1] < 1e-6
+    assert errors[0] / errors[1] == pytest.approx(16.0, rel=0.1)  # local error O(h^4)
+
+
+@pytest.mark.parametrize("gain", [7.0, [[3.0, 1.0, 0.0], [1.0, 2.0, 0.5], [0.0, 0.5, 1.0]]])
+def test_law_step_is_L_stable(gain):
+    """A huge step lands on the least-squares estimate P^-1 Q (what exp(-h G P) -> 0 gives)."""
+    P, Q, theta0, G, factor = _frozen_problem(gain)
+    got = law_step(theta0, P, Q, factor, 1e6)
+    torch.testing.assert_close(got, torch.linalg.solve(P, Q), rtol=1e-5, atol=1e-8)
+
+
+def test_law_step_without_excitation_moves_by_h_gamma_Q():
+    theta0, Q = torch.randn(1, 3, 2), torch.randn(1, 3, 2)
+    got = law_step(theta0, torch.zeros(1, 3, 3), Q, 4.0, 0.1)
+    torch.testing.assert_close(got, theta0 + 0.1 * 4.0 * Q, rtol=0, atol=1e-15)
 
 
 def test_stable_at_1khz_where_explicit_euler_is_not():

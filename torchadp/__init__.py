@@ -6,6 +6,7 @@ critic and tracking controller modules, the online loop, and loggers.
 """
 
 from . import bases, optim
+from ._validation import positive_float
 from .critic import Critic
 from .identifier import Identifier
 from .loggers import Logger, MemoryLogger, NullLogger, TensorBoardLogger
@@ -17,6 +18,6 @@ from .tracking import ControlSample, TrackingController
 __all__ = [
     "bases", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
     "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "ParameterEstimationError",
-    "HeldUniformNoise", "ControlSample", "TrackingController",
+    "HeldUniformNoise", "ControlSample", "TrackingController", "positive_float",
 ]
 __version__ = "0.1.0"

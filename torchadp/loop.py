@@ -42,10 +42,11 @@ class Trajectory:
 def rk4_step(dynamics, x, u, dt):
     """One classical Runge-Kutta step of ``x' = dynamics(x, u)`` with ``u`` held."""
     k1 = dynamics(x, u)
-    k2 = dynamics(x + 0.5 * dt * k1, u)
-    k3 = dynamics(x + 0.5 * dt * k2, u)
-    k4 = dynamics(x + dt * k3, u)
-    return x + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    k2 = dynamics(torch.add(x, k1, alpha=0.5 * dt), u)
+    k3 = dynamics(torch.add(x, k2, alpha=0.5 * dt), u)
+    k4 = dynamics(torch.add(x, k3, alpha=dt), u)
+    return (torch.add(x, k1, alpha=dt / 6).add_(k2, alpha=dt / 3).add_(k3, alpha=dt / 3)
+            .add_(k4, alpha=dt / 6))
 
 
 def _metrics(b, prefix, x, xd, e, u, C_hat, W_hat, ex1, ex2):
@@ -93,16 +94,21 @@ def _charts(prefix, p, n, l, n_x, m, truth):
     return charts
 
 
-def _reference_on(reference, ts, B, n, dtype, device):
-    """The reference on the time grid ``ts`` as two ``(K, B, n)`` tensors."""
+def _reference_on(reference, regressor, ts, B, n, dtype, device):
+    """``xd``, ``xd'`` and ``f(xd)`` on the time grid ``ts``, each ``(K, B, .)``.
+
+    Evaluated once for the whole run: the reference is known in advance, and
+    one vectorised call costs less than one per step.
+    """
     K = ts.shape[0]
     xd, xd_dot = reference(ts.to(dtype=dtype, device=device))
     for name, r in (("reference xd", xd), ("reference xd_dot", xd_dot)):
         if not isinstance(r, torch.Tensor) or r.shape not in ((K, n), (K, B, n)):
             raise ValueError(f"{name} must have shape ({K}, {n}) or ({K}, {B}, {n}) for {K} "
                              f"times, got {tuple(getattr(r, 'shape', ()))}")
-    return tuple(r.to(dtype).unsqueeze(1).expand(K, B, n) if r.ndim == 2 else r.to(dtype)
-                 for r in (xd, xd_dot))
+    f_xd = regressor(xd.to(dtype).reshape(-1, n)).reshape(*xd.shape[:-1], -1)
+    return tuple(r.to(dtype).unsqueeze(1).expand(K, B, r.shape[-1]) if r.ndim == 2
+                 else r.to(dtype) for r in (xd, xd_dot, f_xd))
 
 
 def simulate(plant: Callable, controller: TrackingController,
@@ -111,7 +117,8 @@ def simulate(plant: Callable, controller: TrackingController,
              x0, T: float, dt: float, reference: Callable, *,
              measurement_noise: Callable | None = None, probing: Callable | None = None,
              critic_gate: float | None = None, logger: Logger | None = None, log_every: int = 100,
-             log_runs=(0,), record_every: int = 10, truth: dict | None = None) -> Trajectory:
+             log_runs=(0,), record_every: int = 10, truth: dict | None = None,
+             compile: bool = False) -> Trajectory:
     """Run plant, identifier, critic and control together from ``t = 0`` to ``T``.
 
     The controller is sampled every ``dt``: at each sample the (noisy)
@@ -158,6 +165,10 @@ def simulate(plant: Callable, controller: TrackingController,
         Steps between the samples kept in the returned :class:`Trajectory`.
     truth : dict, optional
         ``{'C': (p, n), 'W': (l,)}`` true values, logged beside the estimates.
+    compile : bool, default False
+        Run each step through :func:`torch.compile` (one graph per step). The
+        first step compiles (tens of seconds on a small CPU, cached on disk
+        after); it pays off for long horizons.
 
     Returns
     -------
@@ -181,8 +192,9 @@ def simulate(plant: Callable, controller: TrackingController,
     truth = {k: torch.as_tensor(v) for k, v in (truth or {}).items()}
     N = max(1, round(T / dt))
     ts = torch.arange(N + 1, dtype=torch.float64) * dt
-    xd_all, xd_dot_all = _reference_on(reference, ts, B, n, dtype, device)
-    xd_mid, xd_dot_mid = _reference_on(reference, ts + 0.5 * dt, B, n, dtype, device)
+    xd_all, xd_dot_all, f_xd_all = _reference_on(reference, ident.regressor, ts, B, n, dtype,
+                                                 device)
+    feedforward = _reference_on(reference, ident.regressor, ts + 0.5 * dt, B, n, dtype, device)
     log_runs = [b for b in log_runs if b < B]
     prefixes = {b: (f"run{b}/" if B > 1 else "") for b in log_runs}
 
@@ -198,15 +210,6 @@ def simulate(plant: Callable, controller: TrackingController,
     def excitation(law):
         return zeros_B if law is None else law.excitation()
 
-    def measure(x, t):
-        return x if measurement_noise is None else x + measurement_noise(t)
-
-    def control(xm, i, f_x):
-        cs = controller(xm, xd_all[i], xd_dot_all[i], f_x=f_x,
-                        feedforward=(xd_mid[i], xd_dot_mid[i]))
-        u = cs.u if probing is None else cs.u + probing(i * dt)
-        return cs, u
-
     if critic_gate is not None:
         critic_gate = check.positive_float("critic_gate", critic_gate)
         if identifier_law is None:
@@ -218,7 +221,7 @@ def simulate(plant: Callable, controller: TrackingController,
         if critic_gate is None:
             critic_law.step(cs.xi, cs.target, dt)
             return
-        closed = identifier_law.error_bound() > critic_gate
+        closed = ~identifier_law.error_bound_below(critic_gate)
         critic_law.step(cs.xi, cs.target, dt, update=~closed)
         # data seen through a wrong model must not stay in P2, Q2
         critic_law.restart(closed)
@@ -244,23 +247,41 @@ def simulate(plant: Callable, controller: TrackingController,
     for b in log_runs:
         logger.group(_charts(prefixes[b], p, n, l, n, m, truth))
 
-    start = time.perf_counter()
-    with torch.no_grad():
-        xm = measure(x, 0.0)
-        cs, u = control(xm, 0, None)
-        ident.start(xm)
+    def learn(xm, u_prev, ref, feedforward_i, first=False):
+        """One sample: filters (4) and law (7), control (29), critic law (38)."""
+        if first:
+            ident.start(xm)
+        else:
+            ident.update(xm, u_prev, dt)
         if identifier_law is not None:
             identifier_law.step(*ident.regression(), dt)
+        cs = controller(xm, ref[0], ref[1], f_x=ident.f_x, f_xd=ref[2], feedforward=feedforward_i)
         learn_critic(cs)
+        return cs
+
+    def advance(x, u, noise, probe, ref, feedforward_i):
+        """Plant over one hold interval, then the next sample."""
+        x = rk4_step(plant, x, u, dt)
+        cs = learn(x if noise is None else x + noise, u, ref, feedforward_i)
+        return x, (cs.u if probe is None else cs.u + probe)
+
+    if compile:
+        advance = torch.compile(advance, dynamic=False)
+
+    def inputs(i):
+        noise = None if measurement_noise is None else measurement_noise(i * dt)
+        probe = None if probing is None else probing(i * dt)
+        ref = (xd_all[i], xd_dot_all[i], f_xd_all[i])
+        return noise, probe, ref, tuple(r[i] for r in feedforward)
+
+    start = time.perf_counter()
+    with torch.no_grad():
+        noise, probe, ref, ff = inputs(0)
+        cs = learn(x if noise is None else x + noise, None, ref, ff, first=True)
+        u = cs.u if probe is None else cs.u + probe
         record(0, x, u)
         for i in range(1, N + 1):
-            x = rk4_step(plant, x, u, dt)
-            xm = measure(x, i * dt)
-            ident.update(xm, u, dt)
-            if identifier_law is not None:
-                identifier_law.step(*ident.regression(), dt)
-            cs, u = control(xm, i, ident.f_x)
-            learn_critic(cs)
+            x, u = advance(x, u, *inputs(i))
             record(i, x, u)
     rec.steps, rec.wall_s = N, time.perf_counter() - start
     return rec

@@ -62,16 +62,17 @@ class TrackingController(nn.Module):
         """``us = B^+ (xd' - A xd - C_hat^T f(xd))``, shape ``(B, m)`` (eq. (18))."""
         return (xd_dot - self.identifier.drift(xd, f_xd)) @ self.B_pinv.mT
 
-    def forward(self, x, xd, xd_dot, f_x=None, feedforward=None) -> ControlSample:
+    def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None) -> ControlSample:
         """Control and HJB sample at measured state ``x`` and reference ``xd``, ``xd'``.
 
-        ``f_x`` is ``f(x)`` if already computed. ``feedforward = (xd, xd')`` at
-        another time (the middle of the coming hold interval, in
-        :func:`~torchadp.simulate`) is used for ``us`` instead of the sample's.
+        ``f_x``, ``f_xd`` are ``f(x)``, ``f(xd)`` if already computed.
+        ``feedforward = (xd, xd', f(xd))`` at another time (the middle of the
+        coming hold interval, in :func:`~torchadp.simulate`) is used for ``us``
+        instead of the sample's.
         """
         ident = self.identifier
         f_x = ident.regressor(x) if f_x is None else f_x
-        f_xd = ident.regressor(xd)
+        f_xd = ident.regressor(xd) if f_xd is None else f_xd
         e = x - xd
         us = (self.steady_state(xd, xd_dot, f_xd) if feedforward is None
               else self.steady_state(*feedforward))

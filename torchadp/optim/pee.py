@@ -27,17 +27,22 @@ def regressor_filter_step(PQ, products0, products1, decay, c0, c1):
 
 
 def law_step(theta, P, Q, gain, dt):
-    """Exact step of the law ``theta' = -Gamma (P theta - Q)``, eqs. (7) and (38).
+    """One step of the law ``theta' = -Gamma (P theta - Q)``, eqs. (7) and (38).
 
-    With ``Gamma = L L^T`` and ``theta = L z``, ``z' = -S z + L^T Q`` where
-    ``S = L^T P L = V diag(r) V^T`` is symmetric positive semi-definite (for a
-    scalar gain ``g``, ``L = sqrt(g)``). With ``P`` and ``Q`` held at their
-    values at the end of the step, each mode of ``V^T z`` is a scalar linear
-    ODE, solved in closed form:
-    ``exp(-r h) z_i + (1 - exp(-r h)) / r (V^T L^T Q)_i``.
-    Stiff modes (``r h >> 1``) go straight to the least-squares estimate;
-    an unexcited mode (``r = 0``) moves by ``h (L^T Q)_i`` only. No step size
-    is unstable.
+    With ``Gamma = L L^T`` and ``theta = L z`` the law is ``z' = -S z + b``,
+    ``S = L^T P L`` symmetric positive semi-definite, ``b = L^T Q`` (for a
+    scalar gain ``g``: ``z = theta``, ``S = g P``, ``b = g Q``). With ``P`` and
+    ``Q`` held over the step its exact solution is
+    ``z + h phi(hS) (b - S z)``, ``phi(x) = (1 - exp(-x)) / x``. We use the
+    (1, 2) Padé approximant ``exp(-x) ~ (1 - x/3) / (1 + 2x/3 + x^2/6)``, so
+
+    ``z_new = z + h (I + 2hS/3 + (hS)^2/6)^-1 (I + hS/6) (b - S z)``:
+
+    third-order accurate in ``h`` for the slow modes and L-stable, so stiff
+    modes (``h lambda(S) >> 1``) go straight to the least-squares estimate and
+    no step size is unstable; an unexcited direction (``S = 0``) moves by
+    ``h b`` only. One batched linear solve per step, not an eigendecomposition
+    (which LAPACK runs matrix by matrix).
 
     Parameters
     ----------
@@ -51,24 +56,21 @@ def law_step(theta, P, Q, gain, dt):
 
     Returns
     -------
-    theta_new : Tensor (B, p, n)
-    rates : Tensor (B, p)
-        Eigenvalues of ``S`` (ascending): the modes' convergence rates.
+    Tensor (B, p, n)
     """
-    n = theta.shape[-1]
     if isinstance(gain, torch.Tensor):
         S = gain.mT @ P @ gain
-        zb = torch.cat([torch.linalg.solve_triangular(gain, theta, upper=False),
-                        gain.mT @ Q], dim=-1)
-    else:  # z = theta, S = g P, b = g Q: no square roots needed
-        S = gain * P
-        zb = torch.cat([theta, gain * Q], dim=-1)
-    rates, V = torch.linalg.eigh(S)
-    # P is PSD; clamping at eps also makes (1 - exp(-r h)) / r -> h exact as r -> 0
-    r = rates.clamp(min=torch.finfo(rates.dtype).eps).unsqueeze(-1)
-    modes = V.mT @ zb
-    z = V @ (torch.exp(-dt * r) * modes[..., :n] - torch.expm1(-dt * r) / r * modes[..., n:])
-    return (gain @ z if isinstance(gain, torch.Tensor) else z), rates
+        z = torch.linalg.solve_triangular(gain, theta, upper=False)
+        b = gain.mT @ Q
+    else:
+        S, z, b = gain * P, theta, gain * Q
+    hS = dt * S
+    eye = torch.eye(S.shape[-1], dtype=S.dtype, device=S.device)
+    D = torch.baddbmm(torch.add(eye, hS, alpha=2 / 3), hS, hS, alpha=1 / 6)
+    r = torch.baddbmm(b, S, z, alpha=-1)
+    step, _ = torch.linalg.solve_ex(D, torch.baddbmm(r, hS, r, alpha=1 / 6))
+    z = torch.add(z, step, alpha=dt)
+    return gain @ z if isinstance(gain, torch.Tensor) else z
 
 
 class ParameterEstimationError(Optimizer):
@@ -99,10 +101,10 @@ class ParameterEstimationError(Optimizer):
     hold) and ``P``, ``Q`` are integrated exactly (see
     :mod:`torchadp.discretize`), the same scheme as the identifier's filters (4),
     so the filtered relation (11) is kept to second order in ``dt``. The law is
-    then integrated exactly with ``P``, ``Q`` held at their new values
-    (:func:`law_step`). With ``Gamma lambda_max(P)`` about 3e4 (the paper's
-    example), explicit Euler would need ``dt < 6e-5``; this step is stable for
-    any ``dt``.
+    then integrated with ``P``, ``Q`` held at their new values by an L-stable
+    third-order rational approximation of its exact solution (:func:`law_step`).
+    With ``Gamma lambda_max(P)`` about 3e4 (the paper's example), explicit Euler
+    would need ``dt < 6e-5``; this step is stable for any ``dt``.
 
     Parameters
     ----------
@@ -144,6 +146,7 @@ class ParameterEstimationError(Optimizer):
             raise ValueError(
                 f"the estimate must have shape (B, p, n) or (B, p), got {tuple(theta.shape)}")
         self._gain = self._checked_gain(gain, theta)
+        self._coefficients = (None, None)
         super().__init__(params, dict(gain=gain, ell=float(ell), lower=lower, upper=upper))
 
     @staticmethod
@@ -225,16 +228,19 @@ class ParameterEstimationError(Optimizer):
         phi, y = self._checked_sample(phi, y)
         state = self._state()
         products = sample_products(phi, y)
+        state.pop("lambda_min", None)  # excitation() recomputes it when asked
         if "PQ" not in state:
             state["PQ"] = torch.zeros_like(products)
-            state["lambda_min"] = phi.new_zeros(phi.shape[0])
             state["products"] = products
             return
         if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt)
                                         and dt > 0):
             raise ValueError(f"dt must be finite and > 0, got {dt!r}")
         group = self.param_groups[0]
-        decay, c0, c1 = foh_coefficients(group["ell"], float(dt))
+        key = (group["ell"], float(dt))
+        if self._coefficients[0] != key:  # the same dt every step: compute once
+            self._coefficients = (key, foh_coefficients(*key))
+        decay, c0, c1 = self._coefficients[1]
         state["PQ"] = regressor_filter_step(state["PQ"], state["products"], products,
                                             decay, c0, c1)
         state["products"] = products
@@ -244,18 +250,14 @@ class ParameterEstimationError(Optimizer):
             raise ValueError(f"update must be a bool or a ({phi.shape[0]},) tensor, "
                              f"got shape {tuple(mask.shape)}")
         if mask is None and not update:
-            state["lambda_min"] = torch.linalg.eigvalsh(P)[:, 0]
             return
         theta = self.estimate
-        new, rates = law_step(self._as_matrix(theta), P, Q, self._gain, float(dt))
-        new = new.view_as(theta)
+        new = law_step(self._as_matrix(theta), P, Q, self._gain, float(dt)).view_as(theta)
         if group["lower"] is not None or group["upper"] is not None:
             new = new.clamp(min=_as(group["lower"], new), max=_as(group["upper"], new))
         if mask is not None:
             new = torch.where(mask.view(-1, *([1] * (theta.ndim - 1))), new, theta)
         theta.copy_(new)
-        state["lambda_min"] = (rates[:, 0] / self._gain if isinstance(self._gain, float)
-                               else torch.linalg.eigvalsh(P)[:, 0])
 
     @torch.no_grad()
     def restart(self, runs: torch.Tensor | None = None) -> None:
@@ -267,15 +269,23 @@ class ParameterEstimationError(Optimizer):
         state = self._state()
         if "PQ" not in state:
             return
-        keep = (torch.zeros_like(state["lambda_min"]) if runs is None
-                else (~runs).to(state["PQ"].dtype))
-        state["PQ"].mul_(keep[:, None, None])
-        state["lambda_min"].mul_(keep)
+        if runs is None:
+            state["PQ"].zero_()
+        else:
+            state["PQ"].mul_((~runs).to(state["PQ"].dtype)[:, None, None])
+        state.pop("lambda_min", None)
 
     def excitation(self) -> torch.Tensor:
-        """``lambda_min(P)`` per run, shape ``(B,)`` (Remark 3, Lemma 3); 0 before any step."""
-        lam = self._state().get("lambda_min")
-        return self.estimate.new_zeros(self.estimate.shape[0]) if lam is None else lam.clamp(min=0)
+        """``lambda_min(P)`` per run, shape ``(B,)`` (Remark 3, Lemma 3); 0 before any step.
+
+        Computed when asked (an eigenvalue problem per run) and kept until the
+        next step.
+        """
+        state = self._state()
+        if "lambda_min" not in state:
+            P, _ = self.filtered_matrices()
+            state["lambda_min"] = torch.linalg.eigvalsh(P)[:, 0].clamp(min=0)
+        return state["lambda_min"]
 
     def estimation_error(self) -> torch.Tensor:
         """``M = P theta_hat - Q`` (eqs. (6), (36)), same shape as the estimate."""
@@ -293,6 +303,20 @@ class ParameterEstimationError(Optimizer):
         lam = self.excitation()
         return torch.where(lam > 0, M / lam.clamp(min=torch.finfo(lam.dtype).tiny),
                            torch.full_like(lam, math.inf))
+
+    def error_bound_below(self, tol: float) -> torch.Tensor:
+        """``error_bound() < tol`` per run, shape ``(B,)`` of bool, without eigenvalues.
+
+        ``||M||_F / lambda_min(P) < tol`` holds exactly when
+        ``P - (||M||_F / tol) I`` is positive definite, which one batched
+        Cholesky factorisation decides; the online loop's critic gate calls
+        this every step.
+        """
+        P, _ = self.filtered_matrices()
+        M = self.estimation_error().flatten(1).norm(dim=1)
+        eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
+        _, info = torch.linalg.cholesky_ex(P - (M / tol)[:, None, None] * eye)
+        return info == 0
 
     def load_state_dict(self, state_dict):
         super().load_state_dict(state_dict)

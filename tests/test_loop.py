@@ -1,0 +1,153 @@
+"""The online loop: integration order, batching, logging, the paper's scenarios (reduced)."""
+
+import math
+
+import pytest
+import torch
+
+import torchadp as ta
+from models import na2014
+from problems import C_TRUE, paper_setup
+from torchadp.loop import rk4_step
+
+
+def test_rk4_is_fourth_order():
+    """x' = -x + u, u held: x(t) = u + (x0 - u) exp(-t)."""
+    plant = lambda x, u: -x + u
+    errors = []
+    for dt in (0.05, 0.025):
+        x, u = torch.tensor([[1.0]]), torch.tensor([[0.5]])
+        for _ in range(round(1.0 / dt)):
+            x = rk4_step(plant, x, u, dt)
+        errors.append(abs(x.item() - (0.5 + 0.5 * math.exp(-1.0))))
+    assert errors[0] / errors[1] == pytest.approx(16.0, rel=0.05)
+
+
+def test_batch_equals_runs_one_by_one():
+    x0 = torch.tensor([[0.0, 0.0], [0.3, -0.2], [-0.5, 0.4]])
+    controller, id_law, critic_law = paper_setup(batch_size=3)
+    batch = ta.simulate(na2014.dynamics, controller, id_law, critic_law, x0, 1.0, 1e-3,
+                        na2014.reference)
+    for b in range(3):
+        controller, id_law, critic_law = paper_setup()
+        one = ta.simulate(na2014.dynamics, controller, id_law, critic_law, x0[b], 1.0, 1e-3,
+                          na2014.reference)
+        torch.testing.assert_close(batch.C_hat[:, b], one.C_hat[:, 0], rtol=1e-9, atol=1e-11)
+        torch.testing.assert_close(batch.W_hat[:, b], one.W_hat[:, 0], rtol=1e-9, atol=1e-11)
+        torch.testing.assert_close(batch.x[:, b], one.x[:, 0], rtol=1e-9, atol=1e-11)
+
+
+def test_logger_receives_every_signal_of_the_figures():
+    controller, id_law, critic_law = paper_setup()
+    log = ta.MemoryLogger()
+    truth = {"C": C_TRUE(), "W": torch.tensor(na2014.W_STAR)}
+    ta.simulate(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 0.5, 1e-3,
+                na2014.reference, logger=log, log_every=50, truth=truth)
+    tags = set(log.history)
+    for i in range(3):
+        for j in range(2):
+            assert {f"C_hat/{i}_{j}", f"C_true/{i}_{j}"} <= tags
+        assert {f"W_hat/{i}", f"W_star/{i}"} <= tags
+    for name in ("x0", "x1", "xd0", "xd1", "e0", "e1", "u0"):
+        assert f"signals/{name}" in tags
+    assert {"excitation/lambda_min_P1", "excitation/lambda_min_P2"} <= tags
+    assert [s for s, _ in log.history["W_hat/2"]] == list(range(0, 501, 50))
+    assert log.history["C_true/2_1"] == [(0, 1.0)]
+    assert log.charts["identifier C[2,1]"] == ["C_hat/2_1", "C_true/2_1"]
+
+
+def test_tensorboard_events_hold_the_scalars_and_hparams(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    controller, id_law, critic_law = paper_setup()
+    logger = ta.TensorBoardLogger(tmp_path)
+    ta.simulate(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 0.3, 1e-3,
+                na2014.reference, logger=logger, log_every=100)
+    logger.log_hyperparams({"gamma1": 350.0, "scenario": "noise-free"}, {"final/c_err": 0.5})
+    logger.finalize()
+    acc = EventAccumulator(str(tmp_path))
+    acc.Reload()
+    assert "C_hat/2_1" in acc.Tags()["scalars"]
+    steps = [e.step for e in acc.Scalars("W_hat/0")]
+    assert steps == [0, 100, 200, 300]
+    assert "_hparams_/experiment" in acc.Tags()["tensors"] or any(
+        "hparams" in t for t in acc.summary_metadata)
+
+
+def test_noise_free_scenario_reduced():
+    """Noise-free, defaults, 6 s: C_hat within 1% of C, settled by 3.5 s (the paper's figure)."""
+    controller, id_law, critic_law = paper_setup()
+    tr = ta.simulate(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 6.0, 1e-3,
+                     na2014.reference, critic_gate=0.05)
+    c_err = (tr.C_hat[:, 0] - C_TRUE()).flatten(1).norm(dim=1)
+    assert c_err[-1] / C_TRUE().norm() < 1e-2
+    settled = tr.t[c_err >= 0.05 * C_TRUE().norm()].max()
+    assert settled <= 3.5
+    assert tr.e[tr.t >= 5.0].norm(dim=-1).max() < 1e-2  # still decaying at 6 s
+    assert tr.excitation_identifier[tr.t >= 0.5].min() > 0
+
+
+def test_noise_scenario_reduced_every_seed_stable():
+    """Noise until 2 s (instead of 4), 8 seeds at once: all converge once it is off."""
+    B = 8
+    controller, id_law, critic_law = paper_setup(batch_size=B)
+    noise = ta.HeldUniformNoise(0.1, 1e-3, 2.0, (B, 2), seed=0)
+    tr = ta.simulate(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 7.0, 1e-3,
+                     na2014.reference, measurement_noise=noise, critic_gate=0.05)
+    c_err = (tr.C_hat[-1] - C_TRUE()).flatten(1).norm(dim=1)
+    assert (c_err < 0.05).all()
+    e_rms = tr.e[tr.t >= 6.0].pow(2).sum(-1).mean(0).sqrt()
+    assert (e_rms < 0.02).all()
+    assert (tr.excitation_identifier[tr.t >= 0.5] > 0).all()
+    assert torch.isfinite(tr.W_hat).all()
+
+
+def test_halving_dt_changes_the_estimates_little():
+    results = []
+    for dt in (1e-3, 5e-4):
+        controller, id_law, critic_law = paper_setup(gamma2=200.0)  # a critic that moves
+        tr = ta.simulate(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 3.0, dt,
+                         na2014.reference, critic_gate=0.05)
+        results.append((tr.C_hat[-1], tr.W_hat[-1]))
+    (C1, W1), (C2, W2) = results
+    assert (W1 - torch.tensor([1.0, 1.0, 1.0])).abs().max() > 0.05  # the critic did move
+    assert (C1 - C2).abs().max() < 1e-4
+    assert (W1 - W2).abs().max() < 1e-2  # the acceptance tolerance
+
+
+def test_measurement_noise_realisation_does_not_depend_on_dt():
+    noise = ta.HeldUniformNoise([0.1, 0.2], 1e-3, 1.0, (3, 2), seed=4)
+    assert torch.equal(noise(0.0105), noise(0.0100))
+    assert not torch.equal(noise(0.0105), noise(0.0115))
+    assert (noise(0.5).abs() <= torch.tensor([0.1, 0.2])).all()
+    assert (noise(1.0) == 0).all()
+
+
+BAD = [
+    (dict(T=0.0), "T must be"),
+    (dict(dt=float("nan")), "dt must be"),
+    (dict(x0=[0.0, 0.0, 0.0]), "x0 must have shape"),
+    (dict(record_every=0), "record_every"),
+    (dict(critic_gate=-1.0), "critic_gate"),
+    (dict(reference=lambda t: (torch.zeros(len(t), 3), torch.zeros(len(t), 3))),
+     "reference xd must have shape"),
+    (dict(reference=lambda t: (torch.zeros(len(t), 2), torch.zeros(len(t) + 1, 2))),
+     "reference xd_dot must have shape"),
+]
+
+
+@pytest.mark.parametrize("change,message", BAD, ids=[m for _, m in BAD])
+def test_bad_arguments_raise(change, message):
+    controller, id_law, critic_law = paper_setup()
+    kwargs = dict(x0=[0.0, 0.0], T=0.01, dt=1e-3, reference=na2014.reference)
+    kwargs.update(change)
+    with pytest.raises(ValueError, match=message):
+        ta.simulate(na2014.dynamics, controller, id_law, critic_law, **kwargs)
+
+
+def test_law_must_act_on_the_controllers_estimate():
+    controller, id_law, critic_law = paper_setup()
+    with pytest.raises(ValueError, match="identifier_law must be a law on"):
+        ta.simulate(na2014.dynamics, controller, critic_law, None, [0.0, 0.0], 0.01, 1e-3,
+                    na2014.reference)
