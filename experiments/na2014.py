@@ -147,7 +147,8 @@ def summarize(tr: ta.Trajectory, settings: dict) -> dict:
     # first time after which the error stays below 5% of ||C||_F
     last_above = torch.where(above.any(0), (above * torch.arange(len(t), device=t.device)[:, None])
                              .max(0).values, torch.full_like(above[0], -1, dtype=torch.long))
-    settle = [float(t[i + 1]) if i + 1 < len(t) else math.inf for i in last_above.tolist()]
+    # None (JSON null) where the error never stays below the threshold
+    settle = [float(t[i + 1]) if i + 1 < len(t) else None for i in last_above.tolist()]
     window = t >= t[-1] - 5.0 - 1e-9
     e_rms = tr.e[window].pow(2).sum(-1).mean(0).sqrt()
     after = t >= 0.5 - 1e-9
@@ -167,6 +168,8 @@ def summarize(tr: ta.Trajectory, settings: dict) -> dict:
 
 
 def _fmt(value):
+    if value is None:
+        return "never"
     if isinstance(value, list):
         if value and isinstance(value[0], list):
             return "[" + ", ".join(_fmt(v) for v in value) + "]"
@@ -176,7 +179,7 @@ def _fmt(value):
 
 def _spread(values):
     """``median [min, max]`` over runs, componentwise for vectors."""
-    v = torch.tensor(values, dtype=torch.float64)
+    v = torch.tensor([math.inf if x is None else x for x in values], dtype=torch.float64)
     if v.ndim == 1:
         return f"{v.median():.3g} [{v.min():.3g}, {v.max():.3g}]"
     return "[" + ", ".join(_spread(v[:, i].tolist()) for i in range(v.shape[1])) + "]"
