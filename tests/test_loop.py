@@ -151,3 +151,16 @@ def test_law_must_act_on_the_controllers_estimate():
     with pytest.raises(ValueError, match="identifier_law must be a law on"):
         ta.simulate(na2014.dynamics, controller, critic_law, None, [0.0, 0.0], 0.01, 1e-3,
                     na2014.reference)
+
+
+def test_compiled_step_matches_eager():
+    results = []
+    for compile in (False, True):
+        controller, id_law, critic_law = paper_setup(gamma2=5.0)
+        tr = ta.simulate(na2014.dynamics, controller, id_law, critic_law, [0.2, -0.1], 0.05,
+                         1e-3, na2014.reference, critic_gate=0.05, compile=compile)
+        results.append(tr)
+    eager, compiled = results
+    for name in ("x", "u", "C_hat", "W_hat"):
+        torch.testing.assert_close(getattr(compiled, name), getattr(eager, name),
+                                   rtol=1e-9, atol=1e-12)
