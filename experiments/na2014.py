@@ -42,7 +42,8 @@ from models import na2014 as model
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
                 w0=[1.0, 1.0, 1.0], noise_until=4.0, noise_hold=1e-3, seed=0, batch=1,
-                critic_gate=0.05, device="cpu", dtype="float64", log_every=100)
+                critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
+                checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6)
 NOISE = {"noise-free": 0.0, "noise": 0.1}
 
 PAPER = {  # what the paper reports (Section V, Figs. 1-6)
@@ -91,7 +92,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", choices=["float32", "float64"], default=d["dtype"])
     p.add_argument("--log-every", type=int, default=d["log_every"],
                    help="steps between TensorBoard points")
-    p.add_argument("--out", default="runs/na2014", help="output folder")
+    p.add_argument("--checkpoint-every", type=float, default=d["checkpoint_every"],
+                   help="simulated seconds between checkpoints (OUT/checkpoint.pt); 0: none")
+    p.add_argument("--on-fault", choices=["raise", "mask"], default=d["on_fault"],
+                   help="on a non-finite or out-of-bound signal: stop, or freeze that run")
+    p.add_argument("--state-bound", type=float, default=d["state_bound"])
+    p.add_argument("--weight-bound", type=float, default=d["weight_bound"])
+    p.add_argument("--resume", metavar="PATH", default=None,
+                   help="continue from a checkpoint; its settings are used, other flags ignored")
+    p.add_argument("--out", default=None, help="output folder (default runs/na2014, or the "
+                                               "checkpoint's folder with --resume)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     return p
 
@@ -104,11 +114,13 @@ def settings_from_args(args) -> dict:
         raise ValueError(f"noise must be a finite amplitude >= 0, got {s['noise']!r}")
     if s["batch"] < 1:
         raise ValueError(f"batch must be >= 1, got {s['batch']!r}")
+    if s["checkpoint_every"] < 0 or not math.isfinite(s["checkpoint_every"]):
+        raise ValueError(f"checkpoint-every must be >= 0 seconds, got {s['checkpoint_every']!r}")
     return s
 
 
-def run(settings: dict, logger: ta.Logger | None = None):
-    """Build and run the experiment; returns ``(summary, trajectory)``."""
+def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None) -> ta.OnlineLoop:
+    """The experiment's online loop, ready to run (or to load a checkpoint into)."""
     s = settings
     dtype = getattr(torch, s["dtype"])
     try:
@@ -131,11 +143,19 @@ def run(settings: dict, logger: ta.Logger | None = None):
                                     seed=s["seed"], **like)
     record_every = max(1, round(0.01 / ta.positive_float("dt", s["dt"])))
     truth = {"C": torch.tensor(model.C_TRUE), "W": torch.tensor(model.W_STAR)}
-    tr = ta.simulate(model.dynamics, controller, id_law, critic_law, s["x0"], s["T"], s["dt"],
-                     model.reference, measurement_noise=noise, critic_gate=s["critic_gate"],
-                     logger=logger, log_every=s["log_every"], record_every=record_every,
-                     truth=truth)
-    return summarize(tr, s), tr
+    guard = ta.FaultGuard(s["state_bound"], s["weight_bound"], s["on_fault"])
+    every = s["checkpoint_every"] if checkpoint_path is not None and s["checkpoint_every"] else None
+    return ta.OnlineLoop(model.dynamics, controller, id_law, critic_law, s["x0"], s["T"], s["dt"],
+                         model.reference, measurement_noise=noise, critic_gate=s["critic_gate"],
+                         logger=logger, log_every=s["log_every"], record_every=record_every,
+                         truth=truth, guard=guard, checkpoint_path=checkpoint_path,
+                         checkpoint_every=every, metadata={"settings": dict(s)})
+
+
+def run(settings: dict, logger: ta.Logger | None = None):
+    """Build and run the experiment; returns ``(summary, trajectory)``."""
+    tr = build(settings, logger).run()
+    return summarize(tr, settings), tr
 
 
 def summarize(tr: ta.Trajectory, settings: dict) -> dict:
@@ -261,21 +281,43 @@ def figures(tr: ta.Trajectory, out: Path) -> list[Path]:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+
+    def fail(message, code):
+        sys.stderr.write(f"{parser.prog}: {message}\n")
+        return code
+
     try:
-        settings = settings_from_args(args)
-        out = Path(args.out)
+        if args.resume:
+            try:
+                state = torch.load(args.resume, weights_only=True)
+                settings = state["metadata"]["settings"]
+            except (OSError, RuntimeError, KeyError, TypeError) as err:
+                raise ValueError(f"--resume {args.resume!r} is not a checkpoint of this "
+                                 f"experiment: {err}") from None
+        else:
+            state, settings = None, settings_from_args(args)
+        out = Path(args.out or (Path(args.resume).parent if args.resume else "runs/na2014"))
         out.mkdir(parents=True, exist_ok=True)
-        logger = ta.TensorBoardLogger(out / "tb")
+        checkpoint = out / "checkpoint.pt"
+        logger = ta.TensorBoardLogger(out / "tb",
+                                      purge_step=None if state is None else state["step"] + 1)
         try:
-            summary, tr = run(settings, logger)
+            loop = build(settings, logger, checkpoint)
+            if state is not None:
+                loop.load_state_dict(state)
+            tr = loop.run()
+            summary = summarize(tr, settings)
             finals = {f"final/{key}": float(torch.tensor(summary[key]).float().mean())
                       for key in ("c_err_final", "e_rms_last_5s")}
             logger.log_hyperparams(settings, finals)
         finally:
             logger.finalize()
     except ValueError as err:
-        sys.stderr.write(f"{parser.prog}: error: {err}\n")
-        return 2
+        return fail(f"error: {err}", 2)
+    except ta.Divergence as err:
+        return fail(f"diverged: {err}", 1)
+    except KeyboardInterrupt:
+        return fail(f"interrupted at step {loop.step}; resume with --resume {checkpoint}", 130)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     written = []
     if not args.no_figures:
@@ -286,6 +328,8 @@ def main(argv=None) -> int:
     print(f"Na & Herrmann (2014), scenario {settings['scenario']}, batch {settings['batch']}, "
           f"{settings['dtype']} on {settings['device']}")
     print(table(summary))
+    if tr.extra.get("masked"):
+        print(f"masked runs (step, time, signal): {tr.extra['masked']}")
     print(f"wrote {out / 'summary.json'}, {out / 'tb'}" + (f", {len(written)} figures" if written else ""))
     return 0
 

@@ -10,14 +10,16 @@ from ._validation import positive_float
 from .critic import Critic
 from .identifier import Identifier
 from .loggers import Logger, MemoryLogger, NullLogger, TensorBoardLogger
-from .loop import Trajectory, rk4_step, simulate
+from .loop import (Divergence, ExcitationWarning, ExcitationWatch, FaultGuard, OnlineLoop,
+                   Trajectory, rk4_step, save_atomic, simulate)
 from .optim import ParameterEstimationError
 from .signals import HeldUniformNoise
 from .tracking import ControlSample, TrackingController
 
 __all__ = [
     "bases", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
-    "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "ParameterEstimationError",
+    "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "OnlineLoop", "FaultGuard",
+    "ExcitationWatch", "ExcitationWarning", "Divergence", "save_atomic", "ParameterEstimationError",
     "HeldUniformNoise", "ControlSample", "TrackingController", "positive_float",
 ]
 __version__ = "0.1.0"

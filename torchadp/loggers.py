@@ -17,6 +17,12 @@ class Logger:
     def group(self, charts: dict[str, list[str]]) -> None:
         """Ask for the tags in each list to be drawn together under the given title."""
 
+    def log_event(self, tag: str, text: str, step: int) -> None:
+        """Record a notable event (a fault, a loss of excitation) as text at ``step``."""
+
+    def flush(self) -> None:
+        """Write out what is buffered."""
+
     def finalize(self) -> None:
         """Flush and close."""
 
@@ -31,7 +37,8 @@ class MemoryLogger(Logger):
     def __init__(self):
         self.history = defaultdict(list)
         self.hyperparams, self.final_metrics, self.charts = {}, {}, {}
-        self.finalized = False
+        self.events = []  # (step, tag, text)
+        self.flushed, self.finalized = 0, False
 
     def log_metrics(self, metrics, step):
         for tag, value in metrics.items():
@@ -44,6 +51,12 @@ class MemoryLogger(Logger):
     def group(self, charts):
         self.charts.update(charts)
 
+    def log_event(self, tag, text, step):
+        self.events.append((step, tag, text))
+
+    def flush(self):
+        self.flushed += 1
+
     def finalize(self):
         self.finalized = True
 
@@ -53,13 +66,21 @@ class TensorBoardLogger(Logger):
 
     Grouped tags appear together in the *Custom Scalars* tab (each estimate
     with its true value); hyperparameters in the *HParams* tab, in the same
-    event file as the scalars.
+    event file as the scalars; events in the *Text* tab.
+
+    Parameters
+    ----------
+    log_dir : path
+    purge_step : int, optional
+        When resuming a run from a checkpoint taken at step ``s``, pass
+        ``s + 1``: events at that step and later, written before the
+        interruption, are hidden, so the curves continue without duplicates.
     """
 
-    def __init__(self, log_dir: str):
+    def __init__(self, log_dir: str, purge_step: int | None = None):
         from torch.utils.tensorboard import SummaryWriter
 
-        self.writer = SummaryWriter(log_dir=str(log_dir))
+        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
 
     def log_metrics(self, metrics, step):
         for tag, value in metrics.items():
@@ -79,6 +100,12 @@ class TensorBoardLogger(Logger):
     def group(self, charts):
         layout = {"torchadp": {title: ["Multiline", tags] for title, tags in charts.items()}}
         self.writer.add_custom_scalars(layout)
+
+    def log_event(self, tag, text, step):
+        self.writer.add_text(tag, text, global_step=step)
+
+    def flush(self):
+        self.writer.flush()
 
     def finalize(self):
         self.writer.flush()

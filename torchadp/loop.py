@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import math
+import os
 import time
+import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -111,15 +114,96 @@ def _reference_on(reference, regressor, ts, B, n, dtype, device):
                  else r.to(dtype) for r in (xd, xd_dot, f_xd))
 
 
-def simulate(plant: Callable, controller: TrackingController,
-             identifier_law: ParameterEstimationError | None,
-             critic_law: ParameterEstimationError | None,
-             x0, T: float, dt: float, reference: Callable, *,
-             measurement_noise: Callable | None = None, probing: Callable | None = None,
-             critic_gate: float | None = None, logger: Logger | None = None, log_every: int = 100,
-             log_runs=(0,), record_every: int = 10, truth: dict | None = None,
-             compile: bool = False) -> Trajectory:
-    """Run plant, identifier, critic and control together from ``t = 0`` to ``T``.
+@dataclass
+class FaultGuard:
+    """What counts as a fault during a run, and what to do about one.
+
+    Every step, the measurement, the plant state and the control must be
+    finite with ``|entry| <= state_bound``, and ``C_hat``, ``W_hat`` finite
+    with ``|entry| <= weight_bound``.
+
+    Parameters
+    ----------
+    state_bound, weight_bound : float
+        Bounds on the entries (> 0).
+    on_fault : {'raise', 'mask'}
+        ``'raise'``: write a checkpoint of the last good state (if the loop has
+        a checkpoint path), flush the logger and raise :class:`Divergence`.
+        ``'mask'``: freeze the faulty run at its last good state, report it
+        (a warning, a logger event, ``Trajectory.extra['masked']``) and go on
+        with the others; raise only when every run is masked.
+    """
+
+    state_bound: float = 1e6
+    weight_bound: float = 1e6
+    on_fault: str = "raise"
+
+    def __post_init__(self):
+        check.positive_float("state_bound", self.state_bound)
+        check.positive_float("weight_bound", self.weight_bound)
+        if self.on_fault not in ("raise", "mask"):
+            raise ValueError(f"on_fault must be 'raise' or 'mask', got {self.on_fault!r}")
+
+
+@dataclass
+class ExcitationWatch:
+    """Report loss of excitation: ``lambda_min(P)`` below ``threshold`` for over ``window`` s.
+
+    Checked at every recorded sample, for the identifier's ``P1`` and the
+    critic's ``P2`` (Remark 3, Lemma 3); each episode gives one
+    :class:`ExcitationWarning` and one logger event.
+    """
+
+    threshold: float = 1e-9
+    window: float = 1.0
+
+    def __post_init__(self):
+        check.positive_float("threshold", self.threshold)
+        check.positive_float("window", self.window)
+
+
+class ExcitationWarning(UserWarning):
+    """An estimator has lost persistent excitation."""
+
+
+class Divergence(RuntimeError):
+    """A run produced a non-finite or out-of-bound signal.
+
+    Attributes: ``step``, ``time``, ``run`` (batch index), ``signal`` and
+    ``checkpoint`` (the path written, or None).
+    """
+
+    def __init__(self, message, step, time, run, signal, checkpoint):
+        super().__init__(message)
+        self.step, self.time, self.run, self.signal, self.checkpoint = (
+            step, time, run, signal, checkpoint)
+
+
+def save_atomic(obj, path) -> Path:
+    """``torch.save`` to ``path`` through a temporary file and a rename.
+
+    A crash while saving leaves the previous file at ``path`` whole.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+_SIGNALS = ("state", "measurement", "control", "C_hat", "W_hat")
+
+
+class OnlineLoop:
+    """Plant, identifier, critic and control learning together, from ``t = 0`` to ``T``.
 
     The controller is sampled every ``dt``: at each sample the (noisy)
     measurement updates the identifier's filters (4), the identifier law (7)
@@ -130,6 +214,13 @@ def simulate(plant: Callable, controller: TrackingController,
     middle of the hold interval, so the held control matches the continuous
     one to ``O(dt^2)`` (evaluated at the sample it would lag by ``dt/2``). All
     ``B`` runs go together along the batch dimension.
+
+    The whole online state (step, plant state, control, filters, ``P``/``Q``,
+    estimates, law states, noise draws, recorded signals, logger step) is
+    :meth:`state_dict`; :meth:`load_state_dict` on a loop built with the same
+    arguments continues it exactly. With ``checkpoint_path`` the loop saves
+    it atomically every ``checkpoint_every`` simulated seconds, on
+    ``KeyboardInterrupt`` and on a fault.
 
     Parameters
     ----------
@@ -169,119 +260,403 @@ def simulate(plant: Callable, controller: TrackingController,
         Run each step through :func:`torch.compile` (one graph per step). The
         first step compiles (tens of seconds on a small CPU, cached on disk
         after); it pays off for long horizons.
-
-    Returns
-    -------
-    Trajectory
+    guard : FaultGuard or None, default FaultGuard()
+        Fault checks every step; None turns them off.
+    excitation_watch : ExcitationWatch or None, default ExcitationWatch()
+    checkpoint_path : path, optional
+        Where checkpoints go.
+    checkpoint_every : float, optional
+        Simulated seconds between checkpoints (needs ``checkpoint_path``).
+    metadata : dict, optional
+        Saved with every checkpoint as ``'metadata'`` (e.g. the settings that
+        rebuild the loop).
     """
-    ident, critic = controller.identifier, controller.critic
-    T = check.positive_float("T", T)
-    dt = check.positive_float("dt", dt)
-    for name, every in (("log_every", log_every), ("record_every", record_every)):
-        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ValueError(f"{name} must be a positive integer, got {every!r}")
-    for name, law, param in (("identifier_law", identifier_law, ident.C_hat),
-                             ("critic_law", critic_law, critic.W_hat)):
-        if law is not None and law.estimate is not param:
-            raise ValueError(f"{name} must be a law on the controller's own estimate "
-                             f"({'identifier.C_hat' if param is ident.C_hat else 'critic.W_hat'})")
-    dtype, device = ident.A.dtype, ident.A.device
-    B, n, m = ident.batch_size, ident.n, ident.m
-    x = check.batched("x0", x0, B, (n,), dtype=dtype, device=device)
-    logger = logger or NullLogger()
-    truth = {k: torch.as_tensor(v) for k, v in (truth or {}).items()}
-    N = max(1, round(T / dt))
-    ts = torch.arange(N + 1, dtype=torch.float64) * dt
-    xd_all, xd_dot_all, f_xd_all = _reference_on(reference, ident.regressor, ts, B, n, dtype,
-                                                 device)
-    feedforward = _reference_on(reference, ident.regressor, ts + 0.5 * dt, B, n, dtype, device)
-    log_runs = [b for b in log_runs if b < B]
-    prefixes = {b: (f"run{b}/" if B > 1 else "") for b in log_runs}
 
-    K = N // record_every + 1
-    p, l = ident.p, critic.l
-    rec = Trajectory(
-        t=ts[::record_every][:K].to(dtype),
-        x=x.new_empty(K, B, n), xd=x.new_empty(K, B, n), e=x.new_empty(K, B, n),
-        u=x.new_empty(K, B, m), C_hat=x.new_empty(K, B, p, n), W_hat=x.new_empty(K, B, l),
-        excitation_identifier=x.new_empty(K, B), excitation_critic=x.new_empty(K, B))
-    zeros_B = x.new_zeros(B)
+    def __init__(self, plant: Callable, controller: TrackingController,
+                 identifier_law: ParameterEstimationError | None,
+                 critic_law: ParameterEstimationError | None, x0, T: float, dt: float,
+                 reference: Callable, *, measurement_noise: Callable | None = None,
+                 probing: Callable | None = None, critic_gate: float | None = None,
+                 logger: Logger | None = None, log_every: int = 100, log_runs=(0,),
+                 record_every: int = 10, truth: dict | None = None, compile: bool = False,
+                 guard: FaultGuard | None = FaultGuard(),
+                 excitation_watch: ExcitationWatch | None = ExcitationWatch(),
+                 checkpoint_path=None, checkpoint_every: float | None = None,
+                 metadata: dict | None = None):
+        if not isinstance(controller, TrackingController):
+            raise ValueError(f"controller must be a TrackingController, got "
+                             f"{type(controller).__name__}")
+        ident, critic = controller.identifier, controller.critic
+        self.T = check.positive_float("T", T)
+        self.dt = dt = check.positive_float("dt", dt)
+        for name, every in (("log_every", log_every), ("record_every", record_every)):
+            if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+                raise ValueError(f"{name} must be a positive integer, got {every!r}")
+        for name, law, param in (("identifier_law", identifier_law, ident.C_hat),
+                                 ("critic_law", critic_law, critic.W_hat)):
+            if law is not None and law.estimate is not param:
+                raise ValueError(f"{name} must be a law on the controller's own estimate "
+                                 f"({'identifier.C_hat' if param is ident.C_hat else 'critic.W_hat'})")
+        if critic_gate is not None:
+            critic_gate = check.positive_float("critic_gate", critic_gate)
+            if identifier_law is None:
+                raise ValueError("critic_gate needs an identifier_law (it gates on its error bound)")
+        if dt > 2 * ident.k:
+            warnings.warn(f"dt = {dt} is more than twice the filter constant k = {ident.k}: the "
+                          f"filters (4) are then shorter than a sample and smooth nothing",
+                          stacklevel=2)
+        if checkpoint_every is not None:
+            check.positive_float("checkpoint_every", checkpoint_every)
+            if checkpoint_path is None:
+                raise ValueError("checkpoint_every needs a checkpoint_path")
+        for name, value in (("guard", guard), ("excitation_watch", excitation_watch)):
+            want = FaultGuard if name == "guard" else ExcitationWatch
+            if value is not None and not isinstance(value, want):
+                raise ValueError(f"{name} must be a {want.__name__} or None, got {value!r}")
+        dtype, device = ident.A.dtype, ident.A.device
+        B, n, m = ident.batch_size, ident.n, ident.m
+        if isinstance(x0, torch.Tensor) and (x0.dtype, x0.device) != (dtype, device):
+            raise ValueError(f"x0 is {x0.dtype} on {x0.device} but the controller is {dtype} on "
+                             f"{device}; move one of them")
+        self.x = check.batched("x0", x0, B, (n,), dtype=dtype, device=device)
+        self.u = None
+        self.plant, self.controller, self.metadata = plant, controller, dict(metadata or {})
+        self.identifier_law, self.critic_law = identifier_law, critic_law
+        self.measurement_noise, self.probing = measurement_noise, probing
+        self.critic_gate, self.guard, self.watch = critic_gate, guard, excitation_watch
+        self.logger = logger or NullLogger()
+        self.log_every, self.record_every = log_every, record_every
+        self.truth = {k: torch.as_tensor(v) for k, v in (truth or {}).items()}
+        self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
+        self.checkpoint_steps = (None if checkpoint_every is None
+                                 else max(1, round(checkpoint_every / dt)))
+        self.N = N = max(1, round(self.T / dt))
+        ts = torch.arange(N + 1, dtype=torch.float64) * dt
+        self.ref = _reference_on(reference, ident.regressor, ts, B, n, dtype, device)
+        self.feedforward = _reference_on(reference, ident.regressor, ts + 0.5 * dt, B, n, dtype,
+                                         device)
+        for name, sig, width in (("measurement_noise", measurement_noise, n),
+                                 ("probing", probing, m)):
+            if sig is not None:
+                out = sig(0.0)
+                if not isinstance(out, torch.Tensor) or out.shape != (B, width) or (
+                        out.dtype, out.device) != (dtype, device):
+                    raise ValueError(
+                        f"{name}(t) must give a ({B}, {width}) {dtype} tensor on {device}, got "
+                        f"{getattr(out, 'shape', type(out).__name__)} "
+                        f"{getattr(out, 'dtype', '')}")
+        self.log_runs = [b for b in log_runs if b < B]
+        self.prefixes = {b: (f"run{b}/" if B > 1 else "") for b in self.log_runs}
+        K = N // record_every + 1
+        p, l = ident.p, critic.l
+        new = self.x.new_empty
+        self.rec = Trajectory(
+            t=ts[::record_every][:K].to(dtype=dtype, device=device),
+            x=new(K, B, n), xd=new(K, B, n), e=new(K, B, n), u=new(K, B, m),
+            C_hat=new(K, B, p, n), W_hat=new(K, B, l),
+            excitation_identifier=new(K, B), excitation_critic=new(K, B))
+        self.step = -1  # the last sample taken
+        self.wall_s = 0.0
+        self.masked = {}  # run -> (step, time, signal)
+        self.alive = torch.ones(B, dtype=torch.bool, device=device)
+        self.low_since = {"P1": [None] * B, "P2": [None] * B}
+        self.reported = {"P1": [False] * B, "P2": [False] * B}
+        self._good, self._started, self._critic_learning = None, None, None
+        bounds = []
+        for name, width in zip(_SIGNALS, (n, n, m, p * n, l)):
+            bound = guard.weight_bound if guard and name in ("C_hat", "W_hat") else (
+                guard.state_bound if guard else math.inf)
+            bounds += [bound] * width
+        self._bounds = torch.tensor(bounds, dtype=dtype, device=device)
+        self._advance = torch.compile(self._advance_eager, dynamic=False) if compile \
+            else self._advance_eager
 
-    def excitation(law):
-        return zeros_B if law is None else law.excitation()
-
-    if critic_gate is not None:
-        critic_gate = check.positive_float("critic_gate", critic_gate)
-        if identifier_law is None:
-            raise ValueError("critic_gate needs an identifier_law (it gates on its error bound)")
-
-    def learn_critic(cs):
-        if critic_law is None:
+    # -- one sample ----------------------------------------------------------
+    def _learn_critic(self, cs):
+        law, dt = self.critic_law, self.dt
+        if law is None:
             return
-        if critic_gate is None:
-            critic_law.step(cs.xi, cs.target, dt)
+        if self.critic_gate is None:
+            law.step(cs.xi, cs.target, dt)
             return
-        closed = ~identifier_law.error_bound_below(critic_gate)
-        critic_law.step(cs.xi, cs.target, dt, update=~closed)
+        closed = ~self.identifier_law.error_bound_below(self.critic_gate)
+        self._critic_learning = ~closed
+        law.step(cs.xi, cs.target, dt, update=~closed)
         # data seen through a wrong model must not stay in P2, Q2
-        critic_law.restart(closed)
+        law.restart(closed)
 
-    def record(i, x, u):
-        if i % record_every == 0:
-            k = i // record_every
-            rec.x[k], rec.xd[k], rec.u[k] = x, xd_all[i], u
-            rec.e[k] = x - xd_all[i]
-            rec.C_hat[k], rec.W_hat[k] = ident.C_hat, critic.W_hat
-            rec.excitation_identifier[k] = excitation(identifier_law)
-            rec.excitation_critic[k] = excitation(critic_law)
-        if i % log_every == 0 and log_runs:
-            ex1, ex2 = excitation(identifier_law), excitation(critic_law)
-            metrics = {}
-            for b in log_runs:
-                metrics.update(_metrics(b, prefixes[b], x, xd_all[i], x - xd_all[i], u,
-                                        ident.C_hat, critic.W_hat, ex1, ex2))
-                if i == 0:
-                    metrics.update(_truth_metrics(prefixes[b], truth))
-            logger.log_metrics(metrics, step=i)
-
-    for b in log_runs:
-        logger.group(_charts(prefixes[b], p, n, l, n, m, truth))
-
-    def learn(xm, u_prev, ref, feedforward_i, first=False):
+    def _learn(self, xm, u_prev, ref, feedforward, first=False):
         """One sample: filters (4) and law (7), control (29), critic law (38)."""
+        ident = self.controller.identifier
         if first:
             ident.start(xm)
         else:
-            ident.update(xm, u_prev, dt)
-        if identifier_law is not None:
-            identifier_law.step(*ident.regression(), dt)
-        cs = controller(xm, ref[0], ref[1], f_x=ident.f_x, f_xd=ref[2], feedforward=feedforward_i)
-        learn_critic(cs)
+            ident.update(xm, u_prev, self.dt)
+        if self.identifier_law is not None:
+            self.identifier_law.step(*ident.regression(), self.dt)
+        cs = self.controller(xm, ref[0], ref[1], f_x=ident.f_x, f_xd=ref[2],
+                             feedforward=feedforward)
+        self._learn_critic(cs)
         return cs
 
-    def advance(x, u, noise, probe, ref, feedforward_i):
+    def _advance_eager(self, x, u, noise, probe, ref, feedforward):
         """Plant over one hold interval, then the next sample."""
-        x = rk4_step(plant, x, u, dt)
-        cs = learn(x if noise is None else x + noise, u, ref, feedforward_i)
-        return x, (cs.u if probe is None else cs.u + probe)
+        x = rk4_step(self.plant, x, u, self.dt)
+        xm = x if noise is None else x + noise
+        cs = self._learn(xm, u, ref, feedforward)
+        return x, xm, (cs.u if probe is None else cs.u + probe)
 
-    if compile:
-        advance = torch.compile(advance, dynamic=False)
+    def _inputs(self, i):
+        t = i * self.dt
+        noise = None if self.measurement_noise is None else self.measurement_noise(t)
+        probe = None if self.probing is None else self.probing(t)
+        return (noise, probe, tuple(r[i] for r in self.ref),
+                tuple(r[i] for r in self.feedforward))
 
-    def inputs(i):
-        noise = None if measurement_noise is None else measurement_noise(i * dt)
-        probe = None if probing is None else probing(i * dt)
-        ref = (xd_all[i], xd_dot_all[i], f_xd_all[i])
-        return noise, probe, ref, tuple(r[i] for r in feedforward)
+    # -- the online state ------------------------------------------------------
+    def _live(self) -> dict:
+        """References to every tensor that changes from step to step."""
+        ident, critic = self.controller.identifier, self.controller.critic
+        live = {"x": self.x, "u": self.u, "C_hat": ident.C_hat.detach(),
+                "W_hat": critic.W_hat.detach()}
+        live.update({f"identifier.{k}": getattr(ident, k) for k in ident.STATE})
+        for name, law in (("identifier_law", self.identifier_law),
+                          ("critic_law", self.critic_law)):
+            if law is not None:
+                live.update({f"{name}.{k}": v for k, v in law.state[law.estimate].items()
+                             if isinstance(v, torch.Tensor) and k != "lambda_min"})
+        return live
 
-    start = time.perf_counter()
-    with torch.no_grad():
-        noise, probe, ref, ff = inputs(0)
-        cs = learn(x if noise is None else x + noise, None, ref, ff, first=True)
-        u = cs.u if probe is None else cs.u + probe
-        record(0, x, u)
-        for i in range(1, N + 1):
-            x, u = advance(x, u, *inputs(i))
-            record(i, x, u)
-    rec.steps, rec.wall_s = N, time.perf_counter() - start
-    return rec
+    def _keep_good(self):
+        """Remember the state as the last good one (only C_hat, W_hat change in place)."""
+        good = self._live()
+        good["C_hat"], good["W_hat"] = good["C_hat"].clone(), good["W_hat"].clone()
+        self._good = good
+
+    def _put(self, values: dict, rows=None):
+        """Write ``values`` back into the online state (only ``rows`` if given)."""
+        ident, critic = self.controller.identifier, self.controller.critic
+        current = self._live()
+        for key, value in values.items():
+            if rows is not None:
+                value = torch.where(rows.view(-1, *([1] * (value.ndim - 1))), value,
+                                    current[key])
+            if key in ("x", "u"):
+                setattr(self, key, value)
+            elif key in ("C_hat", "W_hat"):
+                (ident.C_hat if key == "C_hat" else critic.W_hat).data.copy_(value)
+            elif key.startswith("identifier."):
+                setattr(ident, key.split(".", 1)[1], value)
+            else:
+                name, k = key.split(".", 1)
+                law = getattr(self, name)
+                law.state[law.estimate][k] = value
+                law.state[law.estimate].pop("lambda_min", None)
+
+    def state_dict(self) -> dict:
+        """Everything needed to continue this run exactly (see the class docstring)."""
+        noise = self.measurement_noise
+        return {
+            "metadata": self.metadata,
+            "step": self.step, "x": self.x, "u": self.u,
+            "wall_s": self.wall_s + (time.perf_counter() - self._started if self._started else 0),
+            "controller": self.controller.state_dict(),
+            "identifier_law": None if self.identifier_law is None
+            else self.identifier_law.state_dict(),
+            "critic_law": None if self.critic_law is None else self.critic_law.state_dict(),
+            "noise": noise.state_dict() if hasattr(noise, "state_dict") else None,
+            "trajectory": {k: v for k, v in vars(self.rec).items()
+                           if isinstance(v, torch.Tensor)},
+            "masked": dict(self.masked), "alive": self.alive,
+            "low_since": self.low_since, "reported": self.reported,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Continue from :meth:`state_dict` of a loop built with the same arguments."""
+        if state["trajectory"]["x"].shape != self.rec.x.shape:
+            raise ValueError(f"checkpoint holds a run of shape {tuple(state['trajectory']['x'].shape)}"
+                             f" but this loop records {tuple(self.rec.x.shape)}: build the loop "
+                             f"with the checkpoint's settings")
+        self.step, self.wall_s = state["step"], state["wall_s"]
+        self.x, self.u = state["x"], state["u"]
+        self.controller.load_state_dict(state["controller"])
+        for name in ("identifier_law", "critic_law"):
+            if getattr(self, name) is not None:
+                getattr(self, name).load_state_dict(state[name])
+        if state["noise"] is not None:
+            self.measurement_noise.load_state_dict(state["noise"])
+        for key, value in state["trajectory"].items():
+            getattr(self.rec, key).copy_(value)
+        self.masked, self.alive = dict(state["masked"]), state["alive"]
+        self.low_since, self.reported = state["low_since"], state["reported"]
+        self._keep_good()
+
+    def save_checkpoint(self, path=None) -> Path:
+        """Write :meth:`state_dict` atomically to ``path`` (default: ``checkpoint_path``)."""
+        path = path or self.checkpoint_path
+        if path is None:
+            raise ValueError("save_checkpoint needs a path (or a checkpoint_path for the loop)")
+        return save_atomic(self.state_dict(), path)
+
+    # -- bookkeeping -----------------------------------------------------------
+    def _excitation(self, law):
+        return self.x.new_zeros(self.x.shape[0]) if law is None else law.excitation()
+
+    def _record(self, i):
+        rec, ident, critic = self.rec, self.controller.identifier, self.controller.critic
+        xd = self.ref[0][i]
+        if i % self.record_every == 0:
+            k = i // self.record_every
+            rec.x[k], rec.xd[k], rec.u[k], rec.e[k] = self.x, xd, self.u, self.x - xd
+            rec.C_hat[k], rec.W_hat[k] = ident.C_hat, critic.W_hat
+            rec.excitation_identifier[k] = self._excitation(self.identifier_law)
+            rec.excitation_critic[k] = self._excitation(self.critic_law)
+            self._watch_excitation(i, k)
+        if i % self.log_every == 0 and self.log_runs:
+            ex1 = self._excitation(self.identifier_law)
+            ex2 = self._excitation(self.critic_law)
+            metrics = {}
+            for b in self.log_runs:
+                metrics.update(_metrics(b, self.prefixes[b], self.x, xd, self.x - xd, self.u,
+                                        ident.C_hat, critic.W_hat, ex1, ex2))
+                if i == 0:
+                    metrics.update(_truth_metrics(self.prefixes[b], self.truth))
+            self.logger.log_metrics(metrics, step=i)
+
+    def _watch_excitation(self, i, k):
+        if self.watch is None:
+            return
+        t = i * self.dt
+        for name, law, series in (("P1", self.identifier_law, self.rec.excitation_identifier),
+                                  ("P2", self.critic_law, self.rec.excitation_critic)):
+            if law is None:
+                continue
+            since, reported, newly = self.low_since[name], self.reported[name], []
+            low = series[k] < self.watch.threshold
+            if name == "P2" and self._critic_learning is not None:
+                low = low & self._critic_learning  # a gated critic is not learning at all
+            for b, is_low in enumerate(low.tolist()):
+                if not is_low:
+                    since[b], reported[b] = None, False
+                    continue
+                since[b] = t if since[b] is None else since[b]
+                if not reported[b] and t - since[b] >= self.watch.window:
+                    reported[b] = True
+                    newly.append(b)
+            if newly:
+                who = "identifier" if name == "P1" else "critic"
+                text = (f"loss of excitation: lambda_min({name}) of the {who} below "
+                        f"{self.watch.threshold:g} for {self.watch.window:g} s or more at "
+                        f"t = {t:.3f} s, runs {newly}")
+                warnings.warn(text, ExcitationWarning, stacklevel=4)
+                self.logger.log_event(f"events/loss_of_excitation_{name}", text, step=i)
+
+    def _faults(self, i, xm) -> dict:
+        """Fault checks on the sample just taken: ``{run: (signal, description)}``."""
+        ident, critic = self.controller.identifier, self.controller.critic
+        B = self.x.shape[0]
+        parts = [self.x, xm, self.u, ident.C_hat, critic.W_hat]  # in _SIGNALS order
+        z = torch.cat([s.reshape(B, -1) for s in parts], dim=1)
+        bad_entries = ~(z.abs() <= self._bounds)  # NaN compares False: counted as bad
+        bad = bad_entries.any(dim=1) & self.alive
+        if not bool(bad.any()):
+            return {}
+        edges = torch.tensor([s[0].numel() for s in parts]).cumsum(0).tolist()
+        t = i * self.dt
+        faults = {}
+        for b in torch.nonzero(bad).flatten().tolist():
+            col = bad_entries[b].nonzero().flatten()[0].item()
+            signal = next(name for name, edge in zip(_SIGNALS, edges) if col < edge)
+            value = z[b, col].item()
+            kind = "non-finite" if not math.isfinite(value) else "out-of-bound"
+            faults[b] = (signal, f"{kind} {signal} ({value:.6g}) at t = {t:.6g} s, step {i}, "
+                                 f"run {b}")
+        return faults
+
+    def _mask(self, i, faults):
+        rows = torch.zeros_like(self.alive)
+        rows[list(faults)] = True
+        self._put(self._good, rows=rows)
+        self.alive = self.alive & ~rows
+        for b, (signal, text) in faults.items():
+            self.masked[b] = (i, i * self.dt, signal)
+            warnings.warn(f"masked: {text}", RuntimeWarning, stacklevel=4)
+            self.logger.log_event("events/masked_run", f"masked: {text}", step=i)
+
+    def _stop(self, i, faults):
+        """Put back the last good state, checkpoint it, flush the logger, raise."""
+        run, (signal, text) = next(iter(faults.items()))
+        path = None
+        if self._good is not None:
+            self._put(self._good)
+            if self.checkpoint_path is not None:
+                path = self.save_checkpoint()
+        self.logger.flush()
+        where = f"; the last good state (step {self.step}) is in {path}" if path else ""
+        raise Divergence(f"run stopped: {text}{where}", i, i * self.dt, run, signal, path)
+
+    # -- the loop --------------------------------------------------------------
+    def run(self) -> Trajectory:
+        """Run from where the loop is to ``T``; returns the recorded :class:`Trajectory`."""
+        if self.step < 0:
+            for b in self.log_runs:
+                ident = self.controller.identifier
+                self.logger.group(_charts(self.prefixes[b], ident.p, ident.n,
+                                          self.controller.critic.l, ident.n, ident.m, self.truth))
+        start = self._started = time.perf_counter()
+        i = self.step
+        try:
+            with torch.no_grad():
+                if i < 0:
+                    i = 0
+                    noise, probe, ref, ff = self._inputs(0)
+                    xm = self.x if noise is None else self.x + noise
+                    cs = self._learn(xm, None, ref, ff, first=True)
+                    self.u = cs.u if probe is None else cs.u + probe
+                    self._after_step(0, xm)
+                for i in range(self.step + 1, self.N + 1):
+                    self.x, xm, self.u = self._advance(self.x, self.u, *self._inputs(i))
+                    self._after_step(i, xm)
+        except KeyboardInterrupt:
+            # the interrupt may land mid-step: save the last complete one
+            if self.checkpoint_path is not None and self._good is not None:
+                self._put(self._good)
+                self.save_checkpoint()
+            self.logger.flush()
+            raise
+        finally:
+            self.wall_s += time.perf_counter() - start
+            self._started = None
+        self.rec.steps, self.rec.wall_s = self.N, self.wall_s
+        self.rec.extra["masked"] = dict(self.masked)
+        return self.rec
+
+    def _after_step(self, i, xm):
+        if self.guard is not None:
+            if not self.alive.all():
+                self._put(self._good, rows=~self.alive)  # masked runs stay frozen
+            faults = self._faults(i, xm)
+            if faults:
+                if self.guard.on_fault == "raise" or self._good is None:
+                    self._stop(i, faults)
+                self._mask(i, faults)
+                if not self.alive.any():
+                    self._stop(i, faults)
+        self._record(i)
+        self.step = i
+        self._keep_good()
+        if self.checkpoint_steps and i > 0 and i % self.checkpoint_steps == 0:
+            self.save_checkpoint()
+
+
+def simulate(plant: Callable, controller: TrackingController,
+             identifier_law: ParameterEstimationError | None,
+             critic_law: ParameterEstimationError | None,
+             x0, T: float, dt: float, reference: Callable, **options) -> Trajectory:
+    """Run an :class:`OnlineLoop` from ``t = 0`` to ``T`` and return its :class:`Trajectory`.
+
+    Takes the arguments of :class:`OnlineLoop` (the keyword ones as
+    ``options``).
+    """
+    return OnlineLoop(plant, controller, identifier_law, critic_law, x0, T, dt, reference,
+                      **options).run()

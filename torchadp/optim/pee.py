@@ -269,10 +269,9 @@ class ParameterEstimationError(Optimizer):
         state = self._state()
         if "PQ" not in state:
             return
-        if runs is None:
-            state["PQ"].zero_()
-        else:
-            state["PQ"].mul_((~runs).to(state["PQ"].dtype)[:, None, None])
+        # a new tensor: a reference to the old state stays valid
+        state["PQ"] = (torch.zeros_like(state["PQ"]) if runs is None
+                       else state["PQ"] * (~runs).to(state["PQ"].dtype)[:, None, None])
         state.pop("lambda_min", None)
 
     def excitation(self) -> torch.Tensor:
