@@ -91,9 +91,10 @@ class Identifier(nn.Module):
     @torch.no_grad()
     def start(self, x: torch.Tensor) -> None:
         """Take the first sample ``x`` ``(B, n)``; the filters start at zero."""
-        self.x, self.f_x = x, self.regressor(x)
+        self.x.copy_(x)
+        self.f_x.copy_(self.regressor(x))
         for name in ("x_f", "dx_f", "u_f", "f_f"):
-            setattr(self, name, torch.zeros_like(getattr(self, name)))
+            getattr(self, name).zero_()
 
     @torch.no_grad()
     def update(self, x: torch.Tensor, u_held: torch.Tensor, dt: float) -> None:
@@ -101,13 +102,12 @@ class Identifier(nn.Module):
         decay = math.exp(-dt / self.k)
         gain = -math.expm1(-dt / self.k)  # 1 - decay, exact for a held input
         f_x = self.regressor(x)
-        # new tensors, not in-place updates: a reference to the old state stays valid
-        # (the online loop keeps one as the last good state)
-        self.x_f = torch.add(self.x_f * decay, self.x + x, alpha=0.5 * gain)
-        self.f_f = torch.add(self.f_f * decay, self.f_x + f_x, alpha=0.5 * gain)
-        self.dx_f = torch.add(self.dx_f * decay, x - self.x, alpha=gain / dt)
-        self.u_f = torch.add(self.u_f * decay, u_held, alpha=gain)
-        self.x, self.f_x = x, f_x
+        self.x_f.mul_(decay).add_(self.x + x, alpha=0.5 * gain)
+        self.f_f.mul_(decay).add_(self.f_x + f_x, alpha=0.5 * gain)
+        self.dx_f.mul_(decay).add_(x - self.x, alpha=gain / dt)
+        self.u_f.mul_(decay).add_(u_held, alpha=gain)
+        self.x.copy_(x)
+        self.f_x.copy_(f_x)
 
     def regression(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The current sample ``(phi, y) = (f_f, x_f' - A x_f - B u_f)`` of eq. (11)."""

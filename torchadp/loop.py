@@ -359,9 +359,11 @@ class OnlineLoop:
         self.wall_s = 0.0
         self.masked = {}  # run -> (step, time, signal)
         self.alive = torch.ones(B, dtype=torch.bool, device=device)
+        self._all_alive = True
         self.low_since = {"P1": [None] * B, "P2": [None] * B}
         self.reported = {"P1": [False] * B, "P2": [False] * B}
-        self._good, self._started, self._critic_learning = None, None, None
+        self._good, self._good_step = None, -1
+        self._started, self._critic_learning = None, None
         bounds = []
         for name, width in zip(_SIGNALS, (n, n, m, p * n, l)):
             bound = guard.weight_bound if guard and name in ("C_hat", "W_hat") else (
@@ -428,10 +430,17 @@ class OnlineLoop:
         return live
 
     def _keep_good(self):
-        """Remember the state as the last good one (only C_hat, W_hat change in place)."""
+        """Remember the state as the last good one.
+
+        The law states are replaced, not changed in place, at each step, so a
+        reference keeps them; the estimates and the identifier's filters change
+        in place and are copied.
+        """
         good = self._live()
-        good["C_hat"], good["W_hat"] = good["C_hat"].clone(), good["W_hat"].clone()
-        self._good = good
+        for key, value in good.items():
+            if key in ("C_hat", "W_hat") or key.startswith("identifier."):
+                good[key] = value.clone()
+        self._good, self._good_step = good, self.step
 
     def _put(self, values: dict, rows=None):
         """Write ``values`` back into the online state (only ``rows`` if given)."""
@@ -446,7 +455,7 @@ class OnlineLoop:
             elif key in ("C_hat", "W_hat"):
                 (ident.C_hat if key == "C_hat" else critic.W_hat).data.copy_(value)
             elif key.startswith("identifier."):
-                setattr(ident, key.split(".", 1)[1], value)
+                getattr(ident, key.split(".", 1)[1]).copy_(value)
             else:
                 name, k = key.split(".", 1)
                 law = getattr(self, name)
@@ -488,6 +497,7 @@ class OnlineLoop:
         for key, value in state["trajectory"].items():
             getattr(self.rec, key).copy_(value)
         self.masked, self.alive = dict(state["masked"]), state["alive"]
+        self._all_alive = bool(self.alive.all())
         self.low_since, self.reported = state["low_since"], state["reported"]
         self._keep_good()
 
@@ -535,6 +545,8 @@ class OnlineLoop:
             low = series[k] < self.watch.threshold
             if name == "P2" and self._critic_learning is not None:
                 low = low & self._critic_learning  # a gated critic is not learning at all
+            if not any(v is not None for v in since) and not bool(low.any()):
+                continue  # the common case: nothing low, nothing pending
             for b, is_low in enumerate(low.tolist()):
                 if not is_low:
                     since[b], reported[b] = None, False
@@ -545,9 +557,11 @@ class OnlineLoop:
                     newly.append(b)
             if newly:
                 who = "identifier" if name == "P1" else "critic"
+                runs = (str(newly) if len(newly) <= 8
+                        else f"{newly[:8]}".rstrip("]") + f", ...] ({len(newly)} runs)")
                 text = (f"loss of excitation: lambda_min({name}) of the {who} below "
                         f"{self.watch.threshold:g} for {self.watch.window:g} s or more at "
-                        f"t = {t:.3f} s, runs {newly}")
+                        f"t = {t:.3f} s, runs {runs}")
                 warnings.warn(text, ExcitationWarning, stacklevel=4)
                 self.logger.log_event(f"events/loss_of_excitation_{name}", text, step=i)
 
@@ -557,7 +571,10 @@ class OnlineLoop:
         B = self.x.shape[0]
         parts = [self.x, xm, self.u, ident.C_hat, critic.W_hat]  # in _SIGNALS order
         z = torch.cat([s.reshape(B, -1) for s in parts], dim=1)
-        bad_entries = ~(z.abs() <= self._bounds)  # NaN compares False: counted as bad
+        within = z.abs() <= self._bounds  # NaN compares False: counted as bad
+        if self._all_alive and bool(within.all()):
+            return {}
+        bad_entries = ~within
         bad = bad_entries.any(dim=1) & self.alive
         if not bool(bad.any()):
             return {}
@@ -578,6 +595,7 @@ class OnlineLoop:
         rows[list(faults)] = True
         self._put(self._good, rows=rows)
         self.alive = self.alive & ~rows
+        self._all_alive = False
         for b, (signal, text) in faults.items():
             self.masked[b] = (i, i * self.dt, signal)
             warnings.warn(f"masked: {text}", RuntimeWarning, stacklevel=4)
@@ -589,6 +607,7 @@ class OnlineLoop:
         path = None
         if self._good is not None:
             self._put(self._good)
+            self.step = self._good_step
             if self.checkpoint_path is not None:
                 path = self.save_checkpoint()
         self.logger.flush()
@@ -604,11 +623,9 @@ class OnlineLoop:
                 self.logger.group(_charts(self.prefixes[b], ident.p, ident.n,
                                           self.controller.critic.l, ident.n, ident.m, self.truth))
         start = self._started = time.perf_counter()
-        i = self.step
         try:
             with torch.no_grad():
-                if i < 0:
-                    i = 0
+                if self.step < 0:
                     noise, probe, ref, ff = self._inputs(0)
                     xm = self.x if noise is None else self.x + noise
                     cs = self._learn(xm, None, ref, ff, first=True)
@@ -621,6 +638,7 @@ class OnlineLoop:
             # the interrupt may land mid-step: save the last complete one
             if self.checkpoint_path is not None and self._good is not None:
                 self._put(self._good)
+                self.step = self._good_step
                 self.save_checkpoint()
             self.logger.flush()
             raise
@@ -633,7 +651,7 @@ class OnlineLoop:
 
     def _after_step(self, i, xm):
         if self.guard is not None:
-            if not self.alive.all():
+            if not self._all_alive:
                 self._put(self._good, rows=~self.alive)  # masked runs stay frozen
             faults = self._faults(i, xm)
             if faults:

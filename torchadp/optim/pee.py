@@ -311,10 +311,11 @@ class ParameterEstimationError(Optimizer):
         Cholesky factorisation decides; the online loop's critic gate calls
         this every step.
         """
-        P, _ = self.filtered_matrices()
-        M = self.estimation_error().flatten(1).norm(dim=1)
-        eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
-        _, info = torch.linalg.cholesky_ex(P - (M / tol)[:, None, None] * eye)
+        P, Q = self.filtered_matrices()
+        M = (P @ self._as_matrix(self.estimate) - Q).flatten(1).norm(dim=1)
+        shifted = P.clone()
+        shifted.diagonal(dim1=-2, dim2=-1).sub_((M / tol)[:, None])
+        _, info = torch.linalg.cholesky_ex(shifted)
         return info == 0
 
     def load_state_dict(self, state_dict):
