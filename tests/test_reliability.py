@@ -217,3 +217,27 @@ def test_cli_checkpoints_and_resumes(tmp_path):
     assert again.returncode == 0, again.stderr
     bad = run("--resume", str(tmp_path / "nope.pt"))
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_cli_interrupt_saves_and_resume_finishes_the_run(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "experiments.na2014", "--T", "20", "--no-figures", "--out",
+           str(out), "--checkpoint-every", "100"]  # only the interrupt writes a checkpoint
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.time() + 60
+    while not (out / "tb").exists() or not list((out / "tb").glob("events.*")):
+        assert time.time() < deadline and proc.poll() is None, "the run never started"
+        time.sleep(0.05)
+    time.sleep(1.0)  # let it run some steps
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert "resume with --resume" in err.strip().splitlines()[-1] and "Traceback" not in err
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert 0 < state["step"] < 20_000
+    done = subprocess.run([sys.executable, "-m", "experiments.na2014", "--resume",
+                           str(out / "checkpoint.pt"), "--no-figures"], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert '"steps": 20000' in (out / "summary.json").read_text()
