@@ -2,9 +2,12 @@
 
     python -m benchmarks.na2014_speed            # B = 1 and B = 1024, eager
     python -m benchmarks.na2014_speed --compile  # also with torch.compile
+    python -m benchmarks.na2014_speed --compile --no-checks --batches 1
 
-Prints seconds per run and microseconds per step. A figure, not a test: the
-numbers depend on the machine.
+Prints seconds per run and microseconds per step; with ``--compile``, also
+the first step (where the compile happens; each new loop recompiles, from the
+disk cache after the first time) and the steady per-step cost after it. A
+figure, not a test: the numbers depend on the machine.
 """
 
 from __future__ import annotations
@@ -30,13 +33,14 @@ def build(batch, dtype):
             ta.ParameterEstimationError([critic.W_hat], gain=na2014.DEFAULTS["gamma2"]))
 
 
-def time_run(batch, compile, T=20.0, dt=1e-3, dtype=torch.float64):
+def time_run(batch, compile, T=20.0, dt=1e-3, dtype=torch.float64, checks=True):
     controller, id_law, critic_law = build(batch, dtype)
+    off = {} if checks else dict(guard=None, excitation_watch=None)
     start = time.perf_counter()
     tr = ta.simulate(na2014.model.dynamics, controller, id_law, critic_law, [0.0, 0.0], T, dt,
                      na2014.model.reference, critic_gate=na2014.DEFAULTS["critic_gate"],
-                     compile=compile)
-    return time.perf_counter() - start, tr.steps
+                     compile=compile, **off)
+    return time.perf_counter() - start, tr.steps, tr.extra.get("first_step_s", 0.0)
 
 
 def main(argv=None):
@@ -44,18 +48,24 @@ def main(argv=None):
     parser.add_argument("--compile", action="store_true", help="also time torch.compile")
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 1024])
     parser.add_argument("--T", type=float, default=20.0)
+    parser.add_argument("--no-checks", action="store_true",
+                        help="without the fault guard and the excitation watch")
     args = parser.parse_args(argv)
-    torch.set_num_threads(torch.get_num_threads())
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, float64, CPU, "
-          f"noise-free, T = {args.T} s, dt = 1e-3")
+          f"noise-free, T = {args.T} s, dt = 1e-3"
+          + (", no fault guard or excitation watch" if args.no_checks else ""))
     modes = [False, True] if args.compile else [False]
     for compile in modes:
         for batch in args.batches:
-            if compile:  # the first run pays for compiling; time the second
-                time_run(batch, True, T=0.01)
-            wall, steps = time_run(batch, compile, T=args.T)
+            if compile:  # fill the compile cache first
+                time_run(batch, True, T=0.01, checks=not args.no_checks)
+            wall, steps, first = time_run(batch, compile, T=args.T, checks=not args.no_checks)
             label = "compiled" if compile else "eager"
-            print(f"{label:8s} B = {batch:5d}: {wall:7.2f} s  ({wall / steps * 1e6:7.1f} us/step)")
+            line = f"{label:8s} B = {batch:5d}: {wall:7.2f} s  ({wall / steps * 1e6:7.1f} us/step)"
+            if compile:
+                line += (f"; first step {first:.2f} s, then "
+                         f"{(wall - first) / (steps - 1) * 1e6:.1f} us/step")
+            print(line)
 
 
 if __name__ == "__main__":

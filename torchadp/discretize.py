@@ -1,18 +1,15 @@
-"""Exact discretisation of the linear filters used by the identifier and the laws.
+"""Exact discretisation of the "integrated" regressor matrices (5), (34).
 
-Every filter in the method is linear and time-invariant in its own state,
-``z' = -r z + v(t)``: the regressor filters (4) (``r = 1/k``, input ``v/k``)
-and the "integrated" regressor matrices (5), (34) (``r = ell``). Between two
-samples the input ``v`` is taken linear (first-order hold), and the filter is
-then integrated exactly:
+They are linear and time-invariant in their own state, ``z' = -r z + v(t)``
+with ``r = ell``. Between two samples the input ``v`` is taken linear
+(first-order hold), and the filter is then integrated exactly:
 
 ``z(t + h) = exp(-r h) z(t) + c0 v(t) + c1 v(t + h)``
 
 with ``c1 = (1/r) (1 - (1 - exp(-r h)) / (r h))`` and
-``c0 = (1 - exp(-r h)) / r - c1``. This is stable for any step (no ``h < 2k``
-limit as with explicit schemes) and second-order accurate in the input; a
-signal that is truly piecewise constant (the sampled control ``u``) uses
-``c0 + c1`` on its held value and is exact.
+``c0 = (1 - exp(-r h)) / r - c1``: stable for any step and second-order
+accurate in the input. (The identifier's filters (4) use held interval
+means instead, see :class:`torchadp.Identifier`.)
 """
 
 from __future__ import annotations

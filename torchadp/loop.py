@@ -631,9 +631,12 @@ class OnlineLoop:
                     cs = self._learn(xm, None, ref, ff, first=True)
                     self.u = cs.u if probe is None else cs.u + probe
                     self._after_step(0, xm)
-                for i in range(self.step + 1, self.N + 1):
+                first = self.step + 1
+                for i in range(first, self.N + 1):
                     self.x, xm, self.u = self._advance(self.x, self.u, *self._inputs(i))
                     self._after_step(i, xm)
+                    if i == first:  # with compile=True, the compile happens here
+                        self.rec.extra["first_step_s"] = time.perf_counter() - start
         except KeyboardInterrupt:
             # the interrupt may land mid-step: save the last complete one
             if self.checkpoint_path is not None and self._good is not None:

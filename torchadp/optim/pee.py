@@ -89,7 +89,7 @@ class ParameterEstimationError(Optimizer):
     paper:
 
     * identifier, eqs. (5)-(7): ``theta = C_hat (p x n)``, ``phi = f_f``,
-      ``y = (x - x_f)/k - A x_f - B u_f``;
+      ``y = (x - x_f)/k - A x_f - B u_f`` (see :class:`~torchadp.Identifier`);
     * critic, eqs. (34)-(38): ``theta = W_hat (l)``, ``phi = Xi``,
       ``y = -Theta`` (so ``Q = -Q_2`` of the paper and ``M = M_2``).
 
@@ -97,12 +97,13 @@ class ParameterEstimationError(Optimizer):
     (eqs. (12), (37)), and the error decays as fast as
     ``Gamma lambda_min(P)`` allows (Lemmas 2, 3).
 
-    **Discretisation.** Between samples ``phi`` and ``y`` are linear (first-order
-    hold) and ``P``, ``Q`` are integrated exactly (see
-    :mod:`torchadp.discretize`), the same scheme as the identifier's filters (4),
-    so the filtered relation (11) is kept to second order in ``dt``. The law is
-    then integrated with ``P``, ``Q`` held at their new values by an L-stable
-    third-order rational approximation of its exact solution (:func:`law_step`).
+    **Discretisation.** Between samples the products ``phi phi^T`` and
+    ``phi y^T`` are linear (first-order hold) and ``P``, ``Q`` are integrated
+    exactly (see :mod:`torchadp.discretize`). Both use the same weights, so
+    when ``y = theta^T phi`` holds at the samples, ``Q = P theta`` holds exactly
+    and (12) carries over to the discrete filters. The law is then integrated
+    with ``P``, ``Q`` held at their new values by an L-stable third-order
+    rational approximation of its exact solution (:func:`law_step`).
     With ``Gamma lambda_max(P)`` about 3e4 (the paper's example), explicit Euler
     would need ``dt < 6e-5``; this step is stable for any ``dt``.
 
