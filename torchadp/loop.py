@@ -25,7 +25,8 @@ class Trajectory:
     ``t (K,)``, ``x``, ``xd``, ``e`` ``(K, B, n)`` (true state, not the
     measurement), ``u (K, B, m)``, ``C_hat (K, B, p, n)``, ``W_hat (K, B, l)``,
     ``excitation_identifier``, ``excitation_critic`` ``(K, B)`` (``lambda_min``
-    of ``P1``, ``P2``), plus ``steps`` and ``wall_s`` of the run.
+    of ``P1``, ``P2``), plus ``steps`` and ``wall_s`` of the run; ``extra``
+    holds ``'masked'`` (run -> (step, time, signal)) and ``'first_step_s'``.
     """
 
     t: torch.Tensor
@@ -216,8 +217,8 @@ class OnlineLoop:
     ``B`` runs go together along the batch dimension.
 
     The whole online state (step, plant state, control, filters, ``P``/``Q``,
-    estimates, law states, noise draws, recorded signals, logger step) is
-    :meth:`state_dict`; :meth:`load_state_dict` on a loop built with the same
+    estimates, law states, recorded signals; a noise source's own
+    ``state_dict`` if it has one) is :meth:`state_dict`; :meth:`load_state_dict` on a loop built with the same
     arguments continues it exactly. With ``checkpoint_path`` the loop saves
     it atomically every ``checkpoint_every`` simulated seconds, on
     ``KeyboardInterrupt`` and on a fault.
