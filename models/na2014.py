@@ -60,9 +60,3 @@ def reference(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def value(e: torch.Tensor) -> torch.Tensor:
     """The optimal value (44), ``V*(e) = 0.5 e1^2 + e2^2``, shape ``(B,)``."""
     return 0.5 * e[:, 0] ** 2 + e[:, 1] ** 2
-
-
-def check_model_form(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """``dynamics(x, u) - (A x + B u + C^T f(x))``: zero for this plant (eps = 0)."""
-    At, Bt, C = (torch.tensor(M, dtype=x.dtype) for M in (A, B, C_TRUE))
-    return dynamics(x, u) - (x @ At.T + u @ Bt.T + _f(x) @ C)

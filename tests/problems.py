@@ -14,8 +14,10 @@ LIN_A = [[0.0, 1.0], [-1.0, -1.0]]
 LIN_B = [[0.0], [1.0]]
 
 
-def riccati(A=LIN_A, B=LIN_B, Q=np.eye(2), R=np.eye(1)):
+def riccati(A=LIN_A, B=LIN_B, Q=None, R=None):
     """The Riccati solution ``P`` and its weights in ``Polynomial(n, 2, min_degree=2)``."""
+    Q = np.eye(len(A)) if Q is None else Q
+    R = np.eye(np.array(B).shape[1]) if R is None else R
     P = scipy.linalg.solve_continuous_are(np.array(A), np.array(B), Q, R)
     n = P.shape[0]
     # the basis orders monomials lexicographically: x_i x_j, i <= j

@@ -6,7 +6,7 @@ import torch
 
 import torchadp as ta
 from models import na2014
-from problems import (C_TRUE, LIN_A, LIN_B, linear_plant, linear_setup, riccati,
+from problems import (LIN_A, LIN_B, linear_plant, linear_setup, riccati,
                       zero_reference)
 from torchadp.bases import Polynomial
 

@@ -115,7 +115,7 @@ def _reference_on(reference, regressor, ts, B, n, dtype, device):
                  else r.to(dtype) for r in (xd, xd_dot, f_xd))
 
 
-@dataclass
+@dataclass(frozen=True)
 class FaultGuard:
     """What counts as a fault during a run, and what to do about one.
 
@@ -146,7 +146,7 @@ class FaultGuard:
             raise ValueError(f"on_fault must be 'raise' or 'mask', got {self.on_fault!r}")
 
 
-@dataclass
+@dataclass(frozen=True)
 class ExcitationWatch:
     """Report loss of excitation: ``lambda_min(P)`` below ``threshold`` for over ``window`` s.
 
