@@ -29,11 +29,12 @@ R = [[1.0]]
 
 def dynamics(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """True plant (42): ``(B, 2), (B, 1) -> (B, 2)``."""
-    x1, x2 = x[:, 0], x[:, 1]
+    x1, x2 = x.unbind(-1)
     c = torch.cos(2 * x1)
-    dx1 = -x1 + x2
-    dx2 = -0.5 * x1 - 0.5 * x2 * (1 - (c + 2) ** 2) + c + 2 * u[:, 0]
-    return torch.stack([dx1, dx2], dim=-1)
+    s = c + 2
+    # x2' = -0.5 x1 + 0.5 x2 ((cos 2x1 + 2)^2 - 1) + cos 2x1 + 2 u, in few tensor operations
+    dx2 = torch.addcmul(c - 0.5 * x1 + 2 * u[:, 0], x2, s * s - 1, value=0.5)
+    return torch.stack([x2 - x1, dx2], dim=-1)
 
 
 def _f(x):

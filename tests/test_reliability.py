@@ -203,6 +203,10 @@ def test_killed_while_saving_leaves_the_previous_checkpoint_loadable(tmp_path):
     proc.wait()
     state = torch.load(path, weights_only=True)
     assert state["step"] == 1 and torch.equal(state["x"], torch.ones(3))
+    # the next save clears what the killed one left behind
+    ta.save_atomic({"step": 3}, path)
+    assert not list(tmp_path.glob(".ck.pt.*.tmp"))
+    assert torch.load(path, weights_only=True)["step"] == 3
 
 
 def test_cli_checkpoints_and_resumes(tmp_path):

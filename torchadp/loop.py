@@ -180,13 +180,28 @@ class Divergence(RuntimeError):
             step, time, run, signal, checkpoint)
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def save_atomic(obj, path) -> Path:
     """``torch.save`` to ``path`` through a temporary file and a rename.
 
-    A crash while saving leaves the previous file at ``path`` whole.
+    A crash while saving leaves the previous file at ``path`` whole; the
+    temporary file such a crash leaves behind is removed by the next save.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        pid = stale.name[len(path.name) + 2:-len(".tmp")]
+        if pid.isdigit() and not _pid_alive(int(pid)):
+            stale.unlink(missing_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "wb") as fh:
