@@ -164,3 +164,15 @@ def test_compiled_step_matches_eager():
     for name in ("x", "u", "C_hat", "W_hat"):
         torch.testing.assert_close(getattr(compiled, name), getattr(eager, name),
                                    rtol=1e-9, atol=1e-12)
+
+
+def test_probing_is_added_to_the_applied_control():
+    probe = torch.tensor([[0.25]])
+    results = []
+    for probing in (None, lambda t: probe):
+        controller, id_law, critic_law = paper_setup()
+        results.append(ta.simulate(na2014.dynamics, controller, id_law, critic_law, [0.3, 0.1],
+                                   0.01, 1e-3, na2014.reference, probing=probing))
+    plain, probed = results
+    torch.testing.assert_close(probed.u[0] - plain.u[0], probe, rtol=0, atol=1e-15)
+    assert not torch.equal(probed.x[-1], plain.x[-1])

@@ -240,3 +240,11 @@ def test_bad_samples_raise():
     law.step(torch.zeros(1, 3), torch.zeros(1, 2), 1e-3)
     with pytest.raises(ValueError, match="dt"):
         law.step(torch.zeros(1, 3), torch.zeros(1, 2), 0.0)
+
+
+def test_error_bound_below_agrees_with_the_error_bound():
+    """The Cholesky test of ||M|| / lambda_min(P) < tol against the eigenvalue definition."""
+    law, _, _ = run_regression(T=0.3)
+    bound = law.error_bound().item()
+    for factor in (0.5, 0.99, 1.01, 2.0):
+        assert bool(law.error_bound_below(bound * factor)) == (factor > 1)
