@@ -24,7 +24,14 @@ Settings the paper gives: ``k = 0.001``, ``ell = 1``, ``Gamma1 = 350``,
 * noise: a new uniform draw every 1 ms (each sample of a 1 kHz sampler);
 * a sampled controller: ``dt = 1e-3`` (1 kHz), the control held between
   samples, the plant integrated by RK4; the filters and laws are discretised
-  exactly (see ``torchadp.discretize`` and ``ParameterEstimationError``).
+  so that any step is stable (see ``torchadp.Identifier`` and
+  ``ParameterEstimationError``).
+
+Reliability: a checkpoint goes to ``OUT/checkpoint.pt`` every
+``--checkpoint-every`` simulated seconds, on Ctrl-C (exit status 130) and on a
+divergence (exit status 1, ``--on-fault mask`` freezes the faulty run
+instead); ``--resume OUT/checkpoint.pt`` continues with the saved settings.
+Bad flags exit with status 2 and one line on stderr.
 """
 
 from __future__ import annotations
@@ -286,6 +293,7 @@ def main(argv=None) -> int:
         sys.stderr.write(f"{parser.prog}: {message}\n")
         return code
 
+    loop = checkpoint = None
     try:
         if args.resume:
             try:
@@ -317,6 +325,8 @@ def main(argv=None) -> int:
     except ta.Divergence as err:
         return fail(f"diverged: {err}", 1)
     except KeyboardInterrupt:
+        if loop is None or loop.step < 0:
+            return fail("interrupted before the first step", 130)
         return fail(f"interrupted at step {loop.step}; resume with --resume {checkpoint}", 130)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     written = []
