@@ -65,6 +65,7 @@ def test_tensorboard_events_hold_the_scalars_and_hparams(tmp_path):
     ta.simulate(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 0.3, 1e-3,
                 na2014.reference, logger=logger, log_every=100)
     logger.log_hyperparams({"gamma1": 350.0, "scenario": "noise-free"}, {"final/c_err": 0.5})
+    logger.log_event("events/loss_of_excitation_P2", "lost it", step=200)
     logger.finalize()
     acc = EventAccumulator(str(tmp_path))
     acc.Reload()
@@ -73,6 +74,8 @@ def test_tensorboard_events_hold_the_scalars_and_hparams(tmp_path):
     assert steps == [0, 100, 200, 300]
     assert "_hparams_/experiment" in acc.Tags()["tensors"] or any(
         "hparams" in t for t in acc.summary_metadata)
+    text = acc.Tensors("events/loss_of_excitation_P2/text_summary")
+    assert [e.step for e in text] == [200]
 
 
 def test_noise_free_scenario_reduced():
