@@ -179,3 +179,21 @@ def test_probing_is_added_to_the_applied_control():
     plain, probed = results
     torch.testing.assert_close(probed.u[0] - plain.u[0], probe, rtol=0, atol=1e-15)
     assert not torch.equal(probed.x[-1], plain.x[-1])
+
+
+def test_what_the_loop_leaves_is_ordinary_tensors():
+    """The loop runs under inference_mode; afterwards the laws and autograd still work."""
+    controller, id_law, critic_law = paper_setup()
+    loop = ta.OnlineLoop(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 0.05, 1e-3,
+                         na2014.reference)
+    loop.run()
+    assert not torch.is_inference(loop.x) and not torch.is_inference(loop.u)
+    for law in (id_law, critic_law):
+        assert not any(torch.is_inference(v) for v in law.state[law.estimate].values()
+                       if isinstance(v, torch.Tensor))
+    id_law.step(*controller.identifier.regression(), 1e-3)
+    loop.x.add_(1.0)
+    e = torch.randn(1, 2, requires_grad=True)
+    controller.critic.value(e).sum().backward()
+    dV = controller.critic.basis.jacobian(e.detach())[0].T @ controller.critic.W_hat[0]
+    torch.testing.assert_close(e.grad[0], dV)
