@@ -386,6 +386,7 @@ class OnlineLoop:
                 guard.state_bound if guard else math.inf)
             bounds += [bound] * width
         self._bounds = torch.tensor(bounds, dtype=dtype, device=device)
+        self._compiled = bool(compile)
         self._advance = torch.compile(self._advance_eager, dynamic=False) if compile \
             else self._advance_eager
 
@@ -640,7 +641,9 @@ class OnlineLoop:
                                           self.controller.critic.l, ident.n, ident.m, self.truth))
         start = self._started = time.perf_counter()
         try:
-            with torch.inference_mode():  # less per-operation overhead than no_grad
+            # eager: inference_mode has less per-operation overhead than no_grad;
+            # compiled graphs measured slower under it at large batches
+            with torch.no_grad() if self._compiled else torch.inference_mode():
                 if self.step < 0:
                     noise, probe, ref, ff = self._inputs(0)
                     xm = self.x if noise is None else self.x + noise
