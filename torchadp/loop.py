@@ -614,7 +614,7 @@ class OnlineLoop:
         self.alive = self.alive & ~rows
         self._all_alive = False
         for b, (signal, text) in faults.items():
-            self.masked[b] = (i, i * self.dt, signal)
+            self.masked[b] = (i, round(i * self.dt, 9), signal)
             warnings.warn(f"masked: {text}", RuntimeWarning, stacklevel=4)
             self.logger.log_event("events/masked_run", f"masked: {text}", step=i)
 
