@@ -17,29 +17,16 @@ import time
 
 import torch
 
-import torchadp as ta
 from experiments import na2014
 
 
-def build(batch, dtype):
-    like = dict(dtype=dtype)
-    model = na2014.model
-    A, B = torch.tensor(model.A, **like), torch.tensor(model.B, **like)
-    ident = ta.Identifier(A, B, model.regressor().to(**like), k=1e-3, batch_size=batch)
-    critic = ta.Critic(model.critic_basis().to(**like), B, model.Q, model.R,
-                       W0=na2014.DEFAULTS["w0"], batch_size=batch)
-    controller = ta.TrackingController(ident, critic)
-    return (controller, ta.ParameterEstimationError([ident.C_hat], gain=350.0),
-            ta.ParameterEstimationError([critic.W_hat], gain=na2014.DEFAULTS["gamma2"]))
-
-
-def time_run(batch, compile, T=20.0, dt=1e-3, dtype=torch.float64, checks=True):
-    controller, id_law, critic_law = build(batch, dtype)
+def time_run(batch, compile, T=20.0, checks=True):
+    """The experiment's noise-free loop (its defaults, float64, CPU), run and timed."""
+    settings = dict(na2014.DEFAULTS, scenario="noise-free", noise=0.0, batch=batch, T=T)
     off = {} if checks else dict(guard=None, excitation_watch=None)
+    loop = na2014.build(settings, compile=compile, **off)
     start = time.perf_counter()
-    tr = ta.simulate(na2014.model.dynamics, controller, id_law, critic_law, [0.0, 0.0], T, dt,
-                     na2014.model.reference, critic_gate=na2014.DEFAULTS["critic_gate"],
-                     compile=compile, **off)
+    tr = loop.run()
     return time.perf_counter() - start, tr.steps, tr.extra.get("first_step_s", 0.0)
 
 

@@ -126,8 +126,13 @@ def settings_from_args(args) -> dict:
     return s
 
 
-def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None) -> ta.OnlineLoop:
-    """The experiment's online loop, ready to run (or to load a checkpoint into)."""
+def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
+          **options) -> ta.OnlineLoop:
+    """The experiment's online loop, ready to run (or to load a checkpoint into).
+
+    ``options`` override :class:`~torchadp.OnlineLoop` arguments (e.g.
+    ``compile=True``, ``guard=None``).
+    """
     s = settings
     dtype = getattr(torch, s["dtype"])
     try:
@@ -152,11 +157,13 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None)
     truth = {"C": torch.tensor(model.C_TRUE), "W": torch.tensor(model.W_STAR)}
     guard = ta.FaultGuard(s["state_bound"], s["weight_bound"], s["on_fault"])
     every = s["checkpoint_every"] if checkpoint_path is not None and s["checkpoint_every"] else None
+    loop_options = dict(measurement_noise=noise, critic_gate=s["critic_gate"], logger=logger,
+                        log_every=s["log_every"], record_every=record_every, truth=truth,
+                        guard=guard, checkpoint_path=checkpoint_path, checkpoint_every=every,
+                        metadata={"settings": dict(s)})
+    loop_options.update(options)
     return ta.OnlineLoop(model.dynamics, controller, id_law, critic_law, s["x0"], s["T"], s["dt"],
-                         model.reference, measurement_noise=noise, critic_gate=s["critic_gate"],
-                         logger=logger, log_every=s["log_every"], record_every=record_every,
-                         truth=truth, guard=guard, checkpoint_path=checkpoint_path,
-                         checkpoint_every=every, metadata={"settings": dict(s)})
+                         model.reference, **loop_options)
 
 
 def run(settings: dict, logger: ta.Logger | None = None):

@@ -226,20 +226,19 @@ def test_cli_checkpoints_and_resumes(tmp_path):
 def test_cli_interrupt_saves_and_resume_finishes_the_run(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "experiments.na2014", "--T", "20", "--no-figures", "--out",
-           str(out), "--checkpoint-every", "100"]  # only the interrupt writes a checkpoint
+           str(out), "--checkpoint-every", "0.5"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
-    deadline = time.time() + 60
-    while not (out / "tb").exists() or not list((out / "tb").glob("events.*")):
+    deadline = time.time() + 120
+    while not (out / "checkpoint.pt").exists():  # the first periodic save: the loop is running
         assert time.time() < deadline and proc.poll() is None, "the run never started"
-        time.sleep(0.05)
-    time.sleep(1.0)  # let it run some steps
+        time.sleep(0.02)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130
     assert "resume with --resume" in err.strip().splitlines()[-1] and "Traceback" not in err
     state = torch.load(out / "checkpoint.pt", weights_only=True)
-    assert 0 < state["step"] < 20_000
+    assert 500 <= state["step"] < 20_000
     done = subprocess.run([sys.executable, "-m", "experiments.na2014", "--resume",
                            str(out / "checkpoint.pt"), "--no-figures"], cwd=ROOT,
                           capture_output=True, text=True)

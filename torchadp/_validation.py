@@ -15,19 +15,34 @@ def positive_float(name: str, value) -> float:
     return float(value)
 
 
-def matrix(name: str, value, shape: tuple, dtype=None, device=None) -> torch.Tensor:
-    """``value`` as a finite float tensor of exactly ``shape`` (``None`` entries: any size)."""
+def _float_tensor(value, dtype=None, device=None) -> torch.Tensor:
     t = torch.as_tensor(value, device=device)
     if not t.is_floating_point():
         t = t.to(torch.get_default_dtype())
-    if dtype is not None:
-        t = t.to(dtype)
-    want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
-    if t.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, t.shape)):
-        raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
+    return t if dtype is None else t.to(dtype)
+
+
+def _finite(name: str, t: torch.Tensor) -> torch.Tensor:
     if not torch.isfinite(t).all():
         raise ValueError(f"{name} must be finite, got non-finite entries")
     return t
+
+
+def positive_tensor(name: str, value, shape_hint: str) -> torch.Tensor:
+    """``value`` as a default-dtype tensor whose entries are all finite and > 0."""
+    t = _float_tensor(value, torch.get_default_dtype())
+    if t.numel() == 0 or not torch.isfinite(t).all() or (t <= 0).any():
+        raise ValueError(f"{name} must be finite and > 0 ({shape_hint}), got {value!r}")
+    return t
+
+
+def matrix(name: str, value, shape: tuple, dtype=None, device=None) -> torch.Tensor:
+    """``value`` as a finite float tensor of exactly ``shape`` (``None`` entries: any size)."""
+    t = _float_tensor(value, dtype, device)
+    want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
+    if t.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, t.shape)):
+        raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
+    return _finite(name, t)
 
 
 def spd(name: str, value, size: int, dtype=None, device=None) -> torch.Tensor:
@@ -35,27 +50,22 @@ def spd(name: str, value, size: int, dtype=None, device=None) -> torch.Tensor:
     t = matrix(name, value, (size, size), dtype, device)
     if not torch.allclose(t, t.mT):
         raise ValueError(f"{name} must be symmetric positive definite, got a non-symmetric matrix")
-    if torch.linalg.eigvalsh(t)[0] <= 0:
+    eigenvalues = torch.linalg.eigvalsh(t)
+    if eigenvalues[0] <= 0:
         raise ValueError(f"{name} must be symmetric positive definite, got eigenvalues "
-                         f"{torch.linalg.eigvalsh(t).tolist()}")
+                         f"{eigenvalues.tolist()}")
     return t
 
 
 def batched(name: str, value, batch_size: int, tail: tuple, dtype=None, device=None) -> torch.Tensor:
     """``value`` of shape ``tail`` or ``(batch_size, *tail)``, returned as the latter."""
-    t = torch.as_tensor(value, device=device)
-    if not t.is_floating_point():
-        t = t.to(torch.get_default_dtype())
-    if dtype is not None:
-        t = t.to(dtype)
+    t = _float_tensor(value, dtype, device)
     if tuple(t.shape) == tuple(tail):
         t = t.expand(batch_size, *tail)
     elif tuple(t.shape) != (batch_size, *tail):
         raise ValueError(f"{name} must have shape {tuple(tail)} or {(batch_size, *tail)}, "
                          f"got {tuple(t.shape)}")
-    if not torch.isfinite(t).all():
-        raise ValueError(f"{name} must be finite, got non-finite entries")
-    return t.clone()
+    return _finite(name, t).clone()
 
 
 def batch_size(value) -> int:

@@ -32,7 +32,6 @@ class Trajectory:
     t: torch.Tensor
     x: torch.Tensor
     xd: torch.Tensor
-    e: torch.Tensor
     u: torch.Tensor
     C_hat: torch.Tensor
     W_hat: torch.Tensor
@@ -41,6 +40,11 @@ class Trajectory:
     steps: int = 0
     wall_s: float = 0.0
     extra: dict = field(default_factory=dict)
+
+    @property
+    def e(self) -> torch.Tensor:
+        """The tracking error ``x - xd``, ``(K, B, n)``."""
+        return self.x - self.xd
 
 
 def rk4_step(dynamics, x, u, dt):
@@ -53,18 +57,23 @@ def rk4_step(dynamics, x, u, dt):
             .add_(k4, alpha=dt / 6))
 
 
-def _metrics(b, prefix, x, xd, e, u, C_hat, W_hat, ex1, ex2):
-    """Scalars of run ``b`` for the logger (one host transfer per tensor)."""
+def _entries(tag, values) -> dict:
+    """``{tag/i: v}`` for a list, ``{tag/i_j: v}`` for a list of lists."""
     out = {}
-    C = C_hat[b].tolist()
-    for i, row in enumerate(C):
-        for j, v in enumerate(row):
-            out[f"{prefix}C_hat/{i}_{j}"] = v
-    for i, v in enumerate(W_hat[b].tolist()):
-        out[f"{prefix}W_hat/{i}"] = v
-    for name, sig in (("x", x), ("xd", xd), ("e", e), ("u", u)):
-        for i, v in enumerate(sig[b].tolist()):
-            out[f"{prefix}signals/{name}{i}"] = v
+    for i, row in enumerate(values):
+        if isinstance(row, list):
+            out.update({f"{tag}/{i}_{j}": v for j, v in enumerate(row)})
+        else:
+            out[f"{tag}/{i}"] = row
+    return out
+
+
+def _metrics(b, prefix, x, xd, u, C_hat, W_hat, ex1, ex2):
+    """Scalars of run ``b`` for the logger (one host transfer per tensor)."""
+    out = {**_entries(f"{prefix}C_hat", C_hat[b].tolist()),
+           **_entries(f"{prefix}W_hat", W_hat[b].tolist())}
+    for name, sig in (("x", x), ("xd", xd), ("e", x - xd), ("u", u)):
+        out.update({f"{prefix}signals/{name}{i}": v for i, v in enumerate(sig[b].tolist())})
     out[f"{prefix}excitation/lambda_min_P1"] = float(ex1[b])
     out[f"{prefix}excitation/lambda_min_P2"] = float(ex2[b])
     return out
@@ -73,16 +82,13 @@ def _metrics(b, prefix, x, xd, e, u, C_hat, W_hat, ex1, ex2):
 def _truth_metrics(prefix, truth):
     out = {}
     if "C" in truth:
-        for i, row in enumerate(truth["C"].tolist()):
-            for j, v in enumerate(row):
-                out[f"{prefix}C_true/{i}_{j}"] = v
+        out.update(_entries(f"{prefix}C_true", truth["C"].tolist()))
     if "W" in truth:
-        for i, v in enumerate(truth["W"].tolist()):
-            out[f"{prefix}W_star/{i}"] = v
+        out.update(_entries(f"{prefix}W_star", truth["W"].tolist()))
     return out
 
 
-def _charts(prefix, p, n, l, n_x, m, truth):
+def _charts(prefix, p, n, l, truth):
     charts = {}
     for i in range(p):
         for j in range(n):
@@ -91,7 +97,7 @@ def _charts(prefix, p, n, l, n_x, m, truth):
     for i in range(l):
         tags = [f"{prefix}W_hat/{i}"] + ([f"{prefix}W_star/{i}"] if "W" in truth else [])
         charts[f"{prefix}critic W[{i}]"] = tags
-    for i in range(n_x):
+    for i in range(n):
         charts[f"{prefix}tracking x{i}"] = [f"{prefix}signals/x{i}", f"{prefix}signals/xd{i}"]
     charts[f"{prefix}excitation"] = [f"{prefix}excitation/lambda_min_P1",
                                      f"{prefix}excitation/lambda_min_P2"]
@@ -368,7 +374,7 @@ class OnlineLoop:
         new = self.x.new_empty
         self.rec = Trajectory(
             t=ts[::record_every][:K].to(dtype=dtype, device=device),
-            x=new(K, B, n), xd=new(K, B, n), e=new(K, B, n), u=new(K, B, m),
+            x=new(K, B, n), xd=new(K, B, n), u=new(K, B, m),
             C_hat=new(K, B, p, n), W_hat=new(K, B, l),
             excitation_identifier=new(K, B), excitation_critic=new(K, B))
         self.step = -1  # the last sample taken
@@ -378,6 +384,11 @@ class OnlineLoop:
         self._all_alive = True
         self.low_since = {"P1": [None] * B, "P2": [None] * B}
         self.reported = {"P1": [False] * B, "P2": [False] * B}
+        # tensors the step changes in place (views of the module's own), and the
+        # buffers that keep their last good values
+        self._inplace = {"C_hat": ident.C_hat.detach(), "W_hat": critic.W_hat.detach(),
+                         **{f"identifier.{k}": getattr(ident, k) for k in ident.STATE}}
+        self._good_copies = {k: v.clone() for k, v in self._inplace.items()}
         self._good, self._good_step = None, -1
         self._started, self._critic_learning = None, None
         bounds = []
@@ -398,11 +409,10 @@ class OnlineLoop:
         if self.critic_gate is None:
             law.step(cs.xi, cs.target, dt)
             return
-        closed = ~self.identifier_law.error_bound_below(self.critic_gate)
-        self._critic_learning = ~closed
-        law.step(cs.xi, cs.target, dt, update=~closed)
+        learning = self._critic_learning = self.identifier_law.error_bound_below(self.critic_gate)
+        law.step(cs.xi, cs.target, dt, update=learning)
         # data seen through a wrong model must not stay in P2, Q2
-        law.restart(closed)
+        law.restart(~learning)
 
     def _learn(self, xm, u_prev, ref, feedforward, first=False):
         """One sample: filters (4) and law (7), control (29), critic law (38)."""
@@ -435,10 +445,7 @@ class OnlineLoop:
     # -- the online state ------------------------------------------------------
     def _live(self) -> dict:
         """References to every tensor that changes from step to step."""
-        ident, critic = self.controller.identifier, self.controller.critic
-        live = {"x": self.x, "u": self.u, "C_hat": ident.C_hat.detach(),
-                "W_hat": critic.W_hat.detach()}
-        live.update({f"identifier.{k}": getattr(ident, k) for k in ident.STATE})
+        live = {"x": self.x, "u": self.u, **self._inplace}
         for name, law in (("identifier_law", self.identifier_law),
                           ("critic_law", self.critic_law)):
             if law is not None:
@@ -449,19 +456,17 @@ class OnlineLoop:
     def _keep_good(self):
         """Remember the state as the last good one.
 
-        The law states are replaced, not changed in place, at each step, so a
-        reference keeps them; the estimates and the identifier's filters change
-        in place and are copied.
+        ``x``, ``u`` and the law states are replaced, not changed in place, at
+        each step, so references keep them; the estimates and the identifier's
+        filters change in place and are copied, in one batched copy.
         """
+        torch._foreach_copy_(list(self._good_copies.values()), list(self._inplace.values()))
         good = self._live()
-        for key, value in good.items():
-            if key in ("C_hat", "W_hat") or key.startswith("identifier."):
-                good[key] = value.clone()
+        good.update(self._good_copies)
         self._good, self._good_step = good, self.step
 
     def _put(self, values: dict, rows=None):
         """Write ``values`` back into the online state (only ``rows`` if given)."""
-        ident, critic = self.controller.identifier, self.controller.critic
         current = self._live()
         for key, value in values.items():
             if rows is not None:
@@ -469,10 +474,8 @@ class OnlineLoop:
                                     current[key])
             if key in ("x", "u"):
                 setattr(self, key, value)
-            elif key in ("C_hat", "W_hat"):
-                (ident.C_hat if key == "C_hat" else critic.W_hat).data.copy_(value)
-            elif key.startswith("identifier."):
-                getattr(ident, key.split(".", 1)[1]).copy_(value)
+            elif key in self._inplace:
+                self._inplace[key].copy_(value)
             else:
                 name, k = key.split(".", 1)
                 law = getattr(self, name)
@@ -531,10 +534,9 @@ class OnlineLoop:
 
     def _record(self, i):
         rec, ident, critic = self.rec, self.controller.identifier, self.controller.critic
-        xd = self.ref[0][i]
         if i % self.record_every == 0:
             k = i // self.record_every
-            rec.x[k], rec.xd[k], rec.u[k], rec.e[k] = self.x, xd, self.u, self.x - xd
+            rec.x[k], rec.xd[k], rec.u[k] = self.x, self.ref[0][i], self.u
             rec.C_hat[k], rec.W_hat[k] = ident.C_hat, critic.W_hat
             rec.excitation_identifier[k] = self._excitation(self.identifier_law)
             rec.excitation_critic[k] = self._excitation(self.critic_law)
@@ -544,7 +546,7 @@ class OnlineLoop:
             ex2 = self._excitation(self.critic_law)
             metrics = {}
             for b in self.log_runs:
-                metrics.update(_metrics(b, self.prefixes[b], self.x, xd, self.x - xd, self.u,
+                metrics.update(_metrics(b, self.prefixes[b], self.x, self.ref[0][i], self.u,
                                         ident.C_hat, critic.W_hat, ex1, ex2))
                 if i == 0:
                     metrics.update(_truth_metrics(self.prefixes[b], self.truth))
@@ -638,7 +640,7 @@ class OnlineLoop:
             for b in self.log_runs:
                 ident = self.controller.identifier
                 self.logger.group(_charts(self.prefixes[b], ident.p, ident.n,
-                                          self.controller.critic.l, ident.n, ident.m, self.truth))
+                                          self.controller.critic.l, self.truth))
         start = self._started = time.perf_counter()
         try:
             # eager: inference_mode has less per-operation overhead than no_grad;

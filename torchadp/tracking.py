@@ -79,7 +79,6 @@ class TrackingController(nn.Module):
         grad_phi = self.critic.basis.jacobian(e)
         ue = self.critic.control(e, grad_phi)
         # identified error dynamics (19) with ue applied (eps terms unknown, left out)
-        e_dot = e @ ident.A.mT + ((f_x - f_xd).unsqueeze(1) @ ident.C_hat).squeeze(1) \
-            + ue @ ident.B.mT
+        e_dot = ident.drift(e, f_x - f_xd) + ue @ ident.B.mT
         xi, target = self.critic.hjb_regression(e, e_dot, ue, grad_phi)
         return ControlSample(u=us + ue, us=us, ue=ue, e=e, xi=xi, target=target)

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from ._checks import positive_tensor
+from .._validation import positive_tensor
 from .base import Basis
 
 

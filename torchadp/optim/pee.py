@@ -289,8 +289,10 @@ class ParameterEstimationError(Optimizer):
 
     def estimation_error(self) -> torch.Tensor:
         """``M = P theta_hat - Q`` (eqs. (6), (36)), same shape as the estimate."""
-        P, Q = self.filtered_matrices()
-        return (P @ self._as_matrix(self.estimate) - Q).view_as(self.estimate)
+        return self._estimation_error(*self.filtered_matrices()).view_as(self.estimate)
+
+    def _estimation_error(self, P, Q):
+        return P @ self._as_matrix(self.estimate) - Q
 
     def error_bound(self) -> torch.Tensor:
         """``||M||_F / lambda_min(P)`` per run, shape ``(B,)``; ``inf`` before excitation.
@@ -313,7 +315,7 @@ class ParameterEstimationError(Optimizer):
         this every step.
         """
         P, Q = self.filtered_matrices()
-        M = (P @ self._as_matrix(self.estimate) - Q).flatten(1).norm(dim=1)
+        M = self._estimation_error(P, Q).flatten(1).norm(dim=1)
         shifted = P.clone()
         shifted.diagonal(dim1=-2, dim2=-1).sub_((M / tol)[:, None])
         _, info = torch.linalg.cholesky_ex(shifted)
