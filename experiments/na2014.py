@@ -198,7 +198,8 @@ def summarize(tr: ta.Trajectory, settings: dict) -> dict:
     if tr.C_hat.shape[1] == 1:
         per_run = {key: value[0] for key, value in per_run.items()}
     return {"settings": dict(settings), "C_true": model.C_TRUE, "W_star": model.W_STAR,
-            **per_run, "wall_s": tr.wall_s, "steps": tr.steps}
+            **per_run, "masked_runs": sorted(tr.extra.get("masked", {})),
+            "wall_s": tr.wall_s, "steps": tr.steps}
 
 
 def _fmt(value):
@@ -221,12 +222,22 @@ def _spread(values):
 
 def table(summary: dict) -> str:
     """Results beside the paper's; with a batch, the median and range over runs."""
-    batch = summary["settings"]["batch"] > 1
-    head = "this run" if not batch else f"median [min, max] of {summary['settings']['batch']} runs"
+    B = summary["settings"]["batch"]
+    masked = summary.get("masked_runs", [])
+    kept = [b for b in range(B) if b not in masked]
+    if B == 1:
+        head = "this run (masked)" if masked else "this run"
+    else:
+        head = f"median [min, max] of {len(kept)} runs" + (
+            f" ({len(masked)} of {B} masked, left out)" if masked else "")
     rows = [("quantity", head, "paper")]
     for key in ("c_settle_s", "c_err_final", "W_hat", "e_rms_last_5s",
                 "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final"):
-        rows.append((key, _spread(summary[key]) if batch else _fmt(summary[key]), PAPER[key]))
+        if B == 1:
+            value = _fmt(summary[key])
+        else:
+            value = _spread([summary[key][b] for b in kept]) if kept else "-"
+        rows.append((key, value, PAPER[key]))
     rows.append(("wall_s / steps", f"{summary['wall_s']:.2f} / {summary['steps']}", "-"))
     width = [max(len(r[i]) for r in rows) for i in range(2)]
     return "\n".join(f"{a:<{width[0]}}  {b:<{width[1]}}  {c}" for a, b, c in rows)
