@@ -46,11 +46,13 @@ import torch
 
 import torchadp as ta
 from models import na2014 as model
+from torchadp import metrics
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
                 w0=[1.0, 1.0, 1.0], noise_until=4.0, noise_hold=1e-3, seed=0, batch=1,
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
-                checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6)
+                checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
+                threads="auto")
 NOISE = {"noise-free": 0.0, "noise": 0.1}
 
 PAPER = {  # what the paper reports (Section V, Figs. 1-6)
@@ -71,6 +73,10 @@ class _Parser(argparse.ArgumentParser):
 
 def _gate(text):
     return None if text.lower() == "none" else float(text)
+
+
+def _threads(text):
+    return text if text == "auto" else int(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -105,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="on a non-finite or out-of-bound signal: stop, or freeze that run")
     p.add_argument("--state-bound", type=float, default=d["state_bound"])
     p.add_argument("--weight-bound", type=float, default=d["weight_bound"])
+    p.add_argument("--threads", type=_threads, default=d["threads"],
+                   help="intra-op threads: 'auto' (one below 64 runs, torch's default above) "
+                        "or a number")
     p.add_argument("--resume", metavar="PATH", default=None,
                    help="continue from a checkpoint; its settings are used, other flags ignored")
     p.add_argument("--out", default=None, help="output folder (default runs/na2014, or the "
@@ -160,7 +169,7 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
     loop_options = dict(measurement_noise=noise, critic_gate=s["critic_gate"], logger=logger,
                         log_every=s["log_every"], record_every=record_every, truth=truth,
                         guard=guard, checkpoint_path=checkpoint_path, checkpoint_every=every,
-                        metadata={"settings": dict(s)})
+                        metadata={"settings": dict(s)}, threads=s.get("threads", "auto"))
     loop_options.update(options)
     return ta.OnlineLoop(model.dynamics, controller, id_law, critic_law, s["x0"], s["T"], s["dt"],
                          model.reference, **loop_options)
@@ -168,38 +177,55 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
 
 def run(settings: dict, logger: ta.Logger | None = None):
     """Build and run the experiment; returns ``(summary, trajectory)``."""
-    tr = build(settings, logger).run()
-    return summarize(tr, settings), tr
+    loop = build(settings, logger)
+    tr = loop.run()
+    return summarize(tr, settings, threads=loop.threads), tr
 
 
-def summarize(tr: ta.Trajectory, settings: dict) -> dict:
-    """The figures of merit of the paper's example, per run."""
+def _finite_or_none(values):
+    return [v if math.isfinite(v) else None for v in values]
+
+
+def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
+              divergence: ta.Divergence | None = None) -> dict:
+    """The figures of merit of the paper's example, per run (see :mod:`torchadp.metrics`).
+
+    For a run that diverged, ``tr`` is the part recorded before the fault
+    (``Divergence.trajectory``) and ``divergence`` goes into the summary.
+    """
     C = torch.tensor(model.C_TRUE, dtype=tr.C_hat.dtype, device=tr.C_hat.device)
     t = tr.t.to(tr.C_hat.device)
-    c_err = (tr.C_hat - C).flatten(2).norm(dim=-1)  # (K, B)
-    above = c_err >= 0.05 * C.norm()
-    # first time after which the error stays below 5% of ||C||_F
-    last_above = torch.where(above.any(0), (above * torch.arange(len(t), device=t.device)[:, None])
-                             .max(0).values, torch.full_like(above[0], -1, dtype=torch.long))
-    # None (JSON null) where the error never stays below the threshold
-    settle = [float(t[i + 1]) if i + 1 < len(t) else None for i in last_above.tolist()]
-    window = t >= t[-1] - 5.0 - 1e-9
-    e_rms = tr.e[window].pow(2).sum(-1).mean(0).sqrt()
-    after = t >= 0.5 - 1e-9
-    per_run = {
-        "C_hat": tr.C_hat[-1].tolist(),
-        "W_hat": tr.W_hat[-1].tolist(),
-        "c_err_final": c_err[-1].tolist(),
-        "c_settle_s": settle,
-        "e_rms_last_5s": e_rms.tolist(),
-        "lambda_min_P1_min_after_0_5s": tr.excitation_identifier[after].min(0).values.tolist(),
-        "lambda_min_P2_final": tr.excitation_critic[-1].tolist(),
-    }
+    per_run = {key: [None] * tr.C_hat.shape[1] for key in SUMMARY_KEYS}
+    if len(t):
+        c_err = metrics.relative_error(tr.C_hat, C) * C.norm()  # ||C_hat - C||_F, (K, B)
+        per_run = {
+            "C_hat": tr.C_hat[-1].tolist(),
+            "W_hat": tr.W_hat[-1].tolist(),
+            "c_err_final": c_err[-1].tolist(),
+            "c_settle_s": metrics.settling_time(t, c_err, 0.05 * C.norm()),
+            "e_rms_last_5s": metrics.rms_last(t, tr.e, 5.0).tolist(),
+            "lambda_min_P1_min_after_0_5s": _finite_or_none(
+                metrics.min_after(t, tr.excitation_identifier, 0.5).tolist()),
+            "lambda_min_P2_final": tr.excitation_critic[-1].tolist(),
+        }
     if tr.C_hat.shape[1] == 1:
         per_run = {key: value[0] for key, value in per_run.items()}
-    return {"settings": dict(settings), "C_true": model.C_TRUE, "W_star": model.W_STAR,
-            **per_run, "masked_runs": sorted(tr.extra.get("masked", {})),
-            "wall_s": tr.wall_s, "steps": tr.steps}
+    summary = {"settings": dict(settings), "C_true": model.C_TRUE, "W_star": model.W_STAR,
+               **per_run, "masked_runs": sorted(tr.extra.get("masked", {})),
+               "wall_s": tr.wall_s, "steps": tr.steps,
+               "threads": threads or torch.get_num_threads(),
+               "simulated_s": float(t[-1]) if len(t) else 0.0}
+    if divergence is not None:
+        summary["divergence"] = {"time": divergence.time, "step": divergence.step,
+                                 "run": divergence.run, "signal": divergence.signal,
+                                 "message": str(divergence),
+                                 "checkpoint": None if divergence.checkpoint is None
+                                 else str(divergence.checkpoint)}
+    return summary
+
+
+SUMMARY_KEYS = ("C_hat", "W_hat", "c_err_final", "c_settle_s", "e_rms_last_5s",
+                "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final")
 
 
 def _fmt(value):
@@ -331,8 +357,14 @@ def main(argv=None) -> int:
             loop = build(settings, logger, checkpoint)
             if state is not None:
                 loop.load_state_dict(state)
-            tr = loop.run()
-            summary = summarize(tr, settings)
+            try:
+                tr = loop.run()
+            except ta.Divergence as err:
+                # a diverged run is a result: its summary, with the divergence, is written
+                (out / "summary.json").write_text(json.dumps(
+                    summarize(err.trajectory, settings, loop.threads, divergence=err), indent=2))
+                raise
+            summary = summarize(tr, settings, loop.threads)
             finals = {f"final/{key}": float(torch.tensor(summary[key]).float().mean())
                       for key in ("c_err_final", "e_rms_last_5s")}
             logger.log_hyperparams(settings, finals)
@@ -341,7 +373,7 @@ def main(argv=None) -> int:
     except ValueError as err:
         return fail(f"error: {err}", 2)
     except ta.Divergence as err:
-        return fail(f"diverged: {err}", 1)
+        return fail(f"diverged: {err}; the summary is in {out / 'summary.json'}", 1)
     except KeyboardInterrupt:
         if loop is None or loop.step < 0:
             return fail("interrupted before the first step", 130)

@@ -134,9 +134,11 @@ BAD = [
     (dict(record_every=0), "record_every"),
     (dict(critic_gate=-1.0), "critic_gate"),
     (dict(reference=lambda t: (torch.zeros(len(t), 3), torch.zeros(len(t), 3))),
-     "reference xd must have shape"),
+     r"reference must be vectorised.*its xd has shape \(11, 3\)"),
     (dict(reference=lambda t: (torch.zeros(len(t), 2), torch.zeros(len(t) + 1, 2))),
-     "reference xd_dot must have shape"),
+     r"reference must be vectorised.*its xd_dot has shape \(12, 2\)"),
+    (dict(reference=lambda t: (torch.full((2,), float(t)), torch.zeros(2))),
+     r"reference must be vectorised over time.*t \+ dt/2.*ValueError: only one element"),
 ]
 
 

@@ -8,12 +8,27 @@ import torch
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def test_quickstart_identifies_the_plant():
-    text = README.read_text()
-    block = re.search(r"## Quickstart.*?```python\n(.*?)```", text, re.S).group(1)
+def _run_block(heading):
+    block = re.search(heading + r".*?```python\n(.*?)```", README.read_text(), re.S).group(1)
     scope = {}
     exec(compile(block, str(README), "exec"), scope)
+    return scope
+
+
+def test_quickstart_identifies_the_plant():
+    scope = _run_block("## Quickstart: your own plant")
     C_hat = scope["identifier"].C_hat
     truth = torch.tensor([[0.0, -1.0], [0.0, 0.0]], dtype=C_hat.dtype)
     assert (C_hat - truth).abs().max() < 1e-2
     assert scope["trajectory"].e[-1].abs().max() < 0.05
+
+
+def test_failure_quickstart_keeps_the_partial_trajectory_and_uses_metrics(capsys):
+    scope = _run_block("## Quickstart: when a run fails")
+    out = capsys.readouterr().out
+    assert "diverged: state at t = " in out and "C_hat settles (5%) at [" in out
+    tr = scope["trajectory"]  # the second, stabilised run
+    # the LQR loop's slow pole is at -0.99: |e| falls from 1.1 to about 0.012 by 5 s
+    assert scope["metrics"].rms_last(tr.t, tr.e, 2.0).item() < 0.1
+    assert tr.e[-1].norm() < 0.02
+    assert (tr.C_hat[-1, 0] - scope["C"]).abs().max() < 1e-3

@@ -96,7 +96,8 @@ def test_mask_freezes_the_faulty_run_and_the_others_go_on():
 def test_loss_of_excitation_is_reported():
     log = ta.MemoryLogger()
     loop = loop_for(na2014.dynamics, T=3.0, logger=log,
-                    excitation_watch=ta.ExcitationWatch(threshold=1e-3, window=0.5))
+                    excitation_watch=ta.ExcitationWatch(threshold=1e-3, window=0.5,
+                                                        relative=False))
     with pytest.warns(ta.ExcitationWarning, match=r"lambda_min\(P2\) of the critic"):
         loop.run()
     assert any(tag == "events/loss_of_excitation_P2" for _, tag, _ in log.events)

@@ -71,7 +71,7 @@ CASES = [
      ["x0 is torch.float32", "controller is torch.float64"]),
     ("reference derivative shape",
      lambda: simulate(reference=lambda t: (torch.zeros(len(t), 2), torch.zeros(len(t), 3))),
-     ["reference xd_dot must have shape (11, 2) or (11, 1, 2)", "(11, 3)"]),
+     ["reference must be vectorised", "(11, 2) or (11, 1, 2)", "xd_dot has shape (11, 3)"]),
     ("noise shape", lambda: simulate(measurement_noise=lambda t: torch.zeros(1, 3)),
      ["measurement_noise(t) must give a (1, 2)"]),
     ("noise dtype", lambda: simulate(measurement_noise=lambda t: torch.zeros(1, 2, dtype=torch.float32)),

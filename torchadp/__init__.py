@@ -5,7 +5,7 @@ parameter-estimation-error law as a non-gradient optimizer, the identifier,
 critic and tracking controller modules, the online loop, and loggers.
 """
 
-from . import bases, optim
+from . import bases, metrics, optim
 from ._validation import positive_float
 from .critic import Critic
 from .identifier import Identifier
@@ -17,7 +17,7 @@ from .signals import HeldUniformNoise
 from .tracking import ControlSample, TrackingController
 
 __all__ = [
-    "bases", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
+    "bases", "metrics", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
     "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "OnlineLoop", "FaultGuard",
     "ExcitationWatch", "ExcitationWarning", "Divergence", "save_atomic", "ParameterEstimationError",
     "HeldUniformNoise", "ControlSample", "TrackingController", "positive_float",

@@ -61,13 +61,18 @@ class Critic(nn.Module):
         # ue = -grad Phi^T W @ G^T with G = 1/2 R^-1 B^T, precomputed once
         self.register_buffer("G", 0.5 * torch.linalg.solve(R, B.mT))
         W0 = torch.zeros(l) if W0 is None else W0
-        self.W_hat = nn.Parameter(
-            check.batched("W0", W0, bs, (l,), dtype=B.dtype, device=B.device),
-            requires_grad=False)
+        self.register_buffer("W0", check.batched("W0", W0, bs, (l,), dtype=B.dtype,
+                                                 device=B.device))
+        self.W_hat = nn.Parameter(self.W0.clone(), requires_grad=False)
 
     @property
     def batch_size(self) -> int:
         return self.W_hat.shape[0]
+
+    @torch.no_grad()
+    def reset(self) -> None:
+        """Put ``W_hat`` back to ``W0``, for a fresh run."""
+        self.W_hat.copy_(self.W0)
 
     def value(self, e: torch.Tensor) -> torch.Tensor:
         """``V_hat(e) = W_hat^T Phi(e)``, shape ``(B,)`` (eq. (27))."""

@@ -37,6 +37,16 @@ class Identifier(nn.Module):
     ``O(dt)`` error, and with ``x(0) != 0`` the zero initial filter would add
     a spurious ``x(0)/k`` term; the filtered increment has neither.
 
+    **Filter start.** With ``filter_start="sample"`` (the default) the
+    filtered derivative is the filtered increment above: the same as
+    ``(x - x_f)/k`` with ``x_f`` started at the first measurement ``x(0)``,
+    while ``x_f``, ``u_f``, ``f_f`` start at zero, so (11) holds from the first
+    sample. ``filter_start="zero"`` is the paper read literally: every filter
+    starts at zero and ``x_f' = (x - x_f)/k``, so for ``x(0) != 0`` the
+    regression carries the spurious term ``exp(-t/k) x(0)/k`` for the first
+    few ``k`` and the law takes it for data (``C_hat`` jumps away from ``C``);
+    offered to compare with literal implementations of the paper.
+
     Parameters
     ----------
     A : array-like (n, n)
@@ -51,9 +61,12 @@ class Identifier(nn.Module):
         Initial estimate; zero by default (the paper's ``C_hat(0) = 0``).
     batch_size : int, default 1
         Number of independent runs ``B``.
+    filter_start : {'sample', 'zero'}, default 'sample'
+        How the filtered derivative starts (see *Filter start* above).
     """
 
-    def __init__(self, A, B, regressor: Basis, k: float, C0=None, batch_size: int = 1):
+    def __init__(self, A, B, regressor: Basis, k: float, C0=None, batch_size: int = 1,
+                 filter_start: str = "sample"):
         super().__init__()
         if not isinstance(regressor, Basis):
             raise ValueError(f"regressor must be a Basis, got {type(regressor).__name__}")
@@ -67,6 +80,9 @@ class Identifier(nn.Module):
                              f"n = {n} states (from A)")
         check.basis_follows("regressor", regressor, A)
         self.k = check.positive_float("k", k)
+        if filter_start not in ("sample", "zero"):
+            raise ValueError(f"filter_start must be 'sample' or 'zero', got {filter_start!r}")
+        self.filter_start = filter_start
         bs = check.batch_size(batch_size)
         p, m = regressor.n_features, B.shape[1]
         self.n, self.m, self.p = n, m, p
@@ -74,9 +90,9 @@ class Identifier(nn.Module):
         self.register_buffer("A", A)
         self.register_buffer("B", B)
         C0 = torch.zeros(p, n) if C0 is None else C0
-        self.C_hat = nn.Parameter(
-            check.batched("C0", C0, bs, (p, n), dtype=A.dtype, device=A.device),
-            requires_grad=False)
+        self.register_buffer("C0", check.batched("C0", C0, bs, (p, n), dtype=A.dtype,
+                                                 device=A.device))
+        self.C_hat = nn.Parameter(self.C0.clone(), requires_grad=False)
         for name, size in (("x", n), ("f_x", p), ("x_f", n), ("dx_f", n), ("u_f", m),
                            ("f_f", p)):
             self.register_buffer(name, A.new_zeros(bs, size))
@@ -87,6 +103,13 @@ class Identifier(nn.Module):
 
     #: names of the buffers that change from sample to sample
     STATE = ("x", "f_x", "x_f", "dx_f", "u_f", "f_f")
+
+    @torch.no_grad()
+    def reset(self) -> None:
+        """Put ``C_hat`` back to ``C0`` and the filters to zero, for a fresh run."""
+        self.C_hat.copy_(self.C0)
+        for name in self.STATE:
+            getattr(self, name).zero_()
 
     @torch.no_grad()
     def start(self, x: torch.Tensor) -> None:
@@ -111,7 +134,8 @@ class Identifier(nn.Module):
 
     def regression(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The current sample ``(phi, y) = (f_f, x_f' - A x_f - B u_f)`` of eq. (11)."""
-        return self.f_f, self.dx_f - self.x_f @ self.A.mT - self.u_f @ self.B.mT
+        dx_f = self.dx_f if self.filter_start == "sample" else (self.x - self.x_f) / self.k
+        return self.f_f, dx_f - self.x_f @ self.A.mT - self.u_f @ self.B.mT
 
     def drift(self, x: torch.Tensor, f_x: torch.Tensor | None = None) -> torch.Tensor:
         """The identified drift ``A x + C_hat^T f(x)``, shape ``(B, n)``."""

@@ -12,9 +12,11 @@ from typing import Callable
 
 import torch
 
+from . import _threads
 from . import _validation as check
 from .loggers import Logger, NullLogger
 from .optim import ParameterEstimationError
+from .optim.pee import EIGENVALUE_KEYS
 from .tracking import TrackingController
 
 
@@ -45,6 +47,12 @@ class Trajectory:
     def e(self) -> torch.Tensor:
         """The tracking error ``x - xd``, ``(K, B, n)``."""
         return self.x - self.xd
+
+    def trimmed(self, samples: int) -> "Trajectory":
+        """A copy holding the first ``samples`` recorded samples only."""
+        cut = {name: value[:samples].clone() for name, value in vars(self).items()
+               if isinstance(value, torch.Tensor)}
+        return Trajectory(**cut, steps=self.steps, wall_s=self.wall_s, extra=dict(self.extra))
 
 
 def rk4_step(dynamics, x, u, dt):
@@ -111,11 +119,18 @@ def _reference_on(reference, regressor, ts, B, n, dtype, device):
     one vectorised call costs less than one per step.
     """
     K = ts.shape[0]
-    xd, xd_dot = reference(ts.to(dtype=dtype, device=device))
-    for name, r in (("reference xd", xd), ("reference xd_dot", xd_dot)):
+    how = (f"reference must be vectorised over time: it takes the whole grid t of shape ({K},) "
+           f"(the sample times, and again the mid-interval times t + dt/2) and returns "
+           f"(xd, xd_dot), each ({K}, {n}) or ({K}, {B}, {n})")
+    try:
+        out = reference(ts.to(dtype=dtype, device=device))
+        xd, xd_dot = out
+    except (TypeError, ValueError, RuntimeError, IndexError) as err:
+        raise ValueError(f"{how}; calling it on such a grid failed: "
+                         f"{type(err).__name__}: {err}") from err
+    for name, r in (("xd", xd), ("xd_dot", xd_dot)):
         if not isinstance(r, torch.Tensor) or r.shape not in ((K, n), (K, B, n)):
-            raise ValueError(f"{name} must have shape ({K}, {n}) or ({K}, {B}, {n}) for {K} "
-                             f"times, got {tuple(getattr(r, 'shape', ()))}")
+            raise ValueError(f"{how}; its {name} has shape {tuple(getattr(r, 'shape', ()))}")
     f_xd = regressor(xd.to(dtype).reshape(-1, n)).reshape(*xd.shape[:-1], -1)
     return tuple(r.to(dtype).unsqueeze(1).expand(K, B, r.shape[-1]) if r.ndim == 2
                  else r.to(dtype) for r in (xd, xd_dot, f_xd))
@@ -154,19 +169,31 @@ class FaultGuard:
 
 @dataclass(frozen=True)
 class ExcitationWatch:
-    """Report loss of excitation: ``lambda_min(P)`` below ``threshold`` for over ``window`` s.
+    """Report loss of excitation: ``P`` near singular for more than ``window`` s.
 
     Checked at every recorded sample, for the identifier's ``P1`` and the
     critic's ``P2`` (Remark 3, Lemma 3); each episode gives one
-    :class:`ExcitationWarning` and one logger event.
+    :class:`ExcitationWarning` and one logger event. With ``relative=True``
+    (the default) the measure is ``lambda_min(P)`` divided by the largest
+    ``lambda_max(P)`` seen so far in the run: it does not depend on the size
+    of the regressor, so one threshold means the same on every plant, and it
+    falls both when ``P`` becomes ill-conditioned and when the data stop
+    (``P`` then decays at the rate ``ell``). With ``relative=False`` it is
+    ``lambda_min(P)`` itself. A report says that the law has stopped correcting the estimate
+    along its least excited direction: an estimate that had already converged
+    stays where it is (and the report can be ignored), one that had not stays
+    wrong until excitation returns (probing, a richer reference).
     """
 
     threshold: float = 1e-9
     window: float = 1.0
+    relative: bool = True
 
     def __post_init__(self):
         check.positive_float("threshold", self.threshold)
         check.positive_float("window", self.window)
+        if not isinstance(self.relative, bool):
+            raise ValueError(f"relative must be True or False, got {self.relative!r}")
 
 
 class ExcitationWarning(UserWarning):
@@ -176,14 +203,17 @@ class ExcitationWarning(UserWarning):
 class Divergence(RuntimeError):
     """A run produced a non-finite or out-of-bound signal.
 
-    Attributes: ``step``, ``time``, ``run`` (batch index), ``signal`` and
-    ``checkpoint`` (the path written, or None).
+    Attributes: ``step``, ``time``, ``run`` (batch index), ``signal``,
+    ``checkpoint`` (the path written, or None) and ``trajectory``: the
+    :class:`Trajectory` recorded up to the last good step (no samples when
+    the very first one failed).
     """
 
-    def __init__(self, message, step, time, run, signal, checkpoint):
+    def __init__(self, message, step, time, run, signal, checkpoint, trajectory=None):
         super().__init__(message)
         self.step, self.time, self.run, self.signal, self.checkpoint = (
             step, time, run, signal, checkpoint)
+        self.trajectory = trajectory
 
 
 def _pid_alive(pid: int) -> bool:
@@ -222,6 +252,19 @@ def save_atomic(obj, path) -> Path:
 
 
 _SIGNALS = ("state", "measurement", "control", "C_hat", "W_hat")
+
+
+def _warn_on_carry_over(ident, critic, identifier_law, critic_law):
+    carried = [f"{name}'s P, Q" for name, law in (("identifier_law", identifier_law),
+                                                  ("critic_law", critic_law))
+               if law is not None and law.stepped]
+    carried += [f"{name} (not {start})" for name, value, start, initial in (
+        ("C_hat", ident.C_hat, "C0", ident.C0), ("W_hat", critic.W_hat, "W0", critic.W0))
+        if not torch.equal(value, initial)]
+    if carried:
+        warnings.warn(f"this loop starts from an earlier run's state: {', '.join(carried)} carry "
+                      f"over. For a fresh run call controller.reset() and reset() on each law; "
+                      f"to continue on purpose pass carry_over=True", UserWarning, stacklevel=3)
 
 
 class OnlineLoop:
@@ -292,6 +335,18 @@ class OnlineLoop:
     metadata : dict, optional
         Saved with every checkpoint as ``'metadata'`` (e.g. the settings that
         rebuild the loop).
+    threads : 'auto', int or None, default 'auto'
+        Intra-op threads while :meth:`run` runs (the previous count is put
+        back after). ``'auto'``: one thread below 64 runs, where a step is a
+        few hundred tiny operations and a second thread only adds overhead
+        (many times over on a loaded machine); torch's own setting from 64
+        runs on. An integer: that many. None: torch's setting, untouched.
+    carry_over : bool, default False
+        The loop starts from the modules' and laws' current state. When they
+        come from an earlier run (a law holding ``P``, ``Q``, or ``C_hat``,
+        ``W_hat`` away from ``C0``, ``W0``), that state carries over into this
+        run; the loop warns unless ``carry_over=True`` says it is meant. For a
+        fresh run call ``controller.reset()`` and ``reset()`` on each law.
     """
 
     def __init__(self, plant: Callable, controller: TrackingController,
@@ -304,7 +359,7 @@ class OnlineLoop:
                  guard: FaultGuard | None = FaultGuard(),
                  excitation_watch: ExcitationWatch | None = ExcitationWatch(),
                  checkpoint_path=None, checkpoint_every: float | None = None,
-                 metadata: dict | None = None):
+                 metadata: dict | None = None, threads="auto", carry_over: bool = False):
         if not isinstance(controller, TrackingController):
             raise ValueError(f"controller must be a TrackingController, got "
                              f"{type(controller).__name__}")
@@ -337,6 +392,9 @@ class OnlineLoop:
                 raise ValueError(f"{name} must be a {want.__name__} or None, got {value!r}")
         dtype, device = ident.A.dtype, ident.A.device
         B, n, m = ident.batch_size, ident.n, ident.m
+        self.threads = _threads.choose(threads, B)
+        if not carry_over:
+            _warn_on_carry_over(ident, critic, identifier_law, critic_law)
         if isinstance(x0, torch.Tensor) and (x0.dtype, x0.device) != (dtype, device):
             raise ValueError(f"x0 is {x0.dtype} on {x0.device} but the controller is {dtype} on "
                              f"{device}; move one of them")
@@ -384,6 +442,7 @@ class OnlineLoop:
         self._all_alive = True
         self.low_since = {"P1": [None] * B, "P2": [None] * B}
         self.reported = {"P1": [False] * B, "P2": [False] * B}
+        self.excitation_peak = {"P1": self.x.new_zeros(B), "P2": self.x.new_zeros(B)}
         # tensors the step changes in place (views of the module's own), and the
         # buffers that keep their last good values
         self._inplace = {"C_hat": ident.C_hat.detach(), "W_hat": critic.W_hat.detach(),
@@ -450,7 +509,7 @@ class OnlineLoop:
                           ("critic_law", self.critic_law)):
             if law is not None:
                 live.update({f"{name}.{k}": v for k, v in law.state[law.estimate].items()
-                             if isinstance(v, torch.Tensor) and k != "lambda_min"})
+                             if isinstance(v, torch.Tensor) and k not in EIGENVALUE_KEYS})
         return live
 
     def _keep_good(self):
@@ -480,7 +539,8 @@ class OnlineLoop:
                 name, k = key.split(".", 1)
                 law = getattr(self, name)
                 law.state[law.estimate][k] = value
-                law.state[law.estimate].pop("lambda_min", None)
+                for cached in EIGENVALUE_KEYS:
+                    law.state[law.estimate].pop(cached, None)
 
     def state_dict(self) -> dict:
         """Everything needed to continue this run exactly (see the class docstring)."""
@@ -488,7 +548,7 @@ class OnlineLoop:
         return {
             "metadata": self.metadata,
             "step": self.step, "x": self.x, "u": self.u,
-            "wall_s": self.wall_s + (time.perf_counter() - self._started if self._started else 0),
+            "wall_s": self._wall(),
             "controller": self.controller.state_dict(),
             "identifier_law": None if self.identifier_law is None
             else self.identifier_law.state_dict(),
@@ -498,6 +558,7 @@ class OnlineLoop:
                            if isinstance(v, torch.Tensor)},
             "masked": dict(self.masked), "alive": self.alive,
             "low_since": self.low_since, "reported": self.reported,
+            "excitation_peak": self.excitation_peak,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -519,7 +580,11 @@ class OnlineLoop:
         self.masked, self.alive = dict(state["masked"]), state["alive"]
         self._all_alive = bool(self.alive.all())
         self.low_since, self.reported = state["low_since"], state["reported"]
+        self.excitation_peak = dict(state["excitation_peak"])
         self._keep_good()
+
+    def _wall(self) -> float:
+        return self.wall_s + (time.perf_counter() - self._started if self._started else 0)
 
     def save_checkpoint(self, path=None) -> Path:
         """Write :meth:`state_dict` atomically to ``path`` (default: ``checkpoint_path``)."""
@@ -556,12 +621,16 @@ class OnlineLoop:
         if self.watch is None:
             return
         t = i * self.dt
-        for name, law, series in (("P1", self.identifier_law, self.rec.excitation_identifier),
-                                  ("P2", self.critic_law, self.rec.excitation_critic)):
+        for name, law in (("P1", self.identifier_law), ("P2", self.critic_law)):
             if law is None:
                 continue
             since, reported, newly = self.low_since[name], self.reported[name], []
-            low = series[k] < self.watch.threshold
+            lam, top = law.eigenvalue_range()
+            if self.watch.relative:
+                peak = self.excitation_peak[name] = torch.maximum(self.excitation_peak[name], top)
+                lam = torch.where(peak > 0, lam / peak.clamp(min=torch.finfo(peak.dtype).tiny),
+                                  torch.zeros_like(lam))
+            low = lam < self.watch.threshold
             if name == "P2" and self._critic_learning is not None:
                 low = low & self._critic_learning  # a gated critic is not learning at all
             if not any(v is not None for v in since) and not bool(low.any()):
@@ -575,12 +644,17 @@ class OnlineLoop:
                     reported[b] = True
                     newly.append(b)
             if newly:
-                who = "identifier" if name == "P1" else "critic"
+                who, what = (("identifier", "C_hat") if name == "P1" else ("critic", "W_hat"))
+                measure = (f"lambda_min({name}) / (its largest lambda_max so far)"
+                           if self.watch.relative else f"lambda_min({name})")
                 runs = (str(newly) if len(newly) <= 8
                         else f"{newly[:8]}".rstrip("]") + f", ...] ({len(newly)} runs)")
-                text = (f"loss of excitation: lambda_min({name}) of the {who} below "
+                text = (f"loss of excitation: {measure} of the {who} below "
                         f"{self.watch.threshold:g} for {self.watch.window:g} s or more at "
-                        f"t = {t:.3f} s, runs {runs}")
+                        f"t = {t:.3f} s, runs {runs}. The law no longer corrects {what} along "
+                        f"its least excited direction: if {what} had converged it stays there "
+                        f"and this can be ignored; if not, add excitation (probing, a richer "
+                        f"reference)")
                 warnings.warn(text, ExcitationWarning, stacklevel=4)
                 self.logger.log_event(f"events/loss_of_excitation_{name}", text, step=i)
 
@@ -631,7 +705,11 @@ class OnlineLoop:
                 path = self.save_checkpoint()
         self.logger.flush()
         where = f"; the last good state (step {self.step}) is in {path}" if path else ""
-        raise Divergence(f"run stopped: {text}{where}", i, i * self.dt, run, signal, path)
+        recorded = self.rec.trimmed(self.step // self.record_every + 1 if self.step >= 0 else 0)
+        recorded.steps, recorded.wall_s = self.step, self._wall()
+        recorded.extra["masked"] = dict(self.masked)
+        raise Divergence(f"run stopped: {text}{where}", i, i * self.dt, run, signal, path,
+                         recorded)
 
     # -- the loop --------------------------------------------------------------
     def run(self) -> Trajectory:
@@ -641,6 +719,10 @@ class OnlineLoop:
                 ident = self.controller.identifier
                 self.logger.group(_charts(self.prefixes[b], ident.p, ident.n,
                                           self.controller.critic.l, self.truth))
+        with _threads.intra_op(self.threads):
+            return self._run()
+
+    def _run(self) -> Trajectory:
         start = self._started = time.perf_counter()
         try:
             # eager: inference_mode has less per-operation overhead than no_grad;
@@ -684,6 +766,7 @@ class OnlineLoop:
         for key, value in self._live().items():
             if isinstance(value, torch.Tensor) and torch.is_inference(value):
                 self._put({key: value.clone()})
+        self.excitation_peak = {k: v.clone() for k, v in self.excitation_peak.items()}
         self._keep_good()
 
     def _after_step(self, i, xm):

@@ -57,6 +57,11 @@ class TrackingController(nn.Module):
         self.identifier, self.critic = identifier, critic
         self.register_buffer("B_pinv", torch.linalg.pinv(identifier.B))
 
+    def reset(self) -> None:
+        """Reset the identifier and the critic (``C_hat = C0``, ``W_hat = W0``, filters zero)."""
+        self.identifier.reset()
+        self.critic.reset()
+
     def steady_state(self, xd: torch.Tensor, xd_dot: torch.Tensor,
                      f_xd: torch.Tensor | None = None) -> torch.Tensor:
         """``us = B^+ (xd' - A xd - C_hat^T f(xd))``, shape ``(B, m)`` (eq. (18))."""

@@ -229,7 +229,7 @@ class ParameterEstimationError(Optimizer):
         phi, y = self._checked_sample(phi, y)
         state = self._state()
         products = sample_products(phi, y)
-        state.pop("lambda_min", None)  # excitation() recomputes it when asked
+        _forget_eigenvalues(state)  # excitation() recomputes them when asked
         if "PQ" not in state:
             state["PQ"] = torch.zeros_like(products)
             state["products"] = products
@@ -273,10 +273,14 @@ class ParameterEstimationError(Optimizer):
         # a new tensor: a reference to the old state stays valid
         state["PQ"] = (torch.zeros_like(state["PQ"]) if runs is None
                        else state["PQ"] * (~runs).to(state["PQ"].dtype)[:, None, None])
-        state.pop("lambda_min", None)
+        _forget_eigenvalues(state)
 
     def excitation(self) -> torch.Tensor:
-        """``lambda_min(P)`` per run, shape ``(B,)`` (Remark 3, Lemma 3); 0 before any step.
+        """``lambda_min(P)`` per run, shape ``(B,)`` (Remark 3, Lemma 3); 0 before any step."""
+        return self.eigenvalue_range()[0]
+
+    def eigenvalue_range(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(lambda_min(P), lambda_max(P))`` per run, each ``(B,)``; zeros before any step.
 
         Computed when asked (an eigenvalue problem per run) and kept until the
         next step.
@@ -284,8 +288,23 @@ class ParameterEstimationError(Optimizer):
         state = self._state()
         if "lambda_min" not in state:
             P, _ = self.filtered_matrices()
-            state["lambda_min"] = torch.linalg.eigvalsh(P)[:, 0].clamp(min=0)
-        return state["lambda_min"]
+            ev = torch.linalg.eigvalsh(P).clamp(min=0)
+            state["lambda_min"], state["lambda_max"] = ev[:, 0], ev[:, -1]
+        return state["lambda_min"], state["lambda_max"]
+
+    @property
+    def stepped(self) -> bool:
+        """Whether the law holds filtered matrices from earlier samples (see :meth:`reset`)."""
+        return "PQ" in self._state()
+
+    @torch.no_grad()
+    def reset(self) -> None:
+        """Forget every sample: ``P``, ``Q`` back to zero, the next :meth:`step` starts afresh.
+
+        The estimate itself is not touched (reset the module that owns it, e.g.
+        :meth:`torchadp.TrackingController.reset`).
+        """
+        self._state().clear()
 
     def estimation_error(self) -> torch.Tensor:
         """``M = P theta_hat - Q`` (eqs. (6), (36)), same shape as the estimate."""
@@ -325,6 +344,15 @@ class ParameterEstimationError(Optimizer):
         super().load_state_dict(state_dict)
         # the gain lives in param_groups; rebuild its checked form from what was loaded
         self._gain = self._checked_gain(self.param_groups[0]["gain"], self.estimate)
+
+
+#: keys of the law's state that cache eigenvalues of ``P`` (not part of the online state)
+EIGENVALUE_KEYS = ("lambda_min", "lambda_max")
+
+
+def _forget_eigenvalues(state):
+    for key in EIGENVALUE_KEYS:
+        state.pop(key, None)
 
 
 def _as(bound, like):
