@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state-bound", type=float, default=d["state_bound"])
     p.add_argument("--weight-bound", type=float, default=d["weight_bound"])
     p.add_argument("--threads", type=_threads, default=d["threads"],
-                   help="intra-op threads: 'auto' (one below 64 runs, torch's default above) "
+                   help="intra-op threads: 'auto' (one below 2048 runs, torch's default from there) "
                         "or a number")
     p.add_argument("--resume", metavar="PATH", default=None,
                    help="continue from a checkpoint; its settings are used, other flags ignored")

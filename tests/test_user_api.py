@@ -36,7 +36,7 @@ def two_threads():
     torch.set_num_threads(old)
 
 
-@pytest.mark.parametrize("batch,threads,during", [(1, "auto", 1), (64, "auto", 2), (1, 2, 2),
+@pytest.mark.parametrize("batch,threads,during", [(1, "auto", 1), (2048, "auto", 2), (1, 2, 2),
                                                   (1, None, 2), (4, 1, 1)])
 def test_loop_sets_the_thread_count_and_restores_it(two_threads, batch, threads, during):
     spy = ThreadSpy()

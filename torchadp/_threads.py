@@ -6,10 +6,11 @@ from contextlib import contextmanager
 
 import torch
 
-#: below this batch size one thread is fastest: a step is a few hundred tiny
-#: operations, and waking a second thread costs more than it saves (on a
-#: loaded machine, many times more; see the README's speed section)
-SMALL_BATCH = 64
+#: below this batch size one thread is as fast as more: a step is a few hundred
+#: small operations (measured on 2 cores: the same us/step on 1 and 2 threads
+#: from 1 to 1024 runs, 2 threads 20% faster at 4096), and on a loaded machine
+#: torch's default threads made small runs many times slower
+SMALL_BATCH = 2048
 
 
 def choose(threads, batch_size: int) -> int | None:

@@ -337,10 +337,10 @@ class OnlineLoop:
         rebuild the loop).
     threads : 'auto', int or None, default 'auto'
         Intra-op threads while :meth:`run` runs (the previous count is put
-        back after). ``'auto'``: one thread below 64 runs, where a step is a
-        few hundred tiny operations and a second thread only adds overhead
-        (many times over on a loaded machine); torch's own setting from 64
-        runs on. An integer: that many. None: torch's setting, untouched.
+        back after). ``'auto'``: one thread below 2048 runs, where a step is a
+        few hundred small operations and a second thread gains nothing (on a
+        loaded machine it costs many times over); torch's own setting from
+        2048 runs on. An integer: that many. None: torch's setting, untouched.
     carry_over : bool, default False
         The loop starts from the modules' and laws' current state. When they
         come from an earlier run (a law holding ``P``, ``Q``, or ``C_hat``,
