@@ -12,7 +12,7 @@ import torch
 import torchadp as ta
 from experiments import na2014 as experiment
 from models import na2014
-from problems import C_TRUE, linear_plant, linear_setup, paper_setup, zero_reference
+from problems import C_TRUE, paper_setup
 from torchadp.bases import Custom
 from test_reliability import FaultyPlant, loop_for, step_call
 

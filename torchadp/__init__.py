@@ -9,9 +9,10 @@ from . import bases, metrics, optim
 from ._validation import positive_float
 from .critic import Critic
 from .identifier import Identifier
+from .checkpoint import save_atomic
+from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, MemoryLogger, NullLogger, TensorBoardLogger
-from .loop import (Divergence, ExcitationWarning, ExcitationWatch, FaultGuard, OnlineLoop,
-                   Trajectory, rk4_step, save_atomic, simulate)
+from .loop import OnlineLoop, Trajectory, rk4_step, simulate
 from .optim import ParameterEstimationError
 from .signals import HeldUniformNoise
 from .tracking import ControlSample, TrackingController

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -14,6 +13,9 @@ import torch
 
 from . import _threads
 from . import _validation as check
+from .charts import _charts, _metrics, _truth_metrics
+from .checkpoint import save_atomic
+from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
 from .optim import ParameterEstimationError
 from .optim.pee import EIGENVALUE_KEYS
@@ -65,53 +67,6 @@ def rk4_step(dynamics, x, u, dt):
             .add_(k4, alpha=dt / 6))
 
 
-def _entries(tag, values) -> dict:
-    """``{tag/i: v}`` for a list, ``{tag/i_j: v}`` for a list of lists."""
-    out = {}
-    for i, row in enumerate(values):
-        if isinstance(row, list):
-            out.update({f"{tag}/{i}_{j}": v for j, v in enumerate(row)})
-        else:
-            out[f"{tag}/{i}"] = row
-    return out
-
-
-def _metrics(b, prefix, x, xd, u, C_hat, W_hat, ex1, ex2):
-    """Scalars of run ``b`` for the logger (one host transfer per tensor)."""
-    out = {**_entries(f"{prefix}C_hat", C_hat[b].tolist()),
-           **_entries(f"{prefix}W_hat", W_hat[b].tolist())}
-    for name, sig in (("x", x), ("xd", xd), ("e", x - xd), ("u", u)):
-        out.update({f"{prefix}signals/{name}{i}": v for i, v in enumerate(sig[b].tolist())})
-    out[f"{prefix}excitation/lambda_min_P1"] = float(ex1[b])
-    out[f"{prefix}excitation/lambda_min_P2"] = float(ex2[b])
-    return out
-
-
-def _truth_metrics(prefix, truth):
-    out = {}
-    if "C" in truth:
-        out.update(_entries(f"{prefix}C_true", truth["C"].tolist()))
-    if "W" in truth:
-        out.update(_entries(f"{prefix}W_star", truth["W"].tolist()))
-    return out
-
-
-def _charts(prefix, p, n, l, truth):
-    charts = {}
-    for i in range(p):
-        for j in range(n):
-            tags = [f"{prefix}C_hat/{i}_{j}"] + ([f"{prefix}C_true/{i}_{j}"] if "C" in truth else [])
-            charts[f"{prefix}identifier C[{i},{j}]"] = tags
-    for i in range(l):
-        tags = [f"{prefix}W_hat/{i}"] + ([f"{prefix}W_star/{i}"] if "W" in truth else [])
-        charts[f"{prefix}critic W[{i}]"] = tags
-    for i in range(n):
-        charts[f"{prefix}tracking x{i}"] = [f"{prefix}signals/x{i}", f"{prefix}signals/xd{i}"]
-    charts[f"{prefix}excitation"] = [f"{prefix}excitation/lambda_min_P1",
-                                     f"{prefix}excitation/lambda_min_P2"]
-    return charts
-
-
 def _reference_on(reference, regressor, ts, B, n, dtype, device):
     """``xd``, ``xd'`` and ``f(xd)`` on the time grid ``ts``, each ``(K, B, .)``.
 
@@ -134,121 +89,6 @@ def _reference_on(reference, regressor, ts, B, n, dtype, device):
     f_xd = regressor(xd.to(dtype).reshape(-1, n)).reshape(*xd.shape[:-1], -1)
     return tuple(r.to(dtype).unsqueeze(1).expand(K, B, r.shape[-1]) if r.ndim == 2
                  else r.to(dtype) for r in (xd, xd_dot, f_xd))
-
-
-@dataclass(frozen=True)
-class FaultGuard:
-    """What counts as a fault during a run, and what to do about one.
-
-    Every step, the measurement, the plant state and the control must be
-    finite with ``|entry| <= state_bound``, and ``C_hat``, ``W_hat`` finite
-    with ``|entry| <= weight_bound``.
-
-    Parameters
-    ----------
-    state_bound, weight_bound : float
-        Bounds on the entries (> 0).
-    on_fault : {'raise', 'mask'}
-        ``'raise'``: write a checkpoint of the last good state (if the loop has
-        a checkpoint path), flush the logger and raise :class:`Divergence`.
-        ``'mask'``: freeze the faulty run at its last good state, report it
-        (a warning, a logger event, ``Trajectory.extra['masked']``) and go on
-        with the others; raise only when every run is masked.
-    """
-
-    state_bound: float = 1e6
-    weight_bound: float = 1e6
-    on_fault: str = "raise"
-
-    def __post_init__(self):
-        check.positive_float("state_bound", self.state_bound)
-        check.positive_float("weight_bound", self.weight_bound)
-        if self.on_fault not in ("raise", "mask"):
-            raise ValueError(f"on_fault must be 'raise' or 'mask', got {self.on_fault!r}")
-
-
-@dataclass(frozen=True)
-class ExcitationWatch:
-    """Report loss of excitation: ``P`` near singular for more than ``window`` s.
-
-    Checked at every recorded sample, for the identifier's ``P1`` and the
-    critic's ``P2`` (Remark 3, Lemma 3); each episode gives one
-    :class:`ExcitationWarning` and one logger event. With ``relative=True``
-    (the default) the measure is ``lambda_min(P)`` divided by the largest
-    ``lambda_max(P)`` seen so far in the run: it does not depend on the size
-    of the regressor, so one threshold means the same on every plant, and it
-    falls both when ``P`` becomes ill-conditioned and when the data stop
-    (``P`` then decays at the rate ``ell``). With ``relative=False`` it is
-    ``lambda_min(P)`` itself. A report says that the law has stopped correcting the estimate
-    along its least excited direction: an estimate that had already converged
-    stays where it is (and the report can be ignored), one that had not stays
-    wrong until excitation returns (probing, a richer reference).
-    """
-
-    threshold: float = 1e-9
-    window: float = 1.0
-    relative: bool = True
-
-    def __post_init__(self):
-        check.positive_float("threshold", self.threshold)
-        check.positive_float("window", self.window)
-        if not isinstance(self.relative, bool):
-            raise ValueError(f"relative must be True or False, got {self.relative!r}")
-
-
-class ExcitationWarning(UserWarning):
-    """An estimator has lost persistent excitation."""
-
-
-class Divergence(RuntimeError):
-    """A run produced a non-finite or out-of-bound signal.
-
-    Attributes: ``step``, ``time``, ``run`` (batch index), ``signal``,
-    ``checkpoint`` (the path written, or None) and ``trajectory``: the
-    :class:`Trajectory` recorded up to the last good step (no samples when
-    the very first one failed).
-    """
-
-    def __init__(self, message, step, time, run, signal, checkpoint, trajectory=None):
-        super().__init__(message)
-        self.step, self.time, self.run, self.signal, self.checkpoint = (
-            step, time, run, signal, checkpoint)
-        self.trajectory = trajectory
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def save_atomic(obj, path) -> Path:
-    """``torch.save`` to ``path`` through a temporary file and a rename.
-
-    A crash while saving leaves the previous file at ``path`` whole; the
-    temporary file such a crash leaves behind is removed by the next save.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    for stale in path.parent.glob(f".{path.name}.*.tmp"):
-        pid = stale.name[len(path.name) + 2:-len(".tmp")]
-        if pid.isdigit() and not _pid_alive(int(pid)):
-            stale.unlink(missing_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
 
 
 _SIGNALS = ("state", "measurement", "control", "C_hat", "W_hat")

@@ -1,0 +1,50 @@
+"""What the online loop sends to a logger: scalar tags per run and the charts that group them."""
+
+from __future__ import annotations
+
+
+def _entries(tag, values) -> dict:
+    """``{tag/i: v}`` for a list, ``{tag/i_j: v}`` for a list of lists."""
+    out = {}
+    for i, row in enumerate(values):
+        if isinstance(row, list):
+            out.update({f"{tag}/{i}_{j}": v for j, v in enumerate(row)})
+        else:
+            out[f"{tag}/{i}"] = row
+    return out
+
+
+def _metrics(b, prefix, x, xd, u, C_hat, W_hat, ex1, ex2):
+    """Scalars of run ``b`` for the logger (one host transfer per tensor)."""
+    out = {**_entries(f"{prefix}C_hat", C_hat[b].tolist()),
+           **_entries(f"{prefix}W_hat", W_hat[b].tolist())}
+    for name, sig in (("x", x), ("xd", xd), ("e", x - xd), ("u", u)):
+        out.update({f"{prefix}signals/{name}{i}": v for i, v in enumerate(sig[b].tolist())})
+    out[f"{prefix}excitation/lambda_min_P1"] = float(ex1[b])
+    out[f"{prefix}excitation/lambda_min_P2"] = float(ex2[b])
+    return out
+
+
+def _truth_metrics(prefix, truth):
+    out = {}
+    if "C" in truth:
+        out.update(_entries(f"{prefix}C_true", truth["C"].tolist()))
+    if "W" in truth:
+        out.update(_entries(f"{prefix}W_star", truth["W"].tolist()))
+    return out
+
+
+def _charts(prefix, p, n, l, truth):
+    charts = {}
+    for i in range(p):
+        for j in range(n):
+            tags = [f"{prefix}C_hat/{i}_{j}"] + ([f"{prefix}C_true/{i}_{j}"] if "C" in truth else [])
+            charts[f"{prefix}identifier C[{i},{j}]"] = tags
+    for i in range(l):
+        tags = [f"{prefix}W_hat/{i}"] + ([f"{prefix}W_star/{i}"] if "W" in truth else [])
+        charts[f"{prefix}critic W[{i}]"] = tags
+    for i in range(n):
+        charts[f"{prefix}tracking x{i}"] = [f"{prefix}signals/x{i}", f"{prefix}signals/xd{i}"]
+    charts[f"{prefix}excitation"] = [f"{prefix}excitation/lambda_min_P1",
+                                     f"{prefix}excitation/lambda_min_P2"]
+    return charts
