@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from . import _validation as check
 from .bases import Basis
@@ -78,11 +79,16 @@ class Critic(nn.Module):
         """``V_hat(e) = W_hat^T Phi(e)``, shape ``(B,)`` (eq. (27))."""
         return (self.basis(e) * self.W_hat).sum(-1)
 
-    def control(self, e: torch.Tensor, grad_phi: torch.Tensor | None = None) -> torch.Tensor:
-        """``ue = -1/2 R^-1 B^T grad Phi(e)^T W_hat``, shape ``(B, m)`` (eq. (28))."""
+    def control(self, e: torch.Tensor, grad_phi: torch.Tensor | None = None,
+                W_hat: torch.Tensor | None = None) -> torch.Tensor:
+        """``ue = -1/2 R^-1 B^T grad Phi(e)^T W_hat``, shape ``(B, m)`` (eq. (28)).
+
+        ``W_hat`` defaults to the module's own weights.
+        """
         grad_phi = self.basis.jacobian(e) if grad_phi is None else grad_phi
-        dV = (self.W_hat.unsqueeze(1) @ grad_phi).squeeze(1)  # (B, n): dV/de
-        return -dV @ self.G.mT
+        W_hat = self.W_hat if W_hat is None else W_hat
+        dV = (W_hat.unsqueeze(1) @ grad_phi).squeeze(1)  # (B, n): dV/de
+        return -F.linear(dV, self.G)
 
     def hjb_regression(self, e, e_dot, ue, grad_phi=None):
         """Sample ``(Xi, -Theta)`` of the HJB relation (33), shapes ``(B, l)`` and ``(B,)``."""

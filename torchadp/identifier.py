@@ -6,6 +6,7 @@ import math
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from . import _validation as check
 from .bases import Basis
@@ -119,25 +120,48 @@ class Identifier(nn.Module):
         for name in ("x_f", "dx_f", "u_f", "f_f"):
             getattr(self, name).zero_()
 
-    @torch.no_grad()
-    def update(self, x: torch.Tensor, u_held: torch.Tensor, dt: float) -> None:
-        """Advance the filters (4) to the new sample ``x``; ``u_held`` was applied since the last."""
+    def filters(self) -> tuple[torch.Tensor, ...]:
+        """The filter state, in the order of :attr:`STATE`."""
+        return tuple(getattr(self, name) for name in self.STATE)
+
+    def filter_step(self, filters: tuple, x: torch.Tensor, u_held: torch.Tensor,
+                    dt: float) -> tuple[torch.Tensor, ...]:
+        """The filters (4) at the new sample ``x``, as a pure function of ``filters``.
+
+        ``filters`` and the result are in the order of :attr:`STATE`;
+        ``u_held`` was applied since the last sample.
+        """
+        x0, f0, x_f, dx_f, u_f, f_f = filters
         decay = math.exp(-dt / self.k)
         gain = -math.expm1(-dt / self.k)  # 1 - decay, exact for a held input
         f_x = self.regressor(x)
-        self.x_f.mul_(decay).add_(self.x + x, alpha=0.5 * gain)
-        self.f_f.mul_(decay).add_(self.f_x + f_x, alpha=0.5 * gain)
-        self.dx_f.mul_(decay).add_(x - self.x, alpha=gain / dt)
-        self.u_f.mul_(decay).add_(u_held, alpha=gain)
-        self.x.copy_(x)
-        self.f_x.copy_(f_x)
+        return (x, f_x, x_f * decay + (x0 + x) * (0.5 * gain),
+                dx_f * decay + (x - x0) * (gain / dt), u_f * decay + u_held * gain,
+                f_f * decay + (f0 + f_x) * (0.5 * gain))
 
-    def regression(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The current sample ``(phi, y) = (f_f, x_f' - A x_f - B u_f)`` of eq. (11)."""
-        dx_f = self.dx_f if self.filter_start == "sample" else (self.x - self.x_f) / self.k
-        return self.f_f, dx_f - self.x_f @ self.A.mT - self.u_f @ self.B.mT
+    @torch.no_grad()
+    def update(self, x: torch.Tensor, u_held: torch.Tensor, dt: float) -> None:
+        """Advance the filters (4) to the new sample ``x``; ``u_held`` was applied since the last."""
+        torch._foreach_copy_(list(self.filters()),
+                             list(self.filter_step(self.filters(), x, u_held, dt)))
 
-    def drift(self, x: torch.Tensor, f_x: torch.Tensor | None = None) -> torch.Tensor:
-        """The identified drift ``A x + C_hat^T f(x)``, shape ``(B, n)``."""
+    def regression(self, filters: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The sample ``(phi, y) = (f_f, x_f' - A x_f - B u_f)`` of eq. (11).
+
+        Of the current filters, or of ``filters`` (in the order of :attr:`STATE`).
+        """
+        x, _, x_f, dx_f, u_f, f_f = self.filters() if filters is None else filters
+        if self.filter_start == "zero":
+            dx_f = (x - x_f) / self.k
+        # linear(z, M) = z M^T without a transposed view (a compiled loop's inputs may not alias)
+        return f_f, dx_f - F.linear(x_f, self.A) - F.linear(u_f, self.B)
+
+    def drift(self, x: torch.Tensor, f_x: torch.Tensor | None = None,
+              C_hat: torch.Tensor | None = None) -> torch.Tensor:
+        """The identified drift ``A x + C_hat^T f(x)``, shape ``(B, n)``.
+
+        ``C_hat`` defaults to the module's own estimate.
+        """
         f_x = self.regressor(x) if f_x is None else f_x
-        return x @ self.A.mT + (f_x.unsqueeze(1) @ self.C_hat).squeeze(1)
+        C_hat = self.C_hat if C_hat is None else C_hat
+        return F.linear(x, self.A) + (f_x.unsqueeze(1) @ C_hat).squeeze(1)

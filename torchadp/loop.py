@@ -19,6 +19,7 @@ from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
 from .optim import ParameterEstimationError
 from .optim.pee import EIGENVALUE_KEYS
+from .step import OnlineStep, compiled_chunk, rk4_step  # noqa: F401  (re-exported)
 from .tracking import TrackingController
 
 
@@ -57,16 +58,6 @@ class Trajectory:
         return Trajectory(**cut, steps=self.steps, wall_s=self.wall_s, extra=dict(self.extra))
 
 
-def rk4_step(dynamics, x, u, dt):
-    """One classical Runge-Kutta step of ``x' = dynamics(x, u)`` with ``u`` held."""
-    k1 = dynamics(x, u)
-    k2 = dynamics(torch.add(x, k1, alpha=0.5 * dt), u)
-    k3 = dynamics(torch.add(x, k2, alpha=0.5 * dt), u)
-    k4 = dynamics(torch.add(x, k3, alpha=dt), u)
-    return (torch.add(x, k1, alpha=dt / 6).add_(k2, alpha=dt / 3).add_(k3, alpha=dt / 3)
-            .add_(k4, alpha=dt / 6))
-
-
 def _reference_on(reference, regressor, ts, B, n, dtype, device):
     """``xd``, ``xd'`` and ``f(xd)`` on the time grid ``ts``, each ``(K, B, .)``.
 
@@ -92,6 +83,36 @@ def _reference_on(reference, regressor, ts, B, n, dtype, device):
 
 
 _SIGNALS = ("state", "measurement", "control", "C_hat", "W_hat")
+
+
+#: the compiled chunk writes its solves out elementwise: for p, l up to this
+COMPILE_MAX_FEATURES = 16
+#: with compile='auto', runs shorter than this stay eager (a compile, even from
+#: the disk cache, costs seconds; an eager step about 0.7 ms)
+COMPILE_MIN_STEPS = 10_000
+#: a chunk's records (every sample of it) are kept under this many numbers
+_CHUNK_RECORD_NUMBERS = 4_000_000
+
+
+def _wants_compile(compile, steps, p, l) -> bool:
+    if compile not in (True, False, "auto"):
+        raise ValueError(f"compile must be True, False or 'auto', got {compile!r}")
+    small = max(p, l) <= COMPILE_MAX_FEATURES
+    if compile is True and not small:
+        raise ValueError(f"compile=True needs at most {COMPILE_MAX_FEATURES} regressor and "
+                         f"critic features, got p = {p}, l = {l}")
+    return compile is True or (compile == "auto" and small and steps >= COMPILE_MIN_STEPS)
+
+
+def _chunk_steps(chunk_steps, B, ident, critic, record_every) -> int:
+    if chunk_steps is not None:
+        if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
+            raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
+        return chunk_steps
+    n, m, p, l = ident.n, ident.m, ident.p, critic.l
+    per_sample = B * (3 * n + m + p * n + l + p * p + l * l + 2)
+    steps = max(1, min(1000, _CHUNK_RECORD_NUMBERS // per_sample))
+    return max(record_every, steps // record_every * record_every)
 
 
 def _warn_on_carry_over(ident, critic, identifier_law, critic_law):
@@ -161,10 +182,20 @@ class OnlineLoop:
         Steps between the samples kept in the returned :class:`Trajectory`.
     truth : dict, optional
         ``{'C': (p, n), 'W': (l,)}`` true values, logged beside the estimates.
-    compile : bool, default False
-        Run each step through :func:`torch.compile` (one graph per step). The
-        first step compiles (tens of seconds on a small CPU, cached on disk
-        after); it pays off for long horizons.
+    compile : bool or 'auto', default False
+        ``True``: run the steps in compiled chunks of ``chunk_steps`` samples,
+        each one graph (:func:`torchadp.step.compiled_chunk`), with the
+        recording, logging, excitation watch and checkpoints between chunks.
+        The fault guard's flags are computed inside the chunk; on a fault the
+        chunk is replayed eagerly from its start, so the fault is reported at
+        its exact step. The first chunk compiles (about 15 s on a small CPU the
+        first time; inductor's disk cache serves later processes). Needs
+        ``p``, ``l`` at most :data:`COMPILE_MAX_FEATURES` (the chunk's solves
+        are written out). ``'auto'``: compiled for runs of at least
+        :data:`COMPILE_MIN_STEPS` steps where that is possible, else eager.
+    chunk_steps : int, optional
+        Samples per compiled chunk; default: up to 1000, fewer for large
+        batches, so a chunk's records stay under about 32 MB.
     guard : FaultGuard or None, default FaultGuard()
         Fault checks every step; None turns them off.
     excitation_watch : ExcitationWatch or None, default ExcitationWatch()
@@ -195,7 +226,8 @@ class OnlineLoop:
                  reference: Callable, *, measurement_noise: Callable | None = None,
                  probing: Callable | None = None, critic_gate: float | None = None,
                  logger: Logger | None = None, log_every: int = 100, log_runs=(0,),
-                 record_every: int = 10, truth: dict | None = None, compile: bool = False,
+                 record_every: int = 10, truth: dict | None = None, compile=False,
+                 chunk_steps: int | None = None,
                  guard: FaultGuard | None = FaultGuard(),
                  excitation_watch: ExcitationWatch | None = ExcitationWatch(),
                  checkpoint_path=None, checkpoint_every: float | None = None,
@@ -240,7 +272,7 @@ class OnlineLoop:
                              f"{device}; move one of them")
         self.x = check.batched("x0", x0, B, (n,), dtype=dtype, device=device)
         self.u = None
-        self.plant, self.controller, self.metadata = plant, controller, dict(metadata or {})
+        self.controller, self.metadata = controller, dict(metadata or {})
         self.identifier_law, self.critic_law = identifier_law, critic_law
         self.measurement_noise, self.probing = measurement_noise, probing
         self.critic_gate, self.guard, self.watch = critic_gate, guard, excitation_watch
@@ -289,50 +321,51 @@ class OnlineLoop:
                          **{f"identifier.{k}": getattr(ident, k) for k in ident.STATE}}
         self._good_copies = {k: v.clone() for k, v in self._inplace.items()}
         self._good, self._good_step = None, -1
-        self._started, self._critic_learning = None, None
+        self._started, self._learning = None, None
         bounds = []
         for name, width in zip(_SIGNALS, (n, n, m, p * n, l)):
             bound = guard.weight_bound if guard and name in ("C_hat", "W_hat") else (
                 guard.state_bound if guard else math.inf)
             bounds += [bound] * width
         self._bounds = torch.tensor(bounds, dtype=dtype, device=device)
-        self._compiled = bool(compile)
-        self._advance = torch.compile(self._advance_eager, dynamic=False) if compile \
-            else self._advance_eager
+        self._step = OnlineStep(plant, controller, identifier_law, critic_law, dt, critic_gate,
+                                bounds=self._bounds if guard is not None else None)
+        self._chunk_steps = self._chunk = self._chunk_step = None
+        if _wants_compile(compile, N, ident.p, critic.l):
+            self._chunk_steps = _chunk_steps(chunk_steps, B, ident, critic, record_every)
+            self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
+                                          critic_gate, bounds=self._step.bounds, unrolled=True)
+            self._chunk = compiled_chunk(self._chunk_step, ident.p, device)
+        self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
+
+    @property
+    def plant(self) -> Callable:
+        """The true dynamics the loop integrates (may be swapped between runs)."""
+        return self._step.plant
+
+    @plant.setter
+    def plant(self, dynamics: Callable):
+        for step in (self._step, self._chunk_step):
+            if step is not None:
+                step.plant = dynamics
 
     # -- one sample ----------------------------------------------------------
-    def _learn_critic(self, cs):
-        law, dt = self.critic_law, self.dt
-        if law is None:
-            return
-        if self.critic_gate is None:
-            law.step(cs.xi, cs.target, dt)
-            return
-        learning = self._critic_learning = self.identifier_law.error_bound_below(self.critic_gate)
-        law.step(cs.xi, cs.target, dt, update=learning)
-        # data seen through a wrong model must not stay in P2, Q2
-        law.restart(~learning)
-
-    def _learn(self, xm, u_prev, ref, feedforward, first=False):
-        """One sample: filters (4) and law (7), control (29), critic law (38)."""
-        ident = self.controller.identifier
-        if first:
-            ident.start(xm)
-        else:
-            ident.update(xm, u_prev, self.dt)
+    def _first_sample(self):
+        """Sample 0: the filters start, the laws take their first samples."""
+        ident, dt = self.controller.identifier, self.dt
+        noise, probe, ref, ff = self._inputs(0)
+        xm = self.x if noise is None else self.x + noise
+        ident.start(xm)
         if self.identifier_law is not None:
-            self.identifier_law.step(*ident.regression(), self.dt)
-        cs = self.controller(xm, ref[0], ref[1], f_x=ident.f_x, f_xd=ref[2],
-                             feedforward=feedforward)
-        self._learn_critic(cs)
-        return cs
-
-    def _advance_eager(self, x, u, noise, probe, ref, feedforward):
-        """Plant over one hold interval, then the next sample."""
-        x = rk4_step(self.plant, x, u, self.dt)
-        xm = x if noise is None else x + noise
-        cs = self._learn(xm, u, ref, feedforward)
-        return x, xm, (cs.u if probe is None else cs.u + probe)
+            self.identifier_law.step(*ident.regression(), dt)
+        cs = self.controller(xm, ref[0], ref[1], f_x=ident.f_x, f_xd=ref[2], feedforward=ff)
+        if self.critic_law is not None:
+            self.critic_law.step(cs.xi, cs.target, dt)
+            if self.critic_gate is not None:
+                self._learning = self.identifier_law.error_bound_below(self.critic_gate)
+                self.critic_law.restart(~self._learning)
+        self.u = cs.u if probe is None else cs.u + probe
+        return xm
 
     def _inputs(self, i):
         t = i * self.dt
@@ -340,6 +373,25 @@ class OnlineLoop:
         probe = None if self.probing is None else self.probing(t)
         return (noise, probe, tuple(r[i] for r in self.ref),
                 tuple(r[i] for r in self.feedforward))
+
+    def _chunk_inputs(self, first, count):
+        """The inputs of samples ``first .. first + count - 1``, padded to a whole chunk."""
+        K = self._chunk_steps
+        steps = torch.arange(first, first + K).clamp(max=self.N)
+        idx = steps.to(self.x.device)
+        inputs = {"ref": tuple(r[idx] for r in self.ref),
+                  "feedforward": tuple(r[idx] for r in self.feedforward),
+                  "active": torch.arange(K, device=self.x.device) < count}
+        ts = steps.to(torch.float64) * self.dt
+        for name, source, width in (("noise", self.measurement_noise, self.controller.identifier.n),
+                                    ("probe", self.probing, self.controller.identifier.m)):
+            if source is None:
+                inputs[name] = self.x.new_zeros(K, self.x.shape[0], width)
+            elif hasattr(source, "on_grid"):
+                inputs[name] = source.on_grid(ts)
+            else:
+                inputs[name] = torch.stack([source(float(t)) for t in ts.tolist()])
+        return inputs
 
     # -- the online state ------------------------------------------------------
     def _live(self) -> dict:
@@ -367,6 +419,7 @@ class OnlineLoop:
     def _put(self, values: dict, rows=None):
         """Write ``values`` back into the online state (only ``rows`` if given)."""
         current = self._live()
+        targets, sources = [], []
         for key, value in values.items():
             if rows is not None:
                 value = torch.where(rows.view(-1, *([1] * (value.ndim - 1))), value,
@@ -374,13 +427,16 @@ class OnlineLoop:
             if key in ("x", "u"):
                 setattr(self, key, value)
             elif key in self._inplace:
-                self._inplace[key].copy_(value)
+                targets.append(self._inplace[key])
+                sources.append(value)
             else:
                 name, k = key.split(".", 1)
                 law = getattr(self, name)
                 law.state[law.estimate][k] = value
                 for cached in EIGENVALUE_KEYS:
                     law.state[law.estimate].pop(cached, None)
+        if targets:
+            torch._foreach_copy_(targets, sources)
 
     def state_dict(self) -> dict:
         """Everything needed to continue this run exactly (see the class docstring)."""
@@ -434,72 +490,107 @@ class OnlineLoop:
         return save_atomic(self.state_dict(), path)
 
     # -- bookkeeping -----------------------------------------------------------
-    def _excitation(self, law):
-        return self.x.new_zeros(self.x.shape[0]) if law is None else law.excitation()
+    def _book(self, steps, x, u, C_hat, W_hat, ranges, learning):
+        """Record, watch and log the samples ``steps`` (a list, ascending).
 
-    def _record(self, i):
-        rec, ident, critic = self.rec, self.controller.identifier, self.controller.critic
-        if i % self.record_every == 0:
-            k = i // self.record_every
-            rec.x[k], rec.xd[k], rec.u[k] = self.x, self.ref[0][i], self.u
-            rec.C_hat[k], rec.W_hat[k] = ident.C_hat, critic.W_hat
-            rec.excitation_identifier[k] = self._excitation(self.identifier_law)
-            rec.excitation_critic[k] = self._excitation(self.critic_law)
-            self._watch_excitation(i, k)
-        if i % self.log_every == 0 and self.log_runs:
-            ex1 = self._excitation(self.identifier_law)
-            ex2 = self._excitation(self.critic_law)
+        ``x``, ``u``, ``C_hat``, ``W_hat`` hold those samples along a leading
+        dimension; ``ranges[name]`` is ``(lambda_min, lambda_max)`` of ``P1`` or
+        ``P2`` there (each ``(R, B)``, or None without that law); ``learning``
+        the gate's mask ``(R, B)`` or None.
+        """
+        rec, every = self.rec, self.record_every
+        zero = x.new_zeros(x.shape[:2])
+        lam = {name: zero if r is None else r[0] for name, r in ranges.items()}
+        rows = [r for r, i in enumerate(steps) if i % every == 0]
+        if rows:
+            ks = [steps[r] // every for r in rows]
+            idx = torch.tensor(rows, device=x.device)
+            ref_idx = torch.tensor([steps[r] for r in rows], device=x.device)
+            rec.x[ks], rec.xd[ks], rec.u[ks] = x[idx], self.ref[0][ref_idx], u[idx]
+            rec.C_hat[ks], rec.W_hat[ks] = C_hat[idx], W_hat[idx]
+            rec.excitation_identifier[ks] = lam["P1"][idx]
+            rec.excitation_critic[ks] = lam["P2"][idx]
+            if self.watch is not None:
+                self._watch_excitation([steps[r] for r in rows], {
+                    name: None if r is None else (r[0][idx], r[1][idx])
+                    for name, r in ranges.items()}, None if learning is None else learning[idx])
+        if not self._logging:
+            return
+        for r, i in enumerate(steps):
+            if i % self.log_every:
+                continue
             metrics = {}
             for b in self.log_runs:
-                metrics.update(_metrics(b, self.prefixes[b], self.x, self.ref[0][i], self.u,
-                                        ident.C_hat, critic.W_hat, ex1, ex2))
+                metrics.update(_metrics(b, self.prefixes[b], x[r], self.ref[0][i], u[r],
+                                        C_hat[r], W_hat[r], lam["P1"][r], lam["P2"][r]))
                 if i == 0:
                     metrics.update(_truth_metrics(self.prefixes[b], self.truth))
             self.logger.log_metrics(metrics, step=i)
 
-    def _watch_excitation(self, i, k):
-        if self.watch is None:
+    def _book_current(self, i):
+        """:meth:`_book` of the current sample ``i`` (the eager loop)."""
+        if i % self.record_every and (not self._logging or i % self.log_every):
             return
-        t = i * self.dt
-        for name, law in (("P1", self.identifier_law), ("P2", self.critic_law)):
-            if law is None:
+        ident, critic = self.controller.identifier, self.controller.critic
+        ranges = {name: None if law is None else tuple(v[None] for v in law.eigenvalue_range())
+                  for name, law in (("P1", self.identifier_law), ("P2", self.critic_law))}
+        self._book([i], self.x[None], self.u[None], ident.C_hat[None], critic.W_hat[None],
+                   ranges, None if self._learning is None else self._learning[None])
+
+    def _watch_excitation(self, steps, ranges, learning):
+        """The excitation watch over the recorded samples ``steps``."""
+        for name, law_range in ranges.items():
+            if law_range is None:
                 continue
-            since, reported, newly = self.low_since[name], self.reported[name], []
-            lam, top = law.eigenvalue_range()
+            lam, top = law_range  # (R, B)
+            since, reported = self.low_since[name], self.reported[name]
             if self.watch.relative:
-                peak = self.excitation_peak[name] = torch.maximum(self.excitation_peak[name], top)
+                peak = torch.cummax(torch.cat([self.excitation_peak[name][None], top]), 0)[0]
+                self.excitation_peak[name] = peak[-1]
+                peak = peak[1:]
                 lam = torch.where(peak > 0, lam / peak.clamp(min=torch.finfo(peak.dtype).tiny),
                                   torch.zeros_like(lam))
             low = lam < self.watch.threshold
-            if name == "P2" and self._critic_learning is not None:
-                low = low & self._critic_learning  # a gated critic is not learning at all
+            if name == "P2" and learning is not None:
+                low = low & learning  # a gated critic is not learning at all
             if not any(v is not None for v in since) and not bool(low.any()):
                 continue  # the common case: nothing low, nothing pending
-            for b, is_low in enumerate(low.tolist()):
-                if not is_low:
-                    since[b], reported[b] = None, False
-                    continue
-                since[b] = t if since[b] is None else since[b]
-                if not reported[b] and t - since[b] >= self.watch.window:
-                    reported[b] = True
-                    newly.append(b)
-            if newly:
-                who, what = (("identifier", "C_hat") if name == "P1" else ("critic", "W_hat"))
-                measure = (f"lambda_min({name}) / (its largest lambda_max so far)"
-                           if self.watch.relative else f"lambda_min({name})")
-                runs = (str(newly) if len(newly) <= 8
-                        else f"{newly[:8]}".rstrip("]") + f", ...] ({len(newly)} runs)")
-                text = (f"loss of excitation: {measure} of the {who} below "
-                        f"{self.watch.threshold:g} for {self.watch.window:g} s or more at "
-                        f"t = {t:.3f} s, runs {runs}. The law no longer corrects {what} along "
-                        f"its least excited direction: if {what} had converged it stays there "
-                        f"and this can be ignored; if not, add excitation (probing, a richer "
-                        f"reference)")
-                warnings.warn(text, ExcitationWarning, stacklevel=4)
-                self.logger.log_event(f"events/loss_of_excitation_{name}", text, step=i)
+            for i, row in zip(steps, low.tolist()):
+                t, newly = i * self.dt, []
+                for b, is_low in enumerate(row):
+                    if not is_low:
+                        since[b], reported[b] = None, False
+                        continue
+                    since[b] = t if since[b] is None else since[b]
+                    if not reported[b] and t - since[b] >= self.watch.window:
+                        reported[b] = True
+                        newly.append(b)
+                if newly:
+                    self._report_excitation(name, i, newly)
 
-    def _faults(self, i, xm) -> dict:
-        """Fault checks on the sample just taken: ``{run: (signal, description)}``."""
+    def _report_excitation(self, name, i, newly):
+        who, what = (("identifier", "C_hat") if name == "P1" else ("critic", "W_hat"))
+        measure = (f"lambda_min({name}) / (its largest lambda_max so far)"
+                   if self.watch.relative else f"lambda_min({name})")
+        runs = (str(newly) if len(newly) <= 8
+                else f"{newly[:8]}".rstrip("]") + f", ...] ({len(newly)} runs)")
+        text = (f"loss of excitation: {measure} of the {who} below "
+                f"{self.watch.threshold:g} for {self.watch.window:g} s or more at "
+                f"t = {i * self.dt:.3f} s, runs {runs}. The law no longer corrects {what} along "
+                f"its least excited direction: if {what} had converged it stays there "
+                f"and this can be ignored; if not, add excitation (probing, a richer "
+                f"reference)")
+        warnings.warn(text, ExcitationWarning, stacklevel=6)
+        self.logger.log_event(f"events/loss_of_excitation_{name}", text, step=i)
+
+    def _faults(self, i, xm, bad) -> dict:
+        """Fault checks on the sample just taken: ``{run: (signal, description)}``.
+
+        ``bad`` is the step's own flag per run (or None): where no run is bad
+        and none is masked, nothing more is computed.
+        """
+        if bad is not None and self._all_alive and not bool(bad.any()):
+            return {}
         ident, critic = self.controller.identifier, self.controller.critic
         B = self.x.shape[0]
         parts = [self.x, xm, self.u, ident.C_hat, critic.W_hat]  # in _SIGNALS order
@@ -567,19 +658,20 @@ class OnlineLoop:
         try:
             # eager: inference_mode has less per-operation overhead than no_grad;
             # compiled graphs measured slower under it at large batches
-            with torch.no_grad() if self._compiled else torch.inference_mode():
+            with torch.no_grad() if self._chunk is not None else torch.inference_mode():
                 if self.step < 0:
-                    noise, probe, ref, ff = self._inputs(0)
-                    xm = self.x if noise is None else self.x + noise
-                    cs = self._learn(xm, None, ref, ff, first=True)
-                    self.u = cs.u if probe is None else cs.u + probe
-                    self._after_step(0, xm)
-                first = self.step + 1
-                for i in range(first, self.N + 1):
-                    self.x, xm, self.u = self._advance(self.x, self.u, *self._inputs(i))
-                    self._after_step(i, xm)
-                    if i == first:  # with compile=True, the compile happens here
+                    self._after_step(0, self._first_sample(), None)
+                i = self.step + 1
+                while i <= self.N:
+                    last = self._chunk_end(i)
+                    if last is None or not self._run_chunk(i, last):
+                        # eager, or replaying a chunk with a fault: the guard finds its step
+                        for j in range(i, (last or i) + 1):
+                            self._eager_step(j)
+                        last = last or i
+                    if "first_step_s" not in self.rec.extra:  # a compile happens here
                         self.rec.extra["first_step_s"] = time.perf_counter() - start
+                    i = last + 1
         except KeyboardInterrupt:
             # the interrupt may land mid-step: save the last complete one
             if self.checkpoint_path is not None and self._good is not None:
@@ -596,6 +688,53 @@ class OnlineLoop:
         self.rec.extra["masked"] = dict(self.masked)
         return self.rec
 
+    def _eager_step(self, i):
+        noise, probe, ref, feedforward = self._inputs(i)
+        new, out = self._step(self._live(), ref, feedforward, noise, probe)
+        self._put(new)
+        self._learning = out["learning"]
+        self._after_step(i, out["xm"], out["bad"])
+
+    def _chunk_end(self, i):
+        """The last sample of the compiled chunk that starts at ``i``; None: go eager."""
+        if self._chunk is None or not self._all_alive:
+            return None
+        K = self._chunk_steps
+        last = min(self.N, (i - 1) // K * K + K)  # chunks aligned to the run, so resuming
+        if self.checkpoint_steps:                 # mid-chunk gives the same arithmetic
+            last = min(last, -(-i // self.checkpoint_steps) * self.checkpoint_steps)
+        return last
+
+    def _run_chunk(self, first, last) -> bool:
+        """Samples ``first .. last`` in one compiled graph; False (nothing changed) on a fault."""
+        count = last - first + 1
+        # the in-place tensors share storage with the modules' own, which the graph
+        # may also read: a graph's inputs must not alias one another
+        state = {k: v.clone() if k in self._inplace else v for k, v in self._live().items()}
+        new, ys = self._chunk(state, self._chunk_inputs(first, count))
+        if "bad" in ys and bool(ys["bad"][:count].any()):
+            return False
+        self._put(new)
+        steps = [i for i in range(first, last + 1) if i % self.record_every == 0
+                 or (self._logging and i % self.log_every == 0)]
+        if "learning" in ys:
+            self._learning = ys["learning"][count - 1]
+        if steps:
+            idx = torch.tensor([i - first for i in steps], device=self.x.device)
+            ranges = {}
+            for name in ("P1", "P2"):
+                ranges[name] = None
+                if name in ys:
+                    ev = torch.linalg.eigvalsh(ys[name][idx]).clamp(min=0)
+                    ranges[name] = (ev[..., 0], ev[..., -1])
+            self._book(steps, ys["x"][idx], ys["u"][idx], ys["C_hat"][idx], ys["W_hat"][idx],
+                       ranges, ys["learning"][idx] if "learning" in ys else None)
+        self.step = last
+        self._keep_good()
+        if self.checkpoint_steps and last % self.checkpoint_steps == 0:
+            self.save_checkpoint()
+        return True
+
     def _leave_inference(self):
         """Swap the tensors made under ``inference_mode`` for ordinary ones.
 
@@ -609,18 +748,18 @@ class OnlineLoop:
         self.excitation_peak = {k: v.clone() for k, v in self.excitation_peak.items()}
         self._keep_good()
 
-    def _after_step(self, i, xm):
+    def _after_step(self, i, xm, bad):
         if self.guard is not None:
             if not self._all_alive:
                 self._put(self._good, rows=~self.alive)  # masked runs stay frozen
-            faults = self._faults(i, xm)
+            faults = self._faults(i, xm, bad)
             if faults:
                 if self.guard.on_fault == "raise" or self._good is None:
                     self._stop(i, faults)
                 self._mask(i, faults)
                 if not self.alive.any():
                     self._stop(i, faults)
-        self._record(i)
+        self._book_current(i)
         self.step = i
         self._keep_good()
         if self.checkpoint_steps and i > 0 and i % self.checkpoint_steps == 0:

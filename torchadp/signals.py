@@ -50,6 +50,14 @@ class HeldUniformNoise:
         self.table = ((2 * draws - 1) * amp).to(device)
         self.zero = torch.zeros(shape, dtype=amp.dtype, device=device)
 
+    def on_grid(self, t: torch.Tensor) -> torch.Tensor:
+        """The noise at each time of ``t (K,)``, shape ``(K, B, size)`` (as :meth:`__call__`)."""
+        t = t.to(torch.float64).cpu()
+        i = torch.floor(t / self.hold + 1e-9).long()
+        off = (t >= self.until - 1e-12) | (i < 0)
+        rows = self.table[i.clamp(0, self.table.shape[0] - 1).to(self.table.device)]
+        return torch.where(off.to(rows.device)[:, None, None], self.zero, rows)
+
     def __call__(self, t: float) -> torch.Tensor:
         """The noise at time ``t``, shape ``(B, size)``."""
         i = math.floor(t / self.hold + 1e-9)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from .critic import Critic
 from .identifier import Identifier
@@ -63,27 +64,30 @@ class TrackingController(nn.Module):
         self.critic.reset()
 
     def steady_state(self, xd: torch.Tensor, xd_dot: torch.Tensor,
-                     f_xd: torch.Tensor | None = None) -> torch.Tensor:
+                     f_xd: torch.Tensor | None = None,
+                     C_hat: torch.Tensor | None = None) -> torch.Tensor:
         """``us = B^+ (xd' - A xd - C_hat^T f(xd))``, shape ``(B, m)`` (eq. (18))."""
-        return (xd_dot - self.identifier.drift(xd, f_xd)) @ self.B_pinv.mT
+        return F.linear(xd_dot - self.identifier.drift(xd, f_xd, C_hat), self.B_pinv)
 
-    def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None) -> ControlSample:
+    def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None, C_hat=None,
+                W_hat=None) -> ControlSample:
         """Control and HJB sample at measured state ``x`` and reference ``xd``, ``xd'``.
 
         ``f_x``, ``f_xd`` are ``f(x)``, ``f(xd)`` if already computed.
         ``feedforward = (xd, xd', f(xd))`` at another time (the middle of the
         coming hold interval, in :func:`~torchadp.simulate`) is used for ``us``
-        instead of the sample's.
+        instead of the sample's. ``C_hat``, ``W_hat`` default to the modules'
+        own estimates (the online loop passes its current ones).
         """
         ident = self.identifier
         f_x = ident.regressor(x) if f_x is None else f_x
         f_xd = ident.regressor(xd) if f_xd is None else f_xd
         e = x - xd
-        us = (self.steady_state(xd, xd_dot, f_xd) if feedforward is None
-              else self.steady_state(*feedforward))
+        us = (self.steady_state(xd, xd_dot, f_xd, C_hat) if feedforward is None
+              else self.steady_state(*feedforward, C_hat))
         grad_phi = self.critic.basis.jacobian(e)
-        ue = self.critic.control(e, grad_phi)
+        ue = self.critic.control(e, grad_phi, W_hat)
         # identified error dynamics (19) with ue applied (eps terms unknown, left out)
-        e_dot = ident.drift(e, f_x - f_xd) + ue @ ident.B.mT
+        e_dot = ident.drift(e, f_x - f_xd, C_hat) + F.linear(ue, ident.B)
         xi, target = self.critic.hjb_regression(e, e_dot, ue, grad_phi)
         return ControlSample(u=us + ue, us=us, ue=ue, e=e, xi=xi, target=target)

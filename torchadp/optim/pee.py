@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -26,7 +27,43 @@ def regressor_filter_step(PQ, products0, products1, decay, c0, c1):
     return torch.add(PQ * decay, products0, alpha=c0).add_(products1, alpha=c1)
 
 
-def law_step(theta, P, Q, gain, dt):
+def solve_unrolled(D, r):
+    """``D^-1 r`` by Gaussian elimination written out row by row, ``D (B, p, p)``, ``r (B, p, q)``.
+
+    No pivoting: for the symmetric positive definite ``D`` of :func:`law_step`
+    none is needed. Made of elementwise operations only, so a compiled loop
+    fuses it (a ``torch.linalg`` call there is a library call per step); the
+    number of operations grows as ``p^2``, so it is for small ``p``.
+    """
+    p = D.shape[-1]
+    rows = list(torch.cat([D, r], dim=-1).unbind(-2))
+    for i in range(p):
+        rows[i] = rows[i] / rows[i][:, i:i + 1]
+        for j in range(p):
+            if j != i:
+                rows[j] = rows[j] - rows[j][:, i:i + 1] * rows[i]
+    return torch.stack(rows, dim=-2)[..., p:]
+
+
+def positive_definite_unrolled(S):
+    """Whether each symmetric ``S (B, p, p)`` is positive definite, ``(B,)`` of bool.
+
+    All pivots of Gaussian elimination without pivoting are positive exactly
+    when ``S`` is (they are the ratios of its leading principal minors); the
+    elementwise counterpart of ``cholesky_ex(S).info == 0`` for a compiled loop.
+    """
+    p = S.shape[-1]
+    rows = list(S.unbind(-2))
+    ok = torch.ones(S.shape[0], dtype=torch.bool, device=S.device)
+    for i in range(p):
+        pivot = rows[i][:, i]
+        ok = ok & (pivot > 0)
+        for j in range(i + 1, p):
+            rows[j] = rows[j] - (rows[j][:, i] / pivot)[:, None] * rows[i]
+    return ok
+
+
+def law_step(theta, P, Q, gain, dt, unrolled=False):
     """One step of the law ``theta' = -Gamma (P theta - Q)``, eqs. (7) and (38).
 
     With ``Gamma = L L^T`` and ``theta = L z`` the law is ``z' = -S z + b``,
@@ -53,6 +90,9 @@ def law_step(theta, P, Q, gain, dt):
         ``Gamma``: a positive scalar, or the lower Cholesky factor ``L`` of a
         symmetric positive definite matrix.
     dt : float
+    unrolled : bool, default False
+        Solve with :func:`solve_unrolled` (for a compiled loop, small ``p``)
+        instead of ``torch.linalg.solve_ex``.
 
     Returns
     -------
@@ -60,7 +100,8 @@ def law_step(theta, P, Q, gain, dt):
     """
     if isinstance(gain, torch.Tensor):
         S = gain.mT @ P @ gain
-        z = torch.linalg.solve_triangular(gain, theta, upper=False)
+        z = (torch.linalg.solve_triangular(gain, theta, upper=False) if not unrolled
+             else solve_unrolled(gain.expand(theta.shape[0], -1, -1), theta))
         b = gain.mT @ Q
     else:
         S, z, b = gain * P, theta, gain * Q
@@ -68,7 +109,8 @@ def law_step(theta, P, Q, gain, dt):
     eye = torch.eye(S.shape[-1], dtype=S.dtype, device=S.device)
     D = torch.baddbmm(torch.add(eye, hS, alpha=2 / 3), hS, hS, alpha=1 / 6)
     r = torch.baddbmm(b, S, z, alpha=-1)
-    step, _ = torch.linalg.solve_ex(D, torch.baddbmm(r, hS, r, alpha=1 / 6))
+    rhs = torch.baddbmm(r, hS, r, alpha=1 / 6)
+    step = solve_unrolled(D, rhs) if unrolled else torch.linalg.solve_ex(D, rhs)[0]
     z = torch.add(z, step, alpha=dt)
     return gain @ z if isinstance(gain, torch.Tensor) else z
 
@@ -237,28 +279,32 @@ class ParameterEstimationError(Optimizer):
         if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt)
                                         and dt > 0):
             raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+        if isinstance(update, torch.Tensor) and update.shape != (phi.shape[0],):
+            raise ValueError(f"update must be a bool or a ({phi.shape[0]},) tensor, "
+                             f"got shape {tuple(update.shape)}")
+        state["PQ"], state["products"], new = self.interval_function(float(dt))(
+            state["PQ"], state["products"], products, self.estimate, update)
+        self.estimate.copy_(new)
+
+    def interval_function(self, dt: float, unrolled: bool = False):
+        """The law over one sample interval as a pure function, this law's settings bound.
+
+        Returns ``f(PQ, products_before, products, theta, update=True) -> (PQ,
+        products, theta)``: ``P``, ``Q`` (packed as ``PQ``) go from the
+        previous sample, whose :func:`sample_products` were
+        ``products_before``, to the new one's ``products``; then the law moves
+        ``theta`` (the estimate's shape) if ``update`` (a bool or a ``(B,)``
+        mask). :meth:`step` applies it to the optimizer's own state; the
+        online loop's compiled chunk calls it directly (``unrolled=True``: see
+        :func:`law_step`). The settings (gain, ``ell``, bounds) are read now.
+        """
         group = self.param_groups[0]
-        key = (group["ell"], float(dt))
+        key = (group["ell"], dt)
         if self._coefficients[0] != key:  # the same dt every step: compute once
             self._coefficients = (key, foh_coefficients(*key))
-        decay, c0, c1 = self._coefficients[1]
-        state["PQ"] = regressor_filter_step(state["PQ"], state["products"], products,
-                                            decay, c0, c1)
-        state["products"] = products
-        P, Q = self.filtered_matrices()
-        mask = update if isinstance(update, torch.Tensor) else None
-        if mask is not None and mask.shape != (phi.shape[0],):
-            raise ValueError(f"update must be a bool or a ({phi.shape[0]},) tensor, "
-                             f"got shape {tuple(mask.shape)}")
-        if mask is None and not update:
-            return
-        theta = self.estimate
-        new = law_step(self._as_matrix(theta), P, Q, self._gain, float(dt)).view_as(theta)
-        if group["lower"] is not None or group["upper"] is not None:
-            new = new.clamp(min=_as(group["lower"], new), max=_as(group["upper"], new))
-        if mask is not None:
-            new = torch.where(mask.view(-1, *([1] * (theta.ndim - 1))), new, theta)
-        theta.copy_(new)
+        return functools.partial(_interval, coefficients=self._coefficients[1], gain=self._gain,
+                                 dt=dt, lower=group["lower"], upper=group["upper"],
+                                 unrolled=unrolled)
 
     @torch.no_grad()
     def restart(self, runs: torch.Tensor | None = None) -> None:
@@ -334,11 +380,20 @@ class ParameterEstimationError(Optimizer):
         this every step.
         """
         P, Q = self.filtered_matrices()
-        M = self._estimation_error(P, Q).flatten(1).norm(dim=1)
-        shifted = P.clone()
-        shifted.diagonal(dim1=-2, dim2=-1).sub_((M / tol)[:, None])
-        _, info = torch.linalg.cholesky_ex(shifted)
-        return info == 0
+        return self.error_bound_below_of(tol, P, Q, self.estimate)
+
+    def error_bound_below_of(self, tol: float, P, Q, theta, unrolled: bool = False):
+        """:meth:`error_bound_below` of given ``P``, ``Q`` and estimate (a pure function).
+
+        ``unrolled=True`` decides with :func:`positive_definite_unrolled`
+        instead of a Cholesky factorisation (for a compiled loop).
+        """
+        M = (P @ _matrix(theta) - Q).flatten(1).norm(dim=1)
+        eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
+        shifted = P - (M / tol)[:, None, None] * eye
+        if unrolled:
+            return positive_definite_unrolled(shifted)
+        return torch.linalg.cholesky_ex(shifted)[1] == 0
 
     def load_state_dict(self, state_dict):
         super().load_state_dict(state_dict)
@@ -346,8 +401,28 @@ class ParameterEstimationError(Optimizer):
         self._gain = self._checked_gain(self.param_groups[0]["gain"], self.estimate)
 
 
+def _matrix(theta):
+    """An estimate as a matrix: ``(B, p)`` becomes ``(B, p, 1)``, ``(B, p, n)`` stays."""
+    return theta.unsqueeze(-1) if theta.ndim == 2 else theta
+
+
 #: keys of the law's state that cache eigenvalues of ``P`` (not part of the online state)
 EIGENVALUE_KEYS = ("lambda_min", "lambda_max")
+
+
+def _interval(PQ, products_before, products, theta, update=True, *, coefficients, gain, dt,
+              lower, upper, unrolled):
+    """See :meth:`ParameterEstimationError.interval_function`."""
+    PQ = regressor_filter_step(PQ, products_before, products, *coefficients)
+    if not isinstance(update, torch.Tensor) and not update:
+        return PQ, products, theta
+    p = PQ.shape[1]
+    new = law_step(_matrix(theta), PQ[..., :p], PQ[..., p:], gain, dt, unrolled).view_as(theta)
+    if lower is not None or upper is not None:
+        new = new.clamp(min=_as(lower, new), max=_as(upper, new))
+    if isinstance(update, torch.Tensor):
+        new = torch.where(update.view(-1, *([1] * (theta.ndim - 1))), new, theta)
+    return PQ, products, new
 
 
 def _forget_eigenvalues(state):

@@ -1,0 +1,171 @@
+"""One sample of the online loop as a pure function, and many of them in one compiled graph.
+
+The online state is a flat ``dict`` of tensors (see :meth:`OnlineStep.keys`):
+the plant state ``x``, the held control ``u``, the identifier's filters
+(``identifier.<name>``), the estimates ``C_hat``, ``W_hat`` and each law's
+``PQ`` and ``products``. :class:`OnlineStep` maps it, with the inputs of one
+sample (reference, feed-forward, noise, probing), to the state one sample later;
+the modules (identifier, critic, controller, laws) supply the pure functions and
+the constants, so the eager loop and the compiled chunk run the same code.
+
+:func:`compiled_chunk` runs ``K`` samples inside one graph
+(``torch._higher_order_ops.scan``; inductor's C++ wrapper turns it into a C++
+loop), returning the state after them and, for every sample, what the loop
+records and the fault flags. ``scan`` is a prototype feature of torch: the
+eager step stays the reference, and the tests hold the two together.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+
+from .optim.pee import sample_products
+
+
+def rk4_step(dynamics, x, u, dt):
+    """One classical Runge-Kutta step of ``x' = dynamics(x, u)`` with ``u`` held."""
+    k1 = dynamics(x, u)
+    k2 = dynamics(torch.add(x, k1, alpha=0.5 * dt), u)
+    k3 = dynamics(torch.add(x, k2, alpha=0.5 * dt), u)
+    k4 = dynamics(torch.add(x, k3, alpha=dt), u)
+    return (torch.add(x, k1, alpha=dt / 6).add_(k2, alpha=dt / 3).add_(k3, alpha=dt / 3)
+            .add_(k4, alpha=dt / 6))
+
+
+class OnlineStep:
+    """The sample ``i - 1 -> i`` of the online loop, a pure function of the online state.
+
+    The plant moves over the hold interval (RK4, control held); the (noisy)
+    measurement updates the identifier's filters (4); the identifier law (7)
+    moves ``C_hat``; the control (29) uses the new ``C_hat`` and the current
+    ``W_hat``; the critic law (38) takes the HJB sample (33) of that control,
+    gated (when ``critic_gate`` is set) by the identifier's online error bound
+    (Remark 3), with ``P2``, ``Q2`` held at zero while the gate is closed.
+
+    Parameters
+    ----------
+    plant, controller, identifier_law, critic_law, dt, critic_gate
+        As for :class:`~torchadp.OnlineLoop`.
+    bounds : Tensor or None
+        Entry bounds of ``[x, measurement, u, C_hat, W_hat]`` flattened per
+        run; None: no fault flags.
+    unrolled : bool
+        Small solves and the gate's definiteness test written out elementwise
+        (for a compiled graph) instead of ``torch.linalg`` calls.
+    """
+
+    def __init__(self, plant, controller, identifier_law, critic_law, dt, critic_gate=None,
+                 bounds=None, unrolled=False):
+        self.plant, self.controller = plant, controller
+        self.identifier_law, self.critic_law = identifier_law, critic_law
+        self.dt, self.critic_gate, self.bounds, self.unrolled = dt, critic_gate, bounds, unrolled
+        self._laws = {name: None if law is None else law.interval_function(dt, unrolled)
+                      for name, law in (("identifier_law", identifier_law),
+                                        ("critic_law", critic_law))}
+
+    @staticmethod
+    def keys(identifier, identifier_law, critic_law) -> list[str]:
+        """The names of the online state's tensors."""
+        keys = ["x", "u", "C_hat", "W_hat"] + [f"identifier.{k}" for k in identifier.STATE]
+        for name, law in (("identifier_law", identifier_law), ("critic_law", critic_law)):
+            if law is not None:
+                keys += [f"{name}.PQ", f"{name}.products"]
+        return keys
+
+    def __call__(self, state: dict, ref, feedforward, noise=None, probe=None):
+        """``(state, out)`` one sample later.
+
+        ``ref`` and ``feedforward`` are ``(xd, xd', f(xd))`` at the new sample
+        and at the middle of the coming hold interval; ``noise (B, n)`` and
+        ``probe (B, m)`` may be None. ``out`` holds the measurement ``xm``, the
+        gate's ``learning`` mask (or None) and the fault flags ``bad`` (or None).
+        """
+        ctrl, dt = self.controller, self.dt
+        ident = ctrl.identifier
+        new = dict(state)
+        x = rk4_step(self.plant, state["x"], state["u"], dt)
+        xm = x if noise is None else x + noise
+        filters = ident.filter_step(tuple(state[f"identifier.{k}"] for k in ident.STATE), xm,
+                                    state["u"], dt)
+        new.update({f"identifier.{k}": v for k, v in zip(ident.STATE, filters)})
+        C_hat = state["C_hat"]
+        if self.identifier_law is not None:
+            phi, y = ident.regression(filters)
+            new["identifier_law.PQ"], new["identifier_law.products"], C_hat = (
+                self._laws["identifier_law"](state["identifier_law.PQ"],
+                                             state["identifier_law.products"],
+                                             sample_products(phi, y), C_hat))
+        W_hat = state["W_hat"]
+        cs = ctrl(xm, *ref[:2], f_x=filters[1], f_xd=ref[2], feedforward=feedforward,
+                  C_hat=C_hat, W_hat=W_hat)
+        learning = None
+        if self.critic_law is not None:
+            update = True
+            if self.critic_gate is not None:
+                p = ident.p
+                PQ1 = new["identifier_law.PQ"]
+                learning = update = self.identifier_law.error_bound_below_of(
+                    self.critic_gate, PQ1[..., :p], PQ1[..., p:], C_hat, unrolled=self.unrolled)
+            PQ2, new["critic_law.products"], W_hat = self._laws["critic_law"](
+                state["critic_law.PQ"], state["critic_law.products"],
+                sample_products(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)
+            if learning is not None:  # data seen through a wrong model must not stay in P2, Q2
+                PQ2 = PQ2 * learning.to(PQ2.dtype)[:, None, None]
+            new["critic_law.PQ"] = PQ2
+        u = cs.u if probe is None else cs.u + probe
+        new.update(x=x, u=u, C_hat=C_hat, W_hat=W_hat)
+        bad = None
+        if self.bounds is not None:
+            B = x.shape[0]
+            z = torch.cat([s.reshape(B, -1) for s in (x, xm, u, C_hat, W_hat)], dim=1)
+            bad = ~(z.abs() <= self.bounds).all(dim=1)  # NaN compares False: counted as bad
+        return new, {"xm": xm, "learning": learning, "bad": bad}
+
+
+#: inductor settings for the chunk: the C++ wrapper makes the scan a C++ loop,
+#: and the raised thresholds let a whole sample fuse into few kernels
+INDUCTOR_OPTIONS = {"cpp_wrapper": True, "max_fusion_size": 4096,
+                    "realize_opcount_threshold": 4096, "realize_reads_threshold": 4096,
+                    "realize_acc_reads_threshold": 4096}
+
+
+def _chunk(step: OnlineStep, p: int, state: dict, inputs: dict):
+    from torch._higher_order_ops.scan import scan
+
+    def body(carry, xs):
+        new, out = step(carry, xs["ref"], xs["feedforward"], xs["noise"], xs["probe"])
+        # samples past the end of the run leave the state as it is
+        new = {k: torch.where(xs["active"], v, carry[k]) for k, v in new.items()}
+        record = {"x": new["x"], "u": new["u"], "C_hat": new["C_hat"], "W_hat": new["W_hat"],
+                  "xm": out["xm"]}
+        for name, law_key, size in (("P1", "identifier_law.PQ", p),
+                                    ("P2", "critic_law.PQ", None)):
+            if law_key in new:
+                PQ = new[law_key]
+                record[name] = PQ[..., :PQ.shape[1] if size is None else size]
+        for key in ("learning", "bad"):
+            if out[key] is not None:
+                record[key] = out[key]
+        # a graph's outputs may not alias one another (each ``where`` above gives a
+        # new tensor; the records are copies)
+        return new, {k: v.clone() for k, v in record.items()}
+
+    return scan(body, state, inputs)
+
+
+def compiled_chunk(step: OnlineStep, p: int, device: torch.device):
+    """``chunk(state, inputs) -> (state, records)`` over the leading dimension of ``inputs``.
+
+    ``inputs`` holds ``ref``, ``feedforward`` (tuples of ``(K, B, .)``),
+    ``noise (K, B, n)``, ``probe (K, B, m)`` and ``active (K,)`` (False for
+    padding samples past the end of the run). ``records`` holds, per sample,
+    ``x``, ``u``, ``C_hat``, ``W_hat``, the measurement ``xm``, ``P1``/``P2``
+    (for the laws there are), ``learning`` (gated critic) and ``bad``.
+    Compiled once per loop; inductor's on-disk cache makes a later process
+    with the same shapes and settings skip the C++ build.
+    """
+    options = INDUCTOR_OPTIONS if device.type == "cpu" else {}
+    return torch.compile(functools.partial(_chunk, step, p), fullgraph=True, dynamic=False,
+                         options=options)
