@@ -125,10 +125,15 @@ class OnlineStep:
 
 
 #: inductor settings for the chunk: the C++ wrapper makes the scan a C++ loop,
-#: and the raised thresholds let a whole sample fuse into few kernels
+#: the raised thresholds let a whole sample fuse into few kernels, and the scan
+#: is marked cacheable so inductor's disk cache serves later processes (torch
+#: leaves graphs with a scan out of that cache by default; the scan's body is a
+#: subgraph of the cached graph, so its key covers the body)
 INDUCTOR_OPTIONS = {"cpp_wrapper": True, "max_fusion_size": 4096,
                     "realize_opcount_threshold": 4096, "realize_reads_threshold": 4096,
-                    "realize_acc_reads_threshold": 4096}
+                    "realize_acc_reads_threshold": 4096,
+                    "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan":
+                                                          "torchadp-1"}}
 
 
 def _chunk(step: OnlineStep, p: int, state: dict, inputs: dict):

@@ -1,0 +1,96 @@
+"""The compiled loop against the eager one: trajectories, faults, resume.
+
+Each distinct shape compiles once (about 15 s on a cold cache, a few seconds
+from inductor's disk cache), so these tests share one setting: the paper's
+experiment, B = 1, chunks of 300 samples (so runs end in a part-filled chunk).
+"""
+
+import pytest
+import torch
+
+import torchadp as ta
+from experiments import na2014 as experiment
+
+CHUNK = 300
+
+
+def _settings(**changes):
+    return {**experiment.DEFAULTS, "scenario": "noise-free", "noise": 0.0, **changes}
+
+
+def _pair(settings, **options):
+    """The same loop run eagerly and compiled."""
+    eager = experiment.build(settings, **options).run()
+    compiled = experiment.build(settings, compile=True, chunk_steps=CHUNK, **options).run()
+    return eager, compiled
+
+
+@pytest.mark.parametrize("scenario,noise,gate", [("noise-free", 0.0, None), ("noise", 0.1, 0.05)])
+def test_compiled_matches_eager_on_both_scenarios(scenario, noise, gate):
+    # 3 s: the identifier's transient, 3 s of noise (held 1 ms); without noise the critic
+    # learns from t = 0 (the paper's way), with noise behind the default gate. (Noise and
+    # learning from t = 0 together amplify rounding: there the two differ by 2e-7 at 3 s.)
+    eager, compiled = _pair(_settings(scenario=scenario, noise=noise, T=3.0, critic_gate=gate))
+    assert compiled.steps == eager.steps == 3000
+    for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
+        torch.testing.assert_close(getattr(compiled, name), getattr(eager, name),
+                                   rtol=0, atol=1e-10, msg=name)
+    if gate is None:
+        assert (eager.W_hat[-1] - eager.W_hat[0]).abs().max() > 0.1  # the critic learnt
+
+
+def test_a_fault_in_a_chunk_is_reported_at_its_exact_step(tmp_path):
+    # C_hat[2, 1] overshoots its true 1.0 to about 1.09 near t = 1 s: out of bound
+    settings = _settings(T=2.0, weight_bound=1.05)
+    errors = {}
+    for compile in (False, True):
+        path = tmp_path / f"{compile}.pt"
+        loop = experiment.build(settings, checkpoint_path=path, compile=compile,
+                                chunk_steps=CHUNK)
+        with pytest.raises(ta.Divergence) as info:
+            loop.run()
+        errors[compile] = (info.value, torch.load(path, weights_only=True))
+    (eager, eager_state), (compiled, compiled_state) = errors[False], errors[True]
+    assert (compiled.step, compiled.run, compiled.signal) == (eager.step, eager.run, eager.signal)
+    assert compiled_state["step"] == eager_state["step"] == eager.step - 1
+    torch.testing.assert_close(compiled_state["x"], eager_state["x"], rtol=0, atol=1e-12)
+    assert compiled.trajectory.x.shape == eager.trajectory.x.shape
+
+
+class _StopAtLog(ta.Logger):
+    """Raises KeyboardInterrupt when the loop logs step ``at`` (between two chunks)."""
+
+    def __init__(self, at):
+        self.at = at
+
+    def log_metrics(self, metrics, step):
+        if step == self.at:
+            raise KeyboardInterrupt
+
+
+def test_compiled_run_interrupted_and_resumed_equals_the_whole_run_bit_for_bit(tmp_path):
+    settings = _settings(scenario="noise", noise=0.1, T=2.0)
+    whole = experiment.build(settings, compile=True, chunk_steps=CHUNK).run()
+    path = tmp_path / "ck.pt"
+    first = experiment.build(settings, logger=_StopAtLog(1100), checkpoint_path=path,
+                             compile=True, chunk_steps=CHUNK)
+    with pytest.raises(KeyboardInterrupt):
+        first.run()
+    state = torch.load(path, weights_only=True)
+    assert state["step"] == 900  # the last whole chunk before the interrupted one
+    second = experiment.build(state["metadata"]["settings"], checkpoint_path=path,
+                              compile=True, chunk_steps=CHUNK)
+    second.load_state_dict(state)
+    resumed = second.run()
+    for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
+        assert torch.equal(getattr(resumed, name), getattr(whole, name)), name
+
+
+def test_compile_settings_are_checked_and_auto_stays_eager_for_short_runs():
+    loop = experiment.build(_settings(T=1.0), compile="auto")
+    assert loop._chunk is None  # 1000 steps: not worth a compile
+    assert experiment.build(_settings(T=10.0), compile="auto")._chunk is not None
+    with pytest.raises(ValueError, match="compile must be True, False or 'auto'"):
+        experiment.build(_settings(T=1.0), compile="yes")
+    with pytest.raises(ValueError, match="chunk_steps must be a positive integer"):
+        experiment.build(_settings(T=1.0), compile=True, chunk_steps=0)
