@@ -2,7 +2,7 @@
 
 Each distinct shape compiles once (about 15 s on a cold cache, a few seconds
 from inductor's disk cache), so these tests share one setting: the paper's
-experiment, B = 1, chunks of 300 samples (so runs end in a part-filled chunk).
+experiment, B = 1, chunks of 400 samples (3000 samples end in a part-filled chunk).
 """
 
 import pytest
@@ -11,7 +11,7 @@ import torch
 import torchadp as ta
 from experiments import na2014 as experiment
 
-CHUNK = 300
+CHUNK = 400
 
 
 def _settings(**changes):
@@ -77,7 +77,7 @@ def test_compiled_run_interrupted_and_resumed_equals_the_whole_run_bit_for_bit(t
     with pytest.raises(KeyboardInterrupt):
         first.run()
     state = torch.load(path, weights_only=True)
-    assert state["step"] == 900  # the last whole chunk before the interrupted one
+    assert state["step"] == 800  # the last whole chunk before the interrupted one
     second = experiment.build(state["metadata"]["settings"], checkpoint_path=path,
                               compile=True, chunk_steps=CHUNK)
     second.load_state_dict(state)

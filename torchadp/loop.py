@@ -336,6 +336,7 @@ class OnlineLoop:
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
             self._chunk = compiled_chunk(self._chunk_step, ident.p, device)
+            self._part_chunk = None  # for chunks that end early, compiled when first needed
         self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
 
     @property
@@ -711,7 +712,16 @@ class OnlineLoop:
         # the in-place tensors share storage with the modules' own, which the graph
         # may also read: a graph's inputs must not alias one another
         state = {k: v.clone() if k in self._inplace else v for k, v in self._live().items()}
-        new, ys = self._chunk(state, self._chunk_inputs(first, count))
+        inputs = self._chunk_inputs(first, count)
+        if count == self._chunk_steps:
+            del inputs["active"]
+            chunk = self._chunk
+        else:
+            if self._part_chunk is None:
+                self._part_chunk = compiled_chunk(self._chunk_step, self.controller.identifier.p,
+                                                  self.x.device, masked=True)
+            chunk = self._part_chunk
+        new, ys = chunk(state, inputs)
         if "bad" in ys and bool(ys["bad"][:count].any()):
             return False
         self._put(new)

@@ -17,7 +17,7 @@ eager step stays the reference, and the tests hold the two together.
 
 from __future__ import annotations
 
-import functools
+import types
 
 import torch
 
@@ -136,13 +136,15 @@ INDUCTOR_OPTIONS = {"cpp_wrapper": True, "max_fusion_size": 4096,
                                                           "torchadp-1"}}
 
 
-def _chunk(step: OnlineStep, p: int, state: dict, inputs: dict):
+def _chunk(step: OnlineStep, p: int, masked: bool, state: dict, inputs: dict):
     from torch._higher_order_ops.scan import scan
 
     def body(carry, xs):
         new, out = step(carry, xs["ref"], xs["feedforward"], xs["noise"], xs["probe"])
-        # samples past the end of the run leave the state as it is
-        new = {k: torch.where(xs["active"], v, carry[k]) for k, v in new.items()}
+        if masked:  # samples past the end of the run leave the state as it is
+            new = {k: torch.where(xs["active"], v, carry[k]) for k, v in new.items()}
+        else:
+            new = {k: v.clone() for k, v in new.items()}
         record = {"x": new["x"], "u": new["u"], "C_hat": new["C_hat"], "W_hat": new["W_hat"],
                   "xm": out["xm"]}
         for name, law_key, size in (("P1", "identifier_law.PQ", p),
@@ -153,24 +155,33 @@ def _chunk(step: OnlineStep, p: int, state: dict, inputs: dict):
         for key in ("learning", "bad"):
             if out[key] is not None:
                 record[key] = out[key]
-        # a graph's outputs may not alias one another (each ``where`` above gives a
-        # new tensor; the records are copies)
+        # a graph's outputs may not alias one another or the inputs: all are copies
         return new, {k: v.clone() for k, v in record.items()}
 
     return scan(body, state, inputs)
 
 
-def compiled_chunk(step: OnlineStep, p: int, device: torch.device):
+def compiled_chunk(step: OnlineStep, p: int, device: torch.device, masked: bool = False):
     """``chunk(state, inputs) -> (state, records)`` over the leading dimension of ``inputs``.
 
     ``inputs`` holds ``ref``, ``feedforward`` (tuples of ``(K, B, .)``),
-    ``noise (K, B, n)``, ``probe (K, B, m)`` and ``active (K,)`` (False for
-    padding samples past the end of the run). ``records`` holds, per sample,
+    ``noise (K, B, n)``, ``probe (K, B, m)`` and, with ``masked=True``,
+    ``active (K,)``: False for padding samples past the end of the run, which
+    leave the state as it is (a chunk that ends early; the unmasked graph,
+    used for whole chunks, saves that selection). ``records`` holds, per sample,
     ``x``, ``u``, ``C_hat``, ``W_hat``, the measurement ``xm``, ``P1``/``P2``
     (for the laws there are), ``learning`` (gated critic) and ``bad``.
     Compiled once per loop; inductor's on-disk cache makes a later process
     with the same shapes and settings skip the C++ build.
     """
     options = INDUCTOR_OPTIONS if device.type == "cpu" else {}
-    return torch.compile(functools.partial(_chunk, step, p), fullgraph=True, dynamic=False,
-                         options=options)
+
+    def chunk(state, inputs):
+        return _chunk(step, p, masked, state, inputs)
+
+    # dynamo keeps compiled graphs per code object: a fresh copy of the code per loop
+    # keeps many loops in one process under its recompile limit, and lets a loop's
+    # graph go with the loop
+    fresh = types.FunctionType(chunk.__code__.replace(), chunk.__globals__, "chunk", None,
+                               chunk.__closure__)
+    return torch.compile(fresh, fullgraph=True, dynamic=False, options=options)

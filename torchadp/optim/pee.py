@@ -45,6 +45,11 @@ def solve_unrolled(D, r):
     return torch.stack(rows, dim=-2)[..., p:]
 
 
+def _product(a, b):
+    """``a @ b`` for small batched matrices, written as a broadcast sum."""
+    return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+
+
 def positive_definite_unrolled(S):
     """Whether each symmetric ``S (B, p, p)`` is positive definite, ``(B,)`` of bool.
 
@@ -107,10 +112,14 @@ def law_step(theta, P, Q, gain, dt, unrolled=False):
         S, z, b = gain * P, theta, gain * Q
     hS = dt * S
     eye = torch.eye(S.shape[-1], dtype=S.dtype, device=S.device)
-    D = torch.baddbmm(torch.add(eye, hS, alpha=2 / 3), hS, hS, alpha=1 / 6)
-    r = torch.baddbmm(b, S, z, alpha=-1)
-    rhs = torch.baddbmm(r, hS, r, alpha=1 / 6)
-    step = solve_unrolled(D, rhs) if unrolled else torch.linalg.solve_ex(D, rhs)[0]
+    if unrolled:  # products as broadcast sums, which a compiled graph fuses with the rest
+        D = eye + hS * (2 / 3) + _product(hS, hS) * (1 / 6)
+        r = b - _product(S, z)
+        step = solve_unrolled(D, r + _product(hS, r) * (1 / 6))
+    else:
+        D = torch.baddbmm(torch.add(eye, hS, alpha=2 / 3), hS, hS, alpha=1 / 6)
+        r = torch.baddbmm(b, S, z, alpha=-1)
+        step = torch.linalg.solve_ex(D, torch.baddbmm(r, hS, r, alpha=1 / 6))[0]
     z = torch.add(z, step, alpha=dt)
     return gain @ z if isinstance(gain, torch.Tensor) else z
 
