@@ -52,7 +52,8 @@ DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[
                 w0=[1.0, 1.0, 1.0], noise_until=4.0, noise_hold=1e-3, seed=0, batch=1,
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
                 checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
-                threads="auto")
+                threads="auto", compile="auto")
+COMPILE = {"auto": "auto", "on": True, "off": False}
 NOISE = {"noise-free": 0.0, "noise": 0.1}
 
 PAPER = {  # what the paper reports (Section V, Figs. 1-6)
@@ -114,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=_threads, default=d["threads"],
                    help="intra-op threads: 'auto' (one below 2048 runs, torch's default from there) "
                         "or a number")
+    p.add_argument("--compile", choices=sorted(COMPILE), default=d["compile"],
+                   help="run the loop in compiled chunks: 'auto' for runs of 10,000 steps or "
+                        "more (a compile takes seconds from the disk cache, about 15 s the first "
+                        "time), 'on', 'off'")
     p.add_argument("--resume", metavar="PATH", default=None,
                    help="continue from a checkpoint; its settings are used, other flags ignored")
     p.add_argument("--out", default=None, help="output folder (default runs/na2014, or the "
@@ -169,7 +174,8 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
     loop_options = dict(measurement_noise=noise, critic_gate=s["critic_gate"], logger=logger,
                         log_every=s["log_every"], record_every=record_every, truth=truth,
                         guard=guard, checkpoint_path=checkpoint_path, checkpoint_every=every,
-                        metadata={"settings": dict(s)}, threads=s.get("threads", "auto"))
+                        metadata={"settings": dict(s)}, threads=s.get("threads", "auto"),
+                        compile=COMPILE[s.get("compile", "off")])
     loop_options.update(options)
     return ta.OnlineLoop(model.dynamics, controller, id_law, critic_law, s["x0"], s["T"], s["dt"],
                          model.reference, **loop_options)

@@ -20,7 +20,7 @@ def _settings(**changes):
 
 def _pair(settings, **options):
     """The same loop run eagerly and compiled."""
-    eager = experiment.build(settings, **options).run()
+    eager = experiment.build(settings, compile=False, **options).run()
     compiled = experiment.build(settings, compile=True, chunk_steps=CHUNK, **options).run()
     return eager, compiled
 
@@ -94,3 +94,20 @@ def test_compile_settings_are_checked_and_auto_stays_eager_for_short_runs():
         experiment.build(_settings(T=1.0), compile="yes")
     with pytest.raises(ValueError, match="chunk_steps must be a positive integer"):
         experiment.build(_settings(T=1.0), compile=True, chunk_steps=0)
+
+
+def test_auto_falls_back_to_eager_when_the_plant_cannot_be_compiled(monkeypatch):
+    from models import na2014
+
+    def branchy(x, u):  # a Python branch on a tensor's value: no whole graph to be had
+        return na2014.dynamics(x, u) * (1.0 if float(x.abs().sum()) >= 0 else -1.0)
+
+    monkeypatch.setattr(ta.loop, "COMPILE_MIN_STEPS", 10)
+    settings = _settings(T=0.05)
+    auto = experiment.build(settings, compile="auto")
+    auto.plant = branchy
+    with pytest.warns(RuntimeWarning, match="could not be compiled.*running eagerly"):
+        tr = auto.run()
+    eager = experiment.build(settings, compile=False)
+    eager.plant = branchy
+    assert torch.equal(tr.x, eager.run().x)

@@ -138,7 +138,9 @@ def _state_tensors(loop):
 
 def test_interrupted_and_resumed_run_equals_the_uninterrupted_one_bit_for_bit(tmp_path):
     """20 s noise run of the experiment, interrupted mid-step at 10 s, resumed from disk."""
-    settings = dict(experiment.DEFAULTS, scenario="noise", noise=0.1, checkpoint_every=5.0)
+    # eager: the plant is called, and interrupted, step by step
+    settings = dict(experiment.DEFAULTS, scenario="noise", noise=0.1, checkpoint_every=5.0,
+                    compile="off")
     whole = experiment.build(settings)
     whole.run()
 
@@ -227,7 +229,7 @@ def test_cli_checkpoints_and_resumes(tmp_path):
 def test_cli_interrupt_saves_and_resume_finishes_the_run(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "experiments.na2014", "--T", "20", "--no-figures", "--out",
-           str(out), "--checkpoint-every", "0.5"]
+           str(out), "--checkpoint-every", "0.5", "--compile", "off"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     deadline = time.time() + 120

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
+from . import _small as small
 from . import _validation as check
 from .bases import Basis
 
@@ -87,12 +87,12 @@ class Critic(nn.Module):
         """
         grad_phi = self.basis.jacobian(e) if grad_phi is None else grad_phi
         W_hat = self.W_hat if W_hat is None else W_hat
-        dV = (W_hat.unsqueeze(1) @ grad_phi).squeeze(1)  # (B, n): dV/de
-        return -F.linear(dV, self.G)
+        dV = small.matmul(W_hat.unsqueeze(1), grad_phi).squeeze(1)  # (B, n): dV/de
+        return -small.linear(dV, self.G)
 
     def hjb_regression(self, e, e_dot, ue, grad_phi=None):
         """Sample ``(Xi, -Theta)`` of the HJB relation (33), shapes ``(B, l)`` and ``(B,)``."""
         grad_phi = self.basis.jacobian(e) if grad_phi is None else grad_phi
-        xi = (grad_phi @ e_dot.unsqueeze(-1)).squeeze(-1)
-        theta = ((e @ self.Q) * e).sum(-1) + ((ue @ self.R) * ue).sum(-1)
+        xi = small.matmul(grad_phi, e_dot.unsqueeze(-1)).squeeze(-1)
+        theta = (small.linear(e, self.Q) * e).sum(-1) + (small.linear(ue, self.R) * ue).sum(-1)
         return xi, -theta

@@ -6,8 +6,8 @@ import math
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
+from . import _small as small
 from . import _validation as check
 from .bases import Basis
 
@@ -153,8 +153,7 @@ class Identifier(nn.Module):
         x, _, x_f, dx_f, u_f, f_f = self.filters() if filters is None else filters
         if self.filter_start == "zero":
             dx_f = (x - x_f) / self.k
-        # linear(z, M) = z M^T without a transposed view (a compiled loop's inputs may not alias)
-        return f_f, dx_f - F.linear(x_f, self.A) - F.linear(u_f, self.B)
+        return f_f, dx_f - small.linear(x_f, self.A) - small.linear(u_f, self.B)
 
     def drift(self, x: torch.Tensor, f_x: torch.Tensor | None = None,
               C_hat: torch.Tensor | None = None) -> torch.Tensor:
@@ -164,4 +163,4 @@ class Identifier(nn.Module):
         """
         f_x = self.regressor(x) if f_x is None else f_x
         C_hat = self.C_hat if C_hat is None else C_hat
-        return F.linear(x, self.A) + (f_x.unsqueeze(1) @ C_hat).squeeze(1)
+        return small.linear(x, self.A) + small.matmul(f_x.unsqueeze(1), C_hat).squeeze(1)

@@ -19,7 +19,7 @@ from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
 from .optim import ParameterEstimationError
 from .optim.pee import EIGENVALUE_KEYS
-from .step import OnlineStep, compiled_chunk, rk4_step  # noqa: F401  (re-exported)
+from .step import OnlineStep, compiled_chunk, rk4_step  # noqa: F401  (rk4_step: re-exported)
 from .tracking import TrackingController
 
 
@@ -104,7 +104,7 @@ def _wants_compile(compile, steps, p, l) -> bool:
     return compile is True or (compile == "auto" and small and steps >= COMPILE_MIN_STEPS)
 
 
-def _chunk_steps(chunk_steps, B, ident, critic, record_every) -> int:
+def _chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps) -> int:
     if chunk_steps is not None:
         if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
             raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
@@ -112,7 +112,12 @@ def _chunk_steps(chunk_steps, B, ident, critic, record_every) -> int:
     n, m, p, l = ident.n, ident.m, ident.p, critic.l
     per_sample = B * (3 * n + m + p * n + l + p * p + l * l + 2)
     steps = max(1, min(1000, _CHUNK_RECORD_NUMBERS // per_sample))
-    return max(record_every, steps // record_every * record_every)
+    steps = max(record_every, steps // record_every * record_every)
+    if checkpoint_steps:  # whole chunks between checkpoints: the faster, unmasked graph
+        fits = [k for k in range(steps, 0, -1)
+                if checkpoint_steps % k == 0 and k % record_every == 0]
+        steps = fits[0] if fits else steps
+    return steps
 
 
 def _warn_on_carry_over(ident, critic, identifier_law, critic_law):
@@ -330,9 +335,11 @@ class OnlineLoop:
         self._bounds = torch.tensor(bounds, dtype=dtype, device=device)
         self._step = OnlineStep(plant, controller, identifier_law, critic_law, dt, critic_gate,
                                 bounds=self._bounds if guard is not None else None)
+        self._compile = compile
         self._chunk_steps = self._chunk = self._chunk_step = None
         if _wants_compile(compile, N, ident.p, critic.l):
-            self._chunk_steps = _chunk_steps(chunk_steps, B, ident, critic, record_every)
+            self._chunk_steps = _chunk_steps(chunk_steps, B, ident, critic, record_every,
+                                             self.checkpoint_steps)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
             self._chunk = compiled_chunk(self._chunk_step, ident.p, device)
@@ -721,7 +728,16 @@ class OnlineLoop:
                 self._part_chunk = compiled_chunk(self._chunk_step, self.controller.identifier.p,
                                                   self.x.device, masked=True)
             chunk = self._part_chunk
-        new, ys = chunk(state, inputs)
+        try:
+            new, ys = chunk(state, inputs)
+        except Exception as err:  # noqa: BLE001  (anything torch.compile may raise)
+            if self._compile != "auto":
+                raise
+            warnings.warn(f"compile='auto': the loop could not be compiled ({type(err).__name__}: "
+                          f"{str(err).splitlines()[0][:200]}); running eagerly", RuntimeWarning,
+                          stacklevel=5)
+            self._chunk = None
+            return False
         if "bad" in ys and bool(ys["bad"][:count].any()):
             return False
         self._put(new)

@@ -125,15 +125,14 @@ class OnlineStep:
 
 
 #: inductor settings for the chunk: the C++ wrapper makes the scan a C++ loop,
-#: the raised thresholds let a whole sample fuse into few kernels, and the scan
-#: is marked cacheable so inductor's disk cache serves later processes (torch
-#: leaves graphs with a scan out of that cache by default; the scan's body is a
-#: subgraph of the cached graph, so its key covers the body)
-INDUCTOR_OPTIONS = {"cpp_wrapper": True, "max_fusion_size": 4096,
-                    "realize_opcount_threshold": 4096, "realize_reads_threshold": 4096,
-                    "realize_acc_reads_threshold": 4096,
+#: and the scan is marked cacheable so inductor's disk cache serves later
+#: processes (torch leaves graphs with a scan out of that cache by default; the
+#: scan's body is a subgraph of the cached graph, so its key covers the body).
+#: Raising the ``realize_*`` thresholds (fewer, larger kernels) gained 5% at one
+#: run and cost 1.8x at 256 runs (values recomputed inside the fused kernels).
+INDUCTOR_OPTIONS = {"cpp_wrapper": True,
                     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan":
-                                                          "torchadp-1"}}
+                                                          "torchadp-2"}}
 
 
 def _chunk(step: OnlineStep, p: int, masked: bool, state: dict, inputs: dict):

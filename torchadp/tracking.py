@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
+from . import _small as small
 from .critic import Critic
 from .identifier import Identifier
 
@@ -67,7 +67,7 @@ class TrackingController(nn.Module):
                      f_xd: torch.Tensor | None = None,
                      C_hat: torch.Tensor | None = None) -> torch.Tensor:
         """``us = B^+ (xd' - A xd - C_hat^T f(xd))``, shape ``(B, m)`` (eq. (18))."""
-        return F.linear(xd_dot - self.identifier.drift(xd, f_xd, C_hat), self.B_pinv)
+        return small.linear(xd_dot - self.identifier.drift(xd, f_xd, C_hat), self.B_pinv)
 
     def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None, C_hat=None,
                 W_hat=None) -> ControlSample:
@@ -88,6 +88,6 @@ class TrackingController(nn.Module):
         grad_phi = self.critic.basis.jacobian(e)
         ue = self.critic.control(e, grad_phi, W_hat)
         # identified error dynamics (19) with ue applied (eps terms unknown, left out)
-        e_dot = ident.drift(e, f_x - f_xd, C_hat) + F.linear(ue, ident.B)
+        e_dot = ident.drift(e, f_x - f_xd, C_hat) + small.linear(ue, ident.B)
         xi, target = self.critic.hjb_regression(e, e_dot, ue, grad_phi)
         return ControlSample(u=us + ue, us=us, ue=ue, e=e, xi=xi, target=target)

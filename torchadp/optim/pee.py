@@ -8,6 +8,7 @@ import math
 import torch
 from torch.optim import Optimizer
 
+from .. import _small as small
 from ..discretize import foh_coefficients
 
 
@@ -43,11 +44,6 @@ def solve_unrolled(D, r):
             if j != i:
                 rows[j] = rows[j] - rows[j][:, i:i + 1] * rows[i]
     return torch.stack(rows, dim=-2)[..., p:]
-
-
-def _product(a, b):
-    """``a @ b`` for small batched matrices, written as a broadcast sum."""
-    return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
 
 
 def positive_definite_unrolled(S):
@@ -113,9 +109,9 @@ def law_step(theta, P, Q, gain, dt, unrolled=False):
     hS = dt * S
     eye = torch.eye(S.shape[-1], dtype=S.dtype, device=S.device)
     if unrolled:  # products as broadcast sums, which a compiled graph fuses with the rest
-        D = eye + hS * (2 / 3) + _product(hS, hS) * (1 / 6)
-        r = b - _product(S, z)
-        step = solve_unrolled(D, r + _product(hS, r) * (1 / 6))
+        D = eye + hS * (2 / 3) + small.matmul(hS, hS) * (1 / 6)
+        r = b - small.matmul(S, z)
+        step = solve_unrolled(D, r + small.matmul(hS, r) * (1 / 6))
     else:
         D = torch.baddbmm(torch.add(eye, hS, alpha=2 / 3), hS, hS, alpha=1 / 6)
         r = torch.baddbmm(b, S, z, alpha=-1)
@@ -397,7 +393,7 @@ class ParameterEstimationError(Optimizer):
         ``unrolled=True`` decides with :func:`positive_definite_unrolled`
         instead of a Cholesky factorisation (for a compiled loop).
         """
-        M = (P @ _matrix(theta) - Q).flatten(1).norm(dim=1)
+        M = (small.matmul(P, _matrix(theta)) - Q).flatten(1).norm(dim=1)
         eye = torch.eye(P.shape[-1], dtype=P.dtype, device=P.device)
         shifted = P - (M / tol)[:, None, None] * eye
         if unrolled:
