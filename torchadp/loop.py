@@ -120,6 +120,11 @@ def _chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps) 
     return steps
 
 
+def _rows(table, idx):
+    """``table[idx]`` of a ``(K, B, .)`` time table, as ``(len(idx), 1, .)`` if shared by all runs."""
+    return table[idx, :1] if table.shape[1] > 1 and table.stride(1) == 0 else table[idx]
+
+
 def _warn_on_carry_over(ident, critic, identifier_law, critic_law):
     carried = [f"{name}'s P, Q" for name, law in (("identifier_law", identifier_law),
                                                   ("critic_law", critic_law))
@@ -193,7 +198,7 @@ class OnlineLoop:
         recording, logging, excitation watch and checkpoints between chunks.
         The fault guard's flags are computed inside the chunk; on a fault the
         chunk is replayed eagerly from its start, so the fault is reported at
-        its exact step. The first chunk compiles (about 15 s on a small CPU the
+        its exact step (once a run is masked, the loop goes on eagerly). The first chunk compiles (about 15 s on a small CPU the
         first time; inductor's disk cache serves later processes). Needs
         ``p``, ``l`` at most :data:`COMPILE_MAX_FEATURES` (the chunk's solves
         are written out). ``'auto'``: compiled for runs of at least
@@ -387,8 +392,9 @@ class OnlineLoop:
         K = self._chunk_steps
         steps = torch.arange(first, first + K).clamp(max=self.N)
         idx = steps.to(self.x.device)
-        inputs = {"ref": tuple(r[idx] for r in self.ref),
-                  "feedforward": tuple(r[idx] for r in self.feedforward),
+        # a reference shared by all runs stays (K, 1, .): the graph broadcasts it
+        inputs = {"ref": tuple(_rows(r, idx) for r in self.ref),
+                  "feedforward": tuple(_rows(r, idx) for r in self.feedforward),
                   "active": torch.arange(K, device=self.x.device) < count}
         ts = steps.to(torch.float64) * self.dt
         for name, source, width in (("noise", self.measurement_noise, self.controller.identifier.n),

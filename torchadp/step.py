@@ -144,8 +144,7 @@ def _chunk(step: OnlineStep, p: int, masked: bool, state: dict, inputs: dict):
             new = {k: torch.where(xs["active"], v, carry[k]) for k, v in new.items()}
         else:
             new = {k: v.clone() for k, v in new.items()}
-        record = {"x": new["x"], "u": new["u"], "C_hat": new["C_hat"], "W_hat": new["W_hat"],
-                  "xm": out["xm"]}
+        record = {"x": new["x"], "u": new["u"], "C_hat": new["C_hat"], "W_hat": new["W_hat"]}
         for name, law_key, size in (("P1", "identifier_law.PQ", p),
                                     ("P2", "critic_law.PQ", None)):
             if law_key in new:
@@ -168,7 +167,7 @@ def compiled_chunk(step: OnlineStep, p: int, device: torch.device, masked: bool 
     ``active (K,)``: False for padding samples past the end of the run, which
     leave the state as it is (a chunk that ends early; the unmasked graph,
     used for whole chunks, saves that selection). ``records`` holds, per sample,
-    ``x``, ``u``, ``C_hat``, ``W_hat``, the measurement ``xm``, ``P1``/``P2``
+    ``x``, ``u``, ``C_hat``, ``W_hat``, ``P1``/``P2``
     (for the laws there are), ``learning`` (gated critic) and ``bad``.
     Compiled once per loop; inductor's on-disk cache makes a later process
     with the same shapes and settings skip the C++ build.
