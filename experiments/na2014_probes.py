@@ -4,6 +4,7 @@
     python -m experiments.na2014_probes noise-identifier       # C_hat while noise is on
     python -m experiments.na2014_probes cost                   # closed-loop cost of fixed critics
     python -m experiments.na2014_probes critic                 # critic law, true model frozen
+    python -m experiments.na2014_probes compiled               # compiled against eager, 20 s
 
 Each prints its figures; none writes files.
 """
@@ -31,6 +32,19 @@ def probe_dt(scenario: str) -> None:
     (C1, W1), (C2, W2) = final
     print(f"{scenario}, T = {base['T']} s: max |change| of C_hat {(C1 - C2).abs().max():.2e}, "
           f"of W_hat {(W1 - W2).abs().max():.2e} (dt 1e-3 -> 5e-4)")
+
+
+def probe_compiled() -> None:
+    """The experiment's defaults, both scenarios, 20 s: compiled against eager."""
+    for scenario in ("noise-free", "noise"):
+        settings = dict(experiment.DEFAULTS, scenario=scenario, noise=experiment.NOISE[scenario])
+        eager = experiment.build(settings, compile=False).run()
+        compiled = experiment.build(settings, compile=True).run()
+        diffs = {name: (getattr(compiled, name) - getattr(eager, name)).abs().max().item()
+                 for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier",
+                              "excitation_critic")}
+        print(f"{scenario}: max |compiled - eager| " + ", ".join(
+            f"{name} {value:.1e}" for name, value in diffs.items()))
 
 
 def probe_noise_identifier(seeds: int = 8) -> None:
@@ -81,13 +95,14 @@ def probe_critic(seeds: int = 4, T: float = 12.0) -> None:
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("probe", choices=["dt", "noise-identifier", "cost", "critic"])
+    parser.add_argument("probe", choices=["dt", "noise-identifier", "cost", "critic",
+                                          "compiled"])
     parser.add_argument("--scenario", choices=sorted(experiment.NOISE), default="noise-free")
     args = parser.parse_args(argv)
     torch.set_default_dtype(torch.float64)
     warnings.simplefilter("ignore", ta.ExcitationWarning)
     {"dt": lambda: probe_dt(args.scenario), "noise-identifier": probe_noise_identifier,
-     "cost": probe_cost, "critic": probe_critic}[args.probe]()
+     "cost": probe_cost, "critic": probe_critic, "compiled": probe_compiled}[args.probe]()
 
 
 if __name__ == "__main__":
