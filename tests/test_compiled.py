@@ -111,3 +111,16 @@ def test_auto_falls_back_to_eager_when_the_plant_cannot_be_compiled(monkeypatch)
     eager = experiment.build(settings, compile=False)
     eager.plant = branchy
     assert torch.equal(tr.x, eager.run().x)
+
+
+def test_compiled_run_logs_what_the_eager_run_logs():
+    settings = _settings(T=0.9)  # chunks of 400, 400 and a part-filled 100
+    logs = {}
+    for compile in (False, True):
+        logs[compile] = ta.MemoryLogger()
+        experiment.build(settings, logs[compile], compile=compile, chunk_steps=CHUNK).run()
+    eager, compiled = logs[False].history, logs[True].history
+    assert sorted(compiled) == sorted(eager) and len(eager) > 20
+    for tag, points in eager.items():
+        assert [s for s, _ in compiled[tag]] == [s for s, _ in points], tag
+        assert max(abs(a - b) for (_, a), (_, b) in zip(compiled[tag], points)) < 1e-10, tag
