@@ -8,7 +8,7 @@ import torch
 import torchadp as ta
 from models import na2014
 from problems import C_TRUE, paper_setup
-from torchadp.loop import rk4_step
+from torchadp.step import rk4_step
 
 
 def test_rk4_is_fourth_order():

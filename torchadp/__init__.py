@@ -12,15 +12,16 @@ from .identifier import Identifier
 from .checkpoint import save_atomic
 from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, MemoryLogger, NullLogger, TensorBoardLogger
-from .loop import OnlineLoop, Trajectory, rk4_step, simulate
+from .loop import OnlineLoop, Trajectory, simulate
 from .optim import ParameterEstimationError
 from .signals import HeldUniformNoise
+from .step import OnlineStep, rk4_step
 from .tracking import ControlSample, TrackingController
 
 __all__ = [
     "bases", "metrics", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
     "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "OnlineLoop", "FaultGuard",
     "ExcitationWatch", "ExcitationWarning", "Divergence", "save_atomic", "ParameterEstimationError",
-    "HeldUniformNoise", "ControlSample", "TrackingController", "positive_float",
+    "HeldUniformNoise", "ControlSample", "TrackingController", "OnlineStep", "positive_float",
 ]
 __version__ = "0.1.0"

@@ -19,7 +19,7 @@ from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
 from .optim import ParameterEstimationError
 from .optim.pee import EIGENVALUE_KEYS
-from .step import OnlineStep, compiled_chunk, rk4_step  # noqa: F401  (rk4_step: re-exported)
+from .step import OnlineStep, compiled_chunk
 from .tracking import TrackingController
 
 
@@ -88,7 +88,7 @@ _SIGNALS = ("state", "measurement", "control", "C_hat", "W_hat")
 #: the compiled chunk writes its solves out elementwise: for p, l up to this
 COMPILE_MAX_FEATURES = 16
 #: with compile='auto', runs shorter than this stay eager (a compile, even from
-#: the disk cache, costs seconds; an eager step about 0.7 ms)
+#: the disk cache, costs seconds; an eager step 0.5 to 0.7 ms)
 COMPILE_MIN_STEPS = 10_000
 #: a chunk's records (every sample of it) are kept under this many numbers
 _CHUNK_RECORD_NUMBERS = 4_000_000
@@ -341,14 +341,14 @@ class OnlineLoop:
         self._step = OnlineStep(plant, controller, identifier_law, critic_law, dt, critic_gate,
                                 bounds=self._bounds if guard is not None else None)
         self._compile = compile
-        self._chunk_steps = self._chunk = self._chunk_step = None
+        # the compiled chunk, and the one for chunks that end early (compiled when first needed)
+        self._chunk_steps = self._chunk = self._part_chunk = self._chunk_step = None
         if _wants_compile(compile, N, ident.p, critic.l):
             self._chunk_steps = _chunk_steps(chunk_steps, B, ident, critic, record_every,
                                              self.checkpoint_steps)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
             self._chunk = compiled_chunk(self._chunk_step, ident.p, device)
-            self._part_chunk = None  # for chunks that end early, compiled when first needed
         self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
 
     @property
