@@ -124,3 +124,13 @@ def test_compiled_run_logs_what_the_eager_run_logs():
     for tag, points in eager.items():
         assert [s for s, _ in compiled[tag]] == [s for s, _ in points], tag
         assert max(abs(a - b) for (_, a), (_, b) in zip(compiled[tag], points)) < 1e-10, tag
+
+
+def test_compiled_probing_matches_eager():
+    settings = _settings(T=0.9)
+    probe = ta.SumOfSinusoids(0.5, (1, 1), seed=3)
+    eager = experiment.build(settings, probing=probe, compile=False).run()
+    compiled = experiment.build(settings, probing=probe, compile=True, chunk_steps=CHUNK).run()
+    torch.testing.assert_close(compiled.u, eager.u, rtol=0, atol=1e-10)
+    plain = experiment.build(settings, compile=False).run()
+    assert (eager.u - plain.u).abs().max() > 0.1  # the probing reached the plant

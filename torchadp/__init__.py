@@ -14,7 +14,7 @@ from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, MemoryLogger, NullLogger, TensorBoardLogger
 from .loop import OnlineLoop, Trajectory, simulate
 from .optim import ParameterEstimationError
-from .signals import HeldUniformNoise
+from .signals import HeldUniformNoise, SumOfSinusoids, VamvoudakisLewisProbe
 from .step import OnlineStep, rk4_step
 from .tracking import ControlSample, TrackingController
 
@@ -22,6 +22,6 @@ __all__ = [
     "bases", "metrics", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
     "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "OnlineLoop", "FaultGuard",
     "ExcitationWatch", "ExcitationWarning", "Divergence", "save_atomic", "ParameterEstimationError",
-    "HeldUniformNoise", "ControlSample", "TrackingController", "OnlineStep", "positive_float",
+    "HeldUniformNoise", "SumOfSinusoids", "VamvoudakisLewisProbe", "ControlSample", "TrackingController", "OnlineStep", "positive_float",
 ]
 __version__ = "0.1.0"
