@@ -1,12 +1,13 @@
 """One sample of the online loop as a pure function, and many of them in one compiled graph.
 
-The online state is a flat ``dict`` of tensors (see :meth:`OnlineStep.keys`):
-the plant state ``x``, the held control ``u``, the identifier's filters
-(``identifier.<name>``), the estimates ``C_hat``, ``W_hat`` and each law's
-``PQ`` and ``products``. :class:`OnlineStep` maps it, with the inputs of one
-sample (reference, feed-forward, noise, probing), to the state one sample later;
-the modules (identifier, critic, controller, laws) supply the pure functions and
-the constants, so the eager loop and the compiled chunk run the same code.
+The online state is a flat ``dict`` of tensors: the plant state ``x``, the
+held control ``u``, the identifier's filters (``identifier.<name>`` for each
+name of ``Identifier.STATE``), the estimates ``C_hat``, ``W_hat`` and each
+law's ``PQ`` and ``products`` (``identifier_law.PQ``, ...). :class:`OnlineStep`
+maps it, with the inputs of one sample (reference, feed-forward, noise,
+probing), to the state one sample later; the modules (identifier, critic,
+controller, laws) supply the pure functions and the constants, so the eager
+loop and the compiled chunk run the same code.
 
 :func:`compiled_chunk` runs ``K`` samples inside one graph
 (``torch._higher_order_ops.scan``; inductor's C++ wrapper turns it into a C++
@@ -64,15 +65,6 @@ class OnlineStep:
         self._laws = {name: None if law is None else law.interval_function(dt, unrolled)
                       for name, law in (("identifier_law", identifier_law),
                                         ("critic_law", critic_law))}
-
-    @staticmethod
-    def keys(identifier, identifier_law, critic_law) -> list[str]:
-        """The names of the online state's tensors."""
-        keys = ["x", "u", "C_hat", "W_hat"] + [f"identifier.{k}" for k in identifier.STATE]
-        for name, law in (("identifier_law", identifier_law), ("critic_law", critic_law)):
-            if law is not None:
-                keys += [f"{name}.PQ", f"{name}.products"]
-        return keys
 
     def __call__(self, state: dict, ref, feedforward, noise=None, probe=None):
         """``(state, out)`` one sample later.
