@@ -248,3 +248,32 @@ def test_error_bound_below_agrees_with_the_error_bound():
     bound = law.error_bound().item()
     for factor in (0.5, 0.99, 1.01, 2.0):
         assert bool(law.error_bound_below(bound * factor)) == (factor > 1)
+
+
+@pytest.mark.parametrize("p", [1, 3, 6])
+def test_unrolled_solve_and_definiteness_agree_with_linalg(p):
+    from torchadp.optim.pee import positive_definite_unrolled, solve_unrolled
+
+    g = torch.Generator().manual_seed(p)
+    M = torch.randn(6, p, p, generator=g)
+    D = M @ M.mT + 0.1 * torch.eye(p)
+    r = torch.randn(6, p, 2, generator=g)
+    torch.testing.assert_close(solve_unrolled(D, r), torch.linalg.solve(D, r), rtol=1e-10,
+                               atol=1e-12)
+    S = M + M.mT  # symmetric, mostly indefinite
+    S[:3] = D[:3]
+    expected = torch.linalg.cholesky_ex(S)[1] == 0
+    assert expected[:3].all() and not expected.all()
+    assert torch.equal(positive_definite_unrolled(S), expected)
+
+
+@pytest.mark.parametrize("gain", [50.0, [[2.0, 0.5], [0.5, 1.0]]])
+def test_unrolled_law_step_agrees_with_the_library_solve(gain):
+    g = torch.Generator().manual_seed(0)
+    phi = torch.randn(4, 2, 30, generator=g)
+    P = phi @ phi.mT
+    Q = torch.randn(4, 2, 3, generator=g)
+    theta = torch.randn(4, 2, 3, generator=g)
+    L = ParameterEstimationError._checked_gain(gain, theta)
+    torch.testing.assert_close(law_step(theta, P, Q, L, 1e-3, unrolled=True),
+                               law_step(theta, P, Q, L, 1e-3), rtol=1e-12, atol=1e-12)
