@@ -39,7 +39,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
+import warnings
 from pathlib import Path
 
 import torch
@@ -66,6 +68,10 @@ PAPER = {  # what the paper reports (Section V, Figs. 1-6)
 }
 
 
+#: what the printed table says of a figure where its key alone would not
+LABELS = {"c_err_final": "c_err_final (||C_hat - C||_F)"}
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit status 2, no usage dump
         sys.stderr.write(f"{self.prog}: error: {message}\n")
@@ -81,37 +87,46 @@ def _threads(text):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="na2014", description=__doc__.split("\n")[0])
+    p = _Parser(prog="python -m experiments.na2014", description=__doc__.split("\n")[0],
+                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     d = DEFAULTS
-    p.add_argument("--scenario", choices=sorted(NOISE), default="noise-free")
+    p.add_argument("--scenario", choices=sorted(NOISE), default="noise-free",
+                   help="the paper's two: without noise, or noise on the measured x until "
+                        "--noise-until")
     p.add_argument("--T", type=float, default=d["T"], help="horizon in s")
     p.add_argument("--dt", type=float, default=d["dt"], help="sample step in s")
     p.add_argument("--k", type=float, default=d["k"], help="filter constant of (4)")
     p.add_argument("--ell", type=float, default=d["ell"], help="forgetting rate of (5), (34)")
     p.add_argument("--gamma1", type=float, default=d["gamma1"], help="identifier gain (7)")
     p.add_argument("--gamma2", type=float, default=d["gamma2"], help="critic gain (38)")
-    p.add_argument("--x0", type=float, nargs=2, metavar=("X1", "X2"), default=d["x0"])
-    p.add_argument("--w0", type=float, nargs=3, metavar=("W1", "W2", "W3"), default=d["w0"])
+    p.add_argument("--x0", type=float, nargs=2, metavar=("X1", "X2"), default=d["x0"],
+                   help="initial state")
+    p.add_argument("--w0", type=float, nargs=3, metavar=("W1", "W2", "W3"), default=d["w0"],
+                   help="initial critic weights (must give a stabilising control)")
     p.add_argument("--noise", type=float, default=None,
                    help="noise amplitude (default: 0 noise-free, 0.1 noise)")
-    p.add_argument("--noise-until", type=float, default=d["noise_until"])
+    p.add_argument("--noise-until", type=float, default=d["noise_until"],
+                   help="the noise stops at this time, s")
     p.add_argument("--noise-hold", type=float, default=d["noise_hold"],
                    help="how long each noise draw is held, s")
-    p.add_argument("--seed", type=int, default=d["seed"])
+    p.add_argument("--seed", type=int, default=d["seed"], help="noise seed (run b: its own draws)")
     p.add_argument("--batch", type=int, default=d["batch"],
                    help="independent runs (noise realisations) at once")
     p.add_argument("--critic-gate", type=_gate, default=d["critic_gate"],
                    help="identifier error bound below which the critic learns; 'none': always")
-    p.add_argument("--device", default=d["device"])
-    p.add_argument("--dtype", choices=["float32", "float64"], default=d["dtype"])
+    p.add_argument("--device", default=d["device"], help="torch device, e.g. cpu or cuda")
+    p.add_argument("--dtype", choices=["float32", "float64"], default=d["dtype"],
+                   help="floating-point type of the whole run")
     p.add_argument("--log-every", type=int, default=d["log_every"],
                    help="steps between TensorBoard points")
     p.add_argument("--checkpoint-every", type=float, default=d["checkpoint_every"],
                    help="simulated seconds between checkpoints (OUT/checkpoint.pt); 0: none")
     p.add_argument("--on-fault", choices=["raise", "mask"], default=d["on_fault"],
                    help="on a non-finite or out-of-bound signal: stop, or freeze that run")
-    p.add_argument("--state-bound", type=float, default=d["state_bound"])
-    p.add_argument("--weight-bound", type=float, default=d["weight_bound"])
+    p.add_argument("--state-bound", type=float, default=d["state_bound"],
+                   help="a state, measurement or control entry beyond this is a fault")
+    p.add_argument("--weight-bound", type=float, default=d["weight_bound"],
+                   help="a C_hat or W_hat entry beyond this is a fault")
     p.add_argument("--threads", type=_threads, default=d["threads"],
                    help="intra-op threads: 'auto' (one below 2048 runs, torch's default from there) "
                         "or a number")
@@ -127,16 +142,36 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: flags that must be finite and > 0 (the library checks them too, but by its own names)
+POSITIVE = ("T", "dt", "k", "ell", "gamma1", "gamma2", "noise_until", "noise_hold",
+            "state_bound", "weight_bound")
+
+
+def _flag(key):
+    return "--" + key.replace("_", "-")
+
+
 def settings_from_args(args) -> dict:
+    """The run's settings from the parsed flags; a bad value raises ValueError naming its flag."""
     s = {key: getattr(args, key) for key in DEFAULTS}
     s["scenario"] = args.scenario
     s["noise"] = NOISE[args.scenario] if args.noise is None else args.noise
+    for key in POSITIVE:
+        if not (math.isfinite(s[key]) and s[key] > 0):
+            raise ValueError(f"{_flag(key)} must be a finite number > 0, got {s[key]!r}")
+    if s["critic_gate"] is not None and not (math.isfinite(s["critic_gate"])
+                                             and s["critic_gate"] > 0):
+        raise ValueError(f"--critic-gate must be a finite number > 0 or 'none', got "
+                         f"{s['critic_gate']!r}")
     if s["noise"] < 0 or not math.isfinite(s["noise"]):
-        raise ValueError(f"noise must be a finite amplitude >= 0, got {s['noise']!r}")
-    if s["batch"] < 1:
-        raise ValueError(f"batch must be >= 1, got {s['batch']!r}")
+        raise ValueError(f"--noise must be a finite amplitude >= 0, got {s['noise']!r}")
+    for key in ("batch", "log_every"):
+        if s[key] < 1:
+            raise ValueError(f"{_flag(key)} must be >= 1, got {s[key]!r}")
     if s["checkpoint_every"] < 0 or not math.isfinite(s["checkpoint_every"]):
-        raise ValueError(f"checkpoint-every must be >= 0 seconds, got {s['checkpoint_every']!r}")
+        raise ValueError(f"--checkpoint-every must be >= 0 seconds, got {s['checkpoint_every']!r}")
+    if s["threads"] != "auto" and s["threads"] < 1:
+        raise ValueError(f"--threads must be 'auto' or >= 1, got {s['threads']!r}")
     return s
 
 
@@ -269,7 +304,9 @@ def table(summary: dict) -> str:
             value = _fmt(summary[key])
         else:
             value = _spread([summary[key][b] for b in kept]) if kept else "-"
-        rows.append((key, value, PAPER[key]))
+        if value == "never" and key != "c_settle_s":
+            value = "-"  # no sample in the figure's window (a short run)
+        rows.append((LABELS.get(key, key), value, PAPER[key]))
     rows.append(("wall_s / steps", f"{summary['wall_s']:.2f} / {summary['steps']}", "-"))
     width = [max(len(r[i]) for r in rows) for i in range(2)]
     return "\n".join(f"{a:<{width[0]}}  {b:<{width[1]}}  {c}" for a, b, c in rows)
@@ -335,6 +372,31 @@ def figures(tr: ta.Trajectory, out: Path) -> list[Path]:
     return paths
 
 
+def _findings(caught) -> list[str]:
+    """Loss-of-excitation reports, for the printed summary; other warnings are shown as usual."""
+    findings = []
+    for w in caught:
+        if issubclass(w.category, ta.ExcitationWarning):
+            findings.append(str(w.message))
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return findings
+
+
+def _remove_new(out, before) -> None:
+    """Remove what this run created under ``out`` (all of it if ``out`` was new)."""
+    if out is None or not out.exists():
+        return
+    if before is None:
+        shutil.rmtree(out)
+        return
+    for path in sorted(set(out.rglob("*")) - before, reverse=True):
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -343,7 +405,8 @@ def main(argv=None) -> int:
         sys.stderr.write(f"{parser.prog}: {message}\n")
         return code
 
-    loop = checkpoint = None
+    loop = checkpoint = out = None
+    before = set()
     try:
         if args.resume:
             try:
@@ -355,6 +418,7 @@ def main(argv=None) -> int:
         else:
             state, settings = None, settings_from_args(args)
         out = Path(args.out or (Path(args.resume).parent if args.resume else "runs/na2014"))
+        before = set(out.rglob("*")) if out.exists() else None
         out.mkdir(parents=True, exist_ok=True)
         checkpoint = out / "checkpoint.pt"
         logger = ta.TensorBoardLogger(out / "tb",
@@ -364,7 +428,10 @@ def main(argv=None) -> int:
             if state is not None:
                 loop.load_state_dict(state)
             try:
-                tr = loop.run()
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
+                    tr = loop.run()
+                findings = _findings(caught)
             except ta.Divergence as err:
                 # a diverged run is a result: its summary, with the divergence, is written
                 (out / "summary.json").write_text(json.dumps(
@@ -377,6 +444,7 @@ def main(argv=None) -> int:
         finally:
             logger.finalize()
     except ValueError as err:
+        _remove_new(out, before)  # a refused run leaves nothing behind
         return fail(f"error: {err}", 2)
     except ta.Divergence as err:
         return fail(f"diverged: {err}; the summary is in {out / 'summary.json'}", 1)
@@ -396,6 +464,8 @@ def main(argv=None) -> int:
     print(table(summary))
     if tr.extra.get("masked"):
         print(f"masked runs (step, time, signal): {tr.extra['masked']}")
+    for text in findings:
+        print(f"finding: {text}")
     print(f"wrote {out / 'summary.json'}, {out / 'tb'}" + (f", {len(written)} figures" if written else ""))
     return 0
 

@@ -38,7 +38,11 @@ def test_batch_gives_lists_per_run(tmp_path):
 
 @pytest.mark.parametrize("flags,word", [
     (["--dt", "0"], "dt"),
-    (["--gamma1", "-3"], "gain"),
+    (["--gamma1", "-3"], "--gamma1"),
+    (["--dt", "-1"], "--dt"),
+    (["--critic-gate", "0"], "--critic-gate"),
+    (["--noise-hold", "0"], "--noise-hold"),
+    (["--log-every", "0"], "--log-every"),
     (["--k", "nan"], "k"),
     (["--scenario", "loud"], "scenario"),
     (["--x0", "1"], "x0"),
@@ -51,3 +55,45 @@ def test_bad_flags_exit_2_with_one_line(flags, word, tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and word in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_help_shows_every_default_and_the_usage_line():
+    proc = subprocess.run([sys.executable, "-m", "experiments.na2014", "--help"], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.startswith("usage: python -m experiments.na2014")
+    options = [a for a in na2014.build_parser()._actions if a.dest not in ("help",)]
+    text = " ".join(proc.stdout.split())
+    for action in options:
+        assert action.help, action.dest
+        assert f"(default: {action.default})" in text, action.dest
+
+
+def test_a_horizon_shorter_than_the_windows_gives_a_result(tmp_path, capsys):
+    assert na2014.main(["--T", "0.1", "--out", str(tmp_path), "--no-figures"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["steps"] == 100 and summary["lambda_min_P1_min_after_0_5s"] is None
+    assert summary["e_rms_last_5s"] > 0  # over the 0.1 s there are
+    out = capsys.readouterr().out
+    assert "c_err_final (||C_hat - C||_F)" in out
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_a_refused_run_leaves_no_file_behind(tmp_path, existing):
+    out = tmp_path / "out"
+    if existing:
+        (out / "tb").mkdir(parents=True)
+        (out / "keep.txt").write_text("mine")
+    for flags in (["--dt", "-1"], ["--device", "nosuchdevice"]):
+        assert na2014.main(["--out", str(out), "--T", "0.01", *flags]) == 2
+    left = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*"))
+    assert left == (["out", "out/keep.txt", "out/tb"] if existing else [])
+
+
+def test_loss_of_excitation_is_a_finding_in_the_printed_summary(tmp_path):
+    # the critic learning from t = 0 with a fast forgetting rate: P2 empties by 5 s
+    proc = subprocess.run([sys.executable, "-m", "experiments.na2014", "--T", "6", "--ell", "10",
+                           "--critic-gate", "none", "--out", str(tmp_path), "--no-figures",
+                           "--compile", "off"], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "finding: loss of excitation: lambda_min(P2)" in proc.stdout
+    assert "ExcitationWarning" not in proc.stderr
