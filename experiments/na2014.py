@@ -227,6 +227,11 @@ def _finite_or_none(values):
     return [v if math.isfinite(v) else None for v in values]
 
 
+#: the per-run figures of a summary
+SUMMARY_KEYS = ("C_hat", "W_hat", "c_err_final", "c_settle_s", "e_rms_last_5s",
+                "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final")
+
+
 def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
               divergence: ta.Divergence | None = None) -> dict:
     """The figures of merit of the paper's example, per run (see :mod:`torchadp.metrics`).
@@ -263,10 +268,6 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
                                  "checkpoint": None if divergence.checkpoint is None
                                  else str(divergence.checkpoint)}
     return summary
-
-
-SUMMARY_KEYS = ("C_hat", "W_hat", "c_err_final", "c_settle_s", "e_rms_last_5s",
-                "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final")
 
 
 def _fmt(value):

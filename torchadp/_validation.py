@@ -68,6 +68,14 @@ def batched(name: str, value, batch_size: int, tail: tuple, dtype=None, device=N
     return _finite(name, t).clone()
 
 
+def batch_shape(name: str, shape, what: str) -> tuple:
+    """``shape`` as a ``(B, size)`` tuple of positive integers (``what`` names ``size``)."""
+    if len(shape) != 2 or any(isinstance(s, bool) or not isinstance(s, int) or s < 1
+                              for s in shape):
+        raise ValueError(f"{name} must be (B, {what}) of positive integers, got {shape!r}")
+    return tuple(shape)
+
+
 def batch_size(value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise ValueError(f"batch_size must be a positive integer, got {value!r}")

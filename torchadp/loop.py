@@ -18,7 +18,7 @@ from .checkpoint import save_atomic
 from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
 from .optim import ParameterEstimationError
-from .optim.pee import EIGENVALUE_KEYS
+from .optim.pee import EIGENVALUE_KEYS, eigenvalue_range
 from .step import OnlineStep, compiled_chunk
 from .tracking import TrackingController
 
@@ -110,7 +110,7 @@ def _chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps) 
             raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
         return chunk_steps
     n, m, p, l = ident.n, ident.m, ident.p, critic.l
-    per_sample = B * (3 * n + m + p * n + l + p * p + l * l + 2)
+    per_sample = B * (n + m + p * n + l + p * p + l * l + 2)  # what a sample records
     steps = max(1, min(1000, _CHUNK_RECORD_NUMBERS // per_sample))
     steps = max(record_every, steps // record_every * record_every)
     if checkpoint_steps:  # whole chunks between checkpoints: the faster, unmasked graph
@@ -753,18 +753,11 @@ class OnlineLoop:
             self._learning = ys["learning"][count - 1]
         if steps:
             idx = torch.tensor([i - first for i in steps], device=self.x.device)
-            ranges = {}
-            for name in ("P1", "P2"):
-                ranges[name] = None
-                if name in ys:
-                    ev = torch.linalg.eigvalsh(ys[name][idx]).clamp(min=0)
-                    ranges[name] = (ev[..., 0], ev[..., -1])
+            ranges = {name: eigenvalue_range(ys[name][idx]) if name in ys else None
+                      for name in ("P1", "P2")}
             self._book(steps, ys["x"][idx], ys["u"][idx], ys["C_hat"][idx], ys["W_hat"][idx],
                        ranges, ys["learning"][idx] if "learning" in ys else None)
-        self.step = last
-        self._keep_good()
-        if self.checkpoint_steps and last % self.checkpoint_steps == 0:
-            self.save_checkpoint()
+        self._done_through(last)
         return True
 
     def _leave_inference(self):
@@ -792,6 +785,10 @@ class OnlineLoop:
                 if not self.alive.any():
                     self._stop(i, faults)
         self._book_current(i)
+        self._done_through(i)
+
+    def _done_through(self, i):
+        """Samples up to ``i`` are taken and booked: the good state, and a checkpoint if due."""
         self.step = i
         self._keep_good()
         if self.checkpoint_steps and i > 0 and i % self.checkpoint_steps == 0:

@@ -36,9 +36,7 @@ class HeldUniformNoise:
                  dtype=None, device=None):
         self.hold = check.positive_float("hold", hold)
         self.until = check.positive_float("until", until)
-        if len(shape) != 2 or any(isinstance(s, bool) or not isinstance(s, int) or s < 1
-                                  for s in shape):
-            raise ValueError(f"shape must be (B, size) of positive integers, got {shape!r}")
+        check.batch_shape("shape", shape, "size")
         amp = torch.as_tensor(amplitude, dtype=dtype or torch.get_default_dtype())
         if amp.ndim > 1 or (amp.ndim == 1 and amp.shape[0] != shape[1]) or not torch.isfinite(
                 amp).all() or (amp < 0).any():
@@ -64,6 +62,15 @@ class HeldUniformNoise:
         if t >= self.until - 1e-12 or i < 0:
             return self.zero
         return self.table[i]
+
+
+def _fade_settings(until, fade_time) -> tuple:
+    """Checked ``(until, fade_time)``: ``until`` None or > 0, ``0 < fade_time <= until``."""
+    fade_time = check.positive_float("fade_time", fade_time)
+    until = None if until is None else check.positive_float("until", until)
+    if until is not None and fade_time > until:
+        raise ValueError(f"fade_time must be at most until ({until}), got {fade_time!r}")
+    return until, fade_time
 
 
 def _fade(t: torch.Tensor, until, fade: float) -> torch.Tensor:
@@ -120,13 +127,8 @@ class SumOfSinusoids:
         if isinstance(amplitude, bool) or not isinstance(amplitude, (int, float)) or not (
                 math.isfinite(amplitude) and amplitude >= 0):
             raise ValueError(f"amplitude must be a finite number >= 0, got {amplitude!r}")
-        if len(shape) != 2 or any(isinstance(s, bool) or not isinstance(s, int) or s < 1
-                                  for s in shape):
-            raise ValueError(f"shape must be (B, m) of positive integers, got {shape!r}")
-        self.fade_time = check.positive_float("fade_time", fade_time)
-        self.until = None if until is None else check.positive_float("until", until)
-        if self.until is not None and self.fade_time > self.until:
-            raise ValueError(f"fade_time must be at most until ({self.until}), got {fade_time!r}")
+        check.batch_shape("shape", shape, "m")
+        self.until, self.fade_time = _fade_settings(until, fade_time)
         dtype = dtype or torch.get_default_dtype()
         g = torch.Generator().manual_seed(int(seed))
         if frequencies is None:
@@ -186,14 +188,11 @@ class VamvoudakisLewisProbe:
 
     def __init__(self, shape: tuple, amplitude: float = 1.0, until: float | None = None,
                  fade_time: float = 1.0, dtype=None, device=None):
-        if len(shape) != 2 or any(isinstance(s, bool) or not isinstance(s, int) or s < 1
-                                  for s in shape):
-            raise ValueError(f"shape must be (B, m) of positive integers, got {shape!r}")
+        check.batch_shape("shape", shape, "m")
         if isinstance(amplitude, bool) or not isinstance(amplitude, (int, float)) or not (
                 math.isfinite(amplitude)):
             raise ValueError(f"amplitude must be a finite number, got {amplitude!r}")
-        self.fade_time = check.positive_float("fade_time", fade_time)
-        self.until = None if until is None else check.positive_float("until", until)
+        self.until, self.fade_time = _fade_settings(until, fade_time)
         self.shape, self.amplitude = tuple(shape), float(amplitude)
         self.dtype, self.device = dtype or torch.get_default_dtype(), device
 

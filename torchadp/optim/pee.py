@@ -221,9 +221,6 @@ class ParameterEstimationError(Optimizer):
         """The estimated parameter ``theta_hat`` (the optimizer's one tensor)."""
         return self.param_groups[0]["params"][0]
 
-    def _as_matrix(self, t):
-        return t.unsqueeze(-1) if self.estimate.ndim == 2 else t
-
     def _checked_sample(self, phi, y):
         """Check a sample and return ``phi (B, p)``, ``y (B, n)``."""
         theta = self.estimate
@@ -244,7 +241,7 @@ class ParameterEstimationError(Optimizer):
         For a vector estimate ``Q`` is ``(B, p, 1)``. These are views of the
         packed state ``PQ = [P | Q]``.
         """
-        theta = self._as_matrix(self.estimate)
+        theta = _matrix(self.estimate)
         p = theta.shape[1]
         PQ = self._state().get("PQ")
         if PQ is None:
@@ -339,8 +336,7 @@ class ParameterEstimationError(Optimizer):
         state = self._state()
         if "lambda_min" not in state:
             P, _ = self.filtered_matrices()
-            ev = torch.linalg.eigvalsh(P).clamp(min=0)
-            state["lambda_min"], state["lambda_max"] = ev[:, 0], ev[:, -1]
+            state["lambda_min"], state["lambda_max"] = eigenvalue_range(P)
         return state["lambda_min"], state["lambda_max"]
 
     @property
@@ -362,7 +358,7 @@ class ParameterEstimationError(Optimizer):
         return self._estimation_error(*self.filtered_matrices()).view_as(self.estimate)
 
     def _estimation_error(self, P, Q):
-        return P @ self._as_matrix(self.estimate) - Q
+        return P @ _matrix(self.estimate) - Q
 
     def error_bound(self) -> torch.Tensor:
         """``||M||_F / lambda_min(P)`` per run, shape ``(B,)``; ``inf`` before excitation.
@@ -404,6 +400,12 @@ class ParameterEstimationError(Optimizer):
         super().load_state_dict(state_dict)
         # the gain lives in param_groups; rebuild its checked form from what was loaded
         self._gain = self._checked_gain(self.param_groups[0]["gain"], self.estimate)
+
+
+def eigenvalue_range(P):
+    """``(lambda_min, lambda_max)`` of each symmetric PSD ``P (..., p, p)``, clamped at 0."""
+    ev = torch.linalg.eigvalsh(P).clamp(min=0)
+    return ev[..., 0], ev[..., -1]
 
 
 def _matrix(theta):
