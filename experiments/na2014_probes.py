@@ -5,6 +5,7 @@
     python -m experiments.na2014_probes cost                   # closed-loop cost of fixed critics
     python -m experiments.na2014_probes critic                 # critic law, true model frozen
     python -m experiments.na2014_probes compiled               # compiled against eager, 20 s
+    python -m experiments.na2014_probes filter-start           # the literal zero filter start
 
 Each prints its figures; none writes files.
 """
@@ -45,6 +46,20 @@ def probe_compiled() -> None:
                               "excitation_critic")}
         print(f"{scenario}: max |compiled - eager| " + ", ".join(
             f"{name} {value:.1e}" for name, value in diffs.items()))
+
+
+def probe_filter_start() -> None:
+    """The identifier alone from x(0) = [0.5, -0.5]: filters started at the sample or at zero."""
+    C = torch.tensor(model.C_TRUE)
+    for start in ("sample", "zero"):
+        ident = ta.Identifier(model.A, model.B, model.regressor(), k=1e-3, filter_start=start)
+        critic = ta.Critic(model.critic_basis(), model.B, model.Q, model.R, W0=[1.0, 1.0, 1.0])
+        law = ta.ParameterEstimationError([ident.C_hat], gain=350.0)
+        tr = ta.simulate(model.dynamics, ta.TrackingController(ident, critic), law, None,
+                         [0.5, -0.5], 3.0, 1e-3, model.reference, record_every=1)
+        err = (tr.C_hat[:, 0] - C).flatten(1).norm(dim=1)
+        print(f"filter_start={start!r}: ||C_hat - C||_F from {err[0]:.3g}, max in 0.1 s "
+              f"{err[:100].max():.3g}, at 3 s {err[-1]:.2g}")
 
 
 def probe_noise_identifier(seeds: int = 8) -> None:
@@ -96,13 +111,14 @@ def probe_critic(seeds: int = 4, T: float = 12.0) -> None:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("probe", choices=["dt", "noise-identifier", "cost", "critic",
-                                          "compiled"])
+                                          "compiled", "filter-start"])
     parser.add_argument("--scenario", choices=sorted(experiment.NOISE), default="noise-free")
     args = parser.parse_args(argv)
     torch.set_default_dtype(torch.float64)
     warnings.simplefilter("ignore", ta.ExcitationWarning)
     {"dt": lambda: probe_dt(args.scenario), "noise-identifier": probe_noise_identifier,
-     "cost": probe_cost, "critic": probe_critic, "compiled": probe_compiled}[args.probe]()
+     "cost": probe_cost, "critic": probe_critic, "compiled": probe_compiled,
+     "filter-start": probe_filter_start}[args.probe]()
 
 
 if __name__ == "__main__":
