@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import torchadp as ta
-from models import na2014
+from models import linear, na2014
 from problems import (LIN_A, LIN_B, linear_plant, linear_setup, riccati,
                       zero_reference)
 from torchadp.bases import Polynomial
@@ -103,3 +103,43 @@ def test_controller_checks_its_parts():
     with pytest.raises(ValueError, match="critic.B must equal identifier.B"):
         ta.TrackingController(ident, ta.Critic(na2014.critic_basis(), [[1.0], [0.0]], na2014.Q,
                                                na2014.R, batch_size=2))
+
+
+
+def critic_weights_along_a_given_trajectory(dt, T=2.0, gamma2=1000.0):
+    """W_hat(T) of the critic alone, on a plant that ignores u (so no hold effects).
+
+    The error follows ``e' = M e`` (a decaying rotation) whatever the
+    control, so the continuous-time critic, (34)-(38) with ``Xi``, ``Theta``
+    functions of ``W_hat`` through ``ue``, is one ODE along a known path, and
+    the sampled critic's error in ``dt`` is the only one left.
+    """
+    M = torch.tensor([[-0.2, 1.5], [-1.5, -0.2]])
+    ident = ta.Identifier(LIN_A, LIN_B, Polynomial(2, 1), k=5e-3)
+    critic = ta.Critic(Polynomial(2, degree=2, min_degree=2), LIN_B, np.eye(2), np.eye(1),
+                       W0=[3.0, 0.0, 3.0])
+    law = ta.ParameterEstimationError([critic.W_hat], gain=gamma2)
+    tr = ta.simulate(lambda x, u: x @ M.T, ta.TrackingController(ident, critic), None, law,
+                     [1.0, 0.5], T, dt, zero_reference(), excitation_watch=None,
+                     record_every=round(T / dt))
+    return tr.W_hat[-1, 0]
+
+
+@pytest.mark.parametrize("gamma2", [10.0, 1000.0])
+def test_critic_converges_at_second_order_in_dt(gamma2):
+    """Halving dt cuts the change of W_hat(T) by 4 (by more than 3 at Gamma2 = 1000).
+
+    Xi and Theta depend on W_hat through ue: a sample taken with the previous
+    step's weights lags the law by a step, and the law held at the interval's
+    end matrices is first order; either makes the critic first order in dt
+    (ratio 2), with an error that grows with Gamma2. At Gamma2 = 1000,
+    ``h Gamma2 lambda(P2)`` is near 1 at these steps, where a stiff solver's
+    order is not yet its asymptotic one (3.3 here, 3.5 a halving later).
+    """
+    W = [critic_weights_along_a_given_trajectory(dt, gamma2=gamma2) for dt in (4e-3, 2e-3, 1e-3)]
+    coarse, fine = (W[0] - W[1]).norm().item(), (W[1] - W[2]).norm().item()
+    assert fine < 1e-4 if gamma2 < 100 else fine < 1e-5
+    if gamma2 < 100:
+        assert coarse / fine == pytest.approx(4.0, rel=0.05)
+    else:
+        assert 3.0 < coarse / fine < 4.4

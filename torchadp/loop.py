@@ -143,13 +143,16 @@ class OnlineLoop:
 
     The controller is sampled every ``dt``: at each sample the (noisy)
     measurement updates the identifier's filters (4), the identifier law (7)
-    updates ``C_hat``, the control (29) is computed with the new ``C_hat`` and
-    the critic's current ``W_hat``, the critic law (38) takes the HJB sample
-    (33) of that control, and the plant (true dynamics, RK4) moves on with the
-    control held. The steady-state feed-forward (18) is evaluated at the
-    middle of the hold interval, so the held control matches the continuous
-    one to ``O(dt^2)`` (evaluated at the sample it would lag by ``dt/2``). All
-    ``B`` runs go together along the batch dimension.
+    updates ``C_hat``, the critic law (38) takes the HJB sample (33) of the
+    control (29) with the new ``C_hat`` and the new ``W_hat`` (the sample
+    depends on ``W_hat`` through ``ue``: a predictor step gives ``W_hat`` at
+    the sample, a corrector step takes the sample with it), and the plant (true
+    dynamics, RK4) moves on with the control held. The held control is the
+    continuous one at the middle of the hold interval: the steady-state
+    feed-forward (18) and the probing are evaluated there, and the feedback at
+    the error the identified dynamics predict there, so it matches the
+    continuous control to ``O(dt^2)`` (at the sample it would lag by
+    ``dt/2``). All ``B`` runs go together along the batch dimension.
 
     The whole online state (step, plant state, control, filters, ``P``/``Q``,
     estimates, law states, recorded signals; a noise source's own
@@ -177,7 +180,8 @@ class OnlineLoop:
     measurement_noise : callable, optional
         ``t -> (B, n)`` added to the measured state (see :class:`HeldUniformNoise`).
     probing : callable, optional
-        ``t -> (B, m)`` added to the applied control.
+        ``t -> (B, m)`` added to the applied control; held over each
+        interval at its value at the interval's middle.
     critic_gate : float, optional
         If given, a run's critic weights move only while the identifier's
         online error bound ``||M1||_F / lambda_min(P1)``
@@ -371,7 +375,8 @@ class OnlineLoop:
         ident.start(xm)
         if self.identifier_law is not None:
             self.identifier_law.step(*ident.regression(), dt)
-        cs = self.controller(xm, ref[0], ref[1], f_x=ident.f_x, f_xd=ref[2], feedforward=ff)
+        cs = self.controller(xm, ref[0], ref[1], f_x=ident.f_x, f_xd=ref[2], feedforward=ff,
+                             hold=dt)
         if self.critic_law is not None:
             self.critic_law.step(cs.xi, cs.target, dt)
             if self.critic_gate is not None:
@@ -383,7 +388,9 @@ class OnlineLoop:
     def _inputs(self, i):
         t = i * self.dt
         noise = None if self.measurement_noise is None else self.measurement_noise(t)
-        probe = None if self.probing is None else self.probing(t)
+        # the probing is held over the coming interval: its value at the middle, as the
+        # feed-forward's, follows the continuous signal to O(dt^2)
+        probe = None if self.probing is None else self.probing(t + 0.5 * self.dt)
         return (noise, probe, tuple(r[i] for r in self.ref),
                 tuple(r[i] for r in self.feedforward))
 
@@ -397,14 +404,15 @@ class OnlineLoop:
                   "feedforward": tuple(_rows(r, idx) for r in self.feedforward),
                   "active": torch.arange(K, device=self.x.device) < count}
         ts = steps.to(torch.float64) * self.dt
-        for name, source, width in (("noise", self.measurement_noise, self.controller.identifier.n),
-                                    ("probe", self.probing, self.controller.identifier.m)):
+        for name, source, width, offset in (
+                ("noise", self.measurement_noise, self.controller.identifier.n, 0.0),
+                ("probe", self.probing, self.controller.identifier.m, 0.5 * self.dt)):
             if source is None:
                 inputs[name] = self.x.new_zeros(K, self.x.shape[0], width)
             elif hasattr(source, "on_grid"):
-                inputs[name] = source.on_grid(ts)
+                inputs[name] = source.on_grid(ts + offset)
             else:
-                inputs[name] = torch.stack([source(float(t)) for t in ts.tolist()])
+                inputs[name] = torch.stack([source(float(t) + offset) for t in ts.tolist()])
         return inputs
 
     # -- the online state ------------------------------------------------------

@@ -18,6 +18,7 @@ eager step stays the reference, and the tests hold the two together.
 
 from __future__ import annotations
 
+import functools
 import types
 
 import torch
@@ -40,9 +41,11 @@ class OnlineStep:
 
     The plant moves over the hold interval (RK4, control held); the (noisy)
     measurement updates the identifier's filters (4); the identifier law (7)
-    moves ``C_hat``; the control (29) uses the new ``C_hat`` and the current
-    ``W_hat``; the critic law (38) takes the HJB sample (33) of that control,
-    gated (when ``critic_gate`` is set) by the identifier's online error bound
+    moves ``C_hat``; the critic law (38) takes the HJB sample (33) of the
+    control (29) with the new ``C_hat`` and, by a predictor and a corrector
+    step, the new ``W_hat``; the control is held at its value at the middle of
+    the interval (:meth:`~torchadp.TrackingController.with_weights`). The
+    critic is gated (when ``critic_gate`` is set) by the identifier's online error bound
     (Remark 3), with ``P2``, ``Q2`` held at zero while the gate is closed.
 
     Parameters
@@ -91,7 +94,7 @@ class OnlineStep:
                                              sample_products(phi, y), C_hat))
         W_hat = state["W_hat"]
         cs = ctrl(xm, *ref[:2], f_x=filters[1], f_xd=ref[2], feedforward=feedforward,
-                  C_hat=C_hat, W_hat=W_hat)
+                  C_hat=C_hat, W_hat=W_hat, hold=dt)
         learning = None
         if self.critic_law is not None:
             update = True
@@ -100,8 +103,14 @@ class OnlineStep:
                 PQ1 = new["identifier_law.PQ"]
                 learning = update = self.identifier_law.error_bound_below_of(
                     self.critic_gate, PQ1[..., :p], PQ1[..., p:], C_hat, unrolled=self.unrolled)
-            PQ2, new["critic_law.products"], W_hat = self._laws["critic_law"](
-                state["critic_law.PQ"], state["critic_law.products"],
+            law = functools.partial(self._laws["critic_law"], state["critic_law.PQ"],
+                                    state["critic_law.products"])
+            # Xi, Theta depend on W_hat through ue: a sample taken with the previous weights
+            # lags the law by a step, an O(dt Gamma2) error. Predict W at t_i, then take the
+            # sample at t_i with it and step again (the corrector).
+            W_next = law(sample_products(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)[2]
+            cs = ctrl.with_weights(cs, W_next, hold=dt)
+            PQ2, new["critic_law.products"], W_hat = law(
                 sample_products(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)
             if learning is not None:  # data seen through a wrong model must not stay in P2, Q2
                 PQ2 = PQ2 * learning.to(PQ2.dtype)[:, None, None]

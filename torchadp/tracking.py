@@ -16,12 +16,14 @@ from .identifier import Identifier
 class ControlSample:
     """Everything the controller computes at one sample (all batch-first)."""
 
-    u: torch.Tensor        # (B, m) applied control, eq. (29)
-    us: torch.Tensor       # (B, m) steady-state control, eq. (18)
-    ue: torch.Tensor       # (B, m) optimal feedback, eq. (28)
-    e: torch.Tensor        # (B, n) tracking error x - xd
-    xi: torch.Tensor       # (B, l) HJB regressor, eq. (33)
-    target: torch.Tensor   # (B,) -Theta, eq. (33)
+    u: torch.Tensor         # (B, m) applied control, eq. (29)
+    us: torch.Tensor        # (B, m) steady-state control, eq. (18)
+    ue: torch.Tensor        # (B, m) optimal feedback at the sample, eq. (28)
+    e: torch.Tensor         # (B, n) tracking error x - xd
+    xi: torch.Tensor        # (B, l) HJB regressor, eq. (33)
+    target: torch.Tensor    # (B,) -Theta, eq. (33)
+    grad_phi: torch.Tensor  # (B, l, n) critic basis Jacobian at e
+    drift: torch.Tensor     # (B, n) identified error dynamics (19) without the feedback
 
 
 class TrackingController(nn.Module):
@@ -70,14 +72,15 @@ class TrackingController(nn.Module):
         return small.linear(xd_dot - self.identifier.drift(xd, f_xd, C_hat), self.B_pinv)
 
     def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None, C_hat=None,
-                W_hat=None) -> ControlSample:
+                W_hat=None, hold: float | None = None) -> ControlSample:
         """Control and HJB sample at measured state ``x`` and reference ``xd``, ``xd'``.
 
         ``f_x``, ``f_xd`` are ``f(x)``, ``f(xd)`` if already computed.
         ``feedforward = (xd, xd', f(xd))`` at another time (the middle of the
         coming hold interval, in :func:`~torchadp.simulate`) is used for ``us``
         instead of the sample's. ``C_hat``, ``W_hat`` default to the modules'
-        own estimates (the online loop passes its current ones).
+        own estimates (the online loop passes its current ones). ``hold``: see
+        :meth:`with_weights`.
         """
         ident = self.identifier
         f_x = ident.regressor(x) if f_x is None else f_x
@@ -85,9 +88,28 @@ class TrackingController(nn.Module):
         e = x - xd
         us = (self.steady_state(xd, xd_dot, f_xd, C_hat) if feedforward is None
               else self.steady_state(*feedforward, C_hat))
-        grad_phi = self.critic.basis.jacobian(e)
-        ue = self.critic.control(e, grad_phi, W_hat)
-        # identified error dynamics (19) with ue applied (eps terms unknown, left out)
-        e_dot = ident.drift(e, f_x - f_xd, C_hat) + small.linear(ue, ident.B)
-        xi, target = self.critic.hjb_regression(e, e_dot, ue, grad_phi)
-        return ControlSample(u=us + ue, us=us, ue=ue, e=e, xi=xi, target=target)
+        # identified error dynamics (19) before the feedback (eps terms unknown, left out)
+        drift = ident.drift(e, f_x - f_xd, C_hat)
+        return self._feedback(e, us, self.critic.basis.jacobian(e), drift, W_hat, hold)
+
+    def with_weights(self, sample: ControlSample, W_hat=None,
+                     hold: float | None = None) -> ControlSample:
+        """``sample`` with its feedback, HJB sample and control recomputed for ``W_hat``.
+
+        Reuses the sample's error, steady-state control and basis Jacobian.
+        With ``hold`` (the length of the hold interval that follows), the
+        applied feedback is ``ue`` at the middle of the interval, at the error
+        the identified dynamics predict there (``e + hold/2 e_dot``): the held
+        control then matches the continuous control (29) to ``O(hold^2)``, as
+        the mid-interval feed-forward does; without, ``ue`` at the sample.
+        """
+        return self._feedback(sample.e, sample.us, sample.grad_phi, sample.drift, W_hat, hold)
+
+    def _feedback(self, e, us, grad_phi, drift, W_hat, hold) -> ControlSample:
+        critic = self.critic
+        ue = critic.control(e, grad_phi, W_hat)
+        e_dot = drift + small.linear(ue, self.identifier.B)
+        xi, target = critic.hjb_regression(e, e_dot, ue, grad_phi)
+        held = ue if hold is None else critic.control(e + (0.5 * hold) * e_dot, W_hat=W_hat)
+        return ControlSample(u=us + held, us=us, ue=ue, e=e, xi=xi, target=target,
+                             grad_phi=grad_phi, drift=drift)

@@ -149,8 +149,10 @@ class ParameterEstimationError(Optimizer):
     exactly (see :mod:`torchadp.discretize`). Both use the same weights, so
     when ``y = theta^T phi`` holds at the samples, ``Q = P theta`` holds exactly
     and (12) carries over to the discrete filters. The law is then integrated
-    with ``P``, ``Q`` held at their new values by an L-stable third-order
-    rational approximation of its exact solution (:func:`law_step`).
+    with ``P``, ``Q`` held at their mean over the interval (the mean of their
+    values at its ends: second order in ``dt`` where they change, where the
+    end values would be first) by an L-stable third-order rational
+    approximation of its exact solution (:func:`law_step`).
     With ``Gamma lambda_max(P)`` about 3e4 (the paper's example), explicit Euler
     would need ``dt < 6e-5``; this step is stable for any ``dt``.
 
@@ -420,11 +422,14 @@ EIGENVALUE_KEYS = ("lambda_min", "lambda_max")
 def _interval(PQ, products_before, products, theta, update=True, *, coefficients, gain, dt,
               lower, upper, unrolled):
     """See :meth:`ParameterEstimationError.interval_function`."""
-    PQ = regressor_filter_step(PQ, products_before, products, *coefficients)
+    start, PQ = PQ, regressor_filter_step(PQ, products_before, products, *coefficients)
     if not isinstance(update, torch.Tensor) and not update:
         return PQ, products, theta
     p = PQ.shape[1]
-    new = law_step(_matrix(theta), PQ[..., :p], PQ[..., p:], gain, dt, unrolled).view_as(theta)
+    # P, Q at the middle of the interval (their trapezoidal mean): the law's step is then
+    # second order in dt for P, Q that change over it (the end values would give first)
+    mid = (start + PQ) * 0.5
+    new = law_step(_matrix(theta), mid[..., :p], mid[..., p:], gain, dt, unrolled).view_as(theta)
     if lower is not None or upper is not None:
         new = new.clamp(min=_as(lower, new), max=_as(upper, new))
     if isinstance(update, torch.Tensor):
