@@ -39,7 +39,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import shutil
 import sys
 import warnings
 from pathlib import Path
@@ -49,6 +48,8 @@ import torch
 import torchadp as ta
 from models import na2014 as model
 from torchadp import metrics
+
+from ._cli import Parser as _Parser, remove_new as _remove_new
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
                 w0=[1.0, 1.0, 1.0], noise_until=4.0, noise_hold=1e-3, seed=0, batch=1,
@@ -70,12 +71,6 @@ PAPER = {  # what the paper reports (Section V, Figs. 1-6)
 
 #: what the printed table says of a figure where its key alone would not
 LABELS = {"c_err_final": "c_err_final (||C_hat - C||_F)"}
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit status 2, no usage dump
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        sys.exit(2)
 
 
 def _gate(text):
@@ -382,20 +377,6 @@ def _findings(caught) -> list[str]:
         else:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     return findings
-
-
-def _remove_new(out, before) -> None:
-    """Remove what this run created under ``out`` (all of it if ``out`` was new)."""
-    if out is None or not out.exists():
-        return
-    if before is None:
-        shutil.rmtree(out)
-        return
-    for path in sorted(set(out.rglob("*")) - before, reverse=True):
-        if path.is_dir():
-            shutil.rmtree(path, ignore_errors=True)
-        else:
-            path.unlink(missing_ok=True)
 
 
 def main(argv=None) -> int:

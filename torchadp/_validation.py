@@ -93,3 +93,26 @@ def basis_follows(name: str, basis, like: torch.Tensor) -> None:
     if out.dtype != like.dtype or out.device != like.device:
         raise ValueError(f"{name} maps {like.dtype} on {like.device} to {out.dtype} on "
                          f"{out.device}; move it with .to(dtype=..., device=...)")
+
+
+def input_gain(name: str, value, n: int, like: torch.Tensor):
+    """``value`` as ``(matrix, None)`` for a constant ``(n, m)`` input matrix, or ``(None, g)``.
+
+    A callable ``g: (B, n) -> (B, n, m)`` is a state-dependent input gain; it is
+    tried on a zero state of ``like``'s dtype and device.
+    """
+    if not callable(value):
+        return matrix(name, value, (n, None), dtype=like.dtype, device=like.device), None
+    try:
+        out = value(like.new_zeros(2, n))
+    except Exception as err:  # noqa: BLE001 - any failure of the user's callable is reported
+        raise ValueError(f"{name} as a callable must map a (B, {n}) state to a (B, {n}, m) "
+                         f"input gain; calling it on zeros of shape (2, {n}) failed: "
+                         f"{type(err).__name__}: {err}") from err
+    if not isinstance(out, torch.Tensor) or out.ndim != 3 or out.shape[:2] != (2, n):
+        raise ValueError(f"{name} as a callable must map a (B, {n}) state to a (B, {n}, m) "
+                         f"input gain, got {tuple(getattr(out, 'shape', ()))} for B = 2")
+    if (out.dtype, out.device) != (like.dtype, like.device):
+        raise ValueError(f"{name} maps {like.dtype} on {like.device} to {out.dtype} on "
+                         f"{out.device}")
+    return None, value

@@ -29,8 +29,11 @@ class Critic(nn.Module):
     ----------
     basis : Basis
         ``Phi: R^n -> R^l``.
-    B : array-like (n, m)
-        Known input matrix.
+    B : array-like (n, m), or callable
+        Known input matrix; or a known state-dependent input gain
+        ``g: (B, n) -> (B, n, m)`` (the same callable as the identifier's), so
+        ``ue = -1/2 R^-1 g(x)^T grad Phi(e)^T W_hat``; :meth:`control` then
+        takes ``input_matrix = g(x)``. Dtype and device follow ``Q`` then.
     Q : array-like (n, n)
         State weight, symmetric positive definite.
     R : array-like (m, m)
@@ -45,25 +48,34 @@ class Critic(nn.Module):
         super().__init__()
         if not isinstance(basis, Basis):
             raise ValueError(f"basis must be a Basis, got {type(basis).__name__}")
-        B = check.matrix("B", B, (None, None))
-        n, m = B.shape
-        if basis.n_inputs != n:
-            raise ValueError(f"basis takes {basis.n_inputs} inputs but the plant has n = {n} "
-                             f"states (from B)")
-        check.basis_follows("basis", basis, B)
-        Q = check.spd("Q", Q, n, dtype=B.dtype, device=B.device)
-        R = check.spd("R", R, m, dtype=B.dtype, device=B.device)
+        if callable(B):
+            n = basis.n_inputs
+            like = check.matrix("Q", Q, (n, n))
+            B, self.input_gain = check.input_gain("B", B, n, like)
+            m = self.input_gain(like.new_zeros(1, n)).shape[-1]
+        else:
+            B, self.input_gain = check.matrix("B", B, (None, None)), None
+            like = B
+            n, m = B.shape
+            if basis.n_inputs != n:
+                raise ValueError(f"basis takes {basis.n_inputs} inputs but the plant has "
+                                 f"n = {n} states (from B)")
+        check.basis_follows("basis", basis, like)
+        Q = check.spd("Q", Q, n, dtype=like.dtype, device=like.device)
+        R = check.spd("R", R, m, dtype=like.dtype, device=like.device)
         bs = check.batch_size(batch_size)
         l = basis.n_features
         self.basis, self.n, self.m, self.l = basis, n, m, l
-        self.register_buffer("B", B)
+        self.register_buffer("B", B)  # None with a state-dependent input gain
         self.register_buffer("Q", Q)
         self.register_buffer("R", R)
-        # ue = -grad Phi^T W @ G^T with G = 1/2 R^-1 B^T, precomputed once
-        self.register_buffer("G", 0.5 * torch.linalg.solve(R, B.mT))
+        # ue = -grad Phi^T W @ G^T with G = 1/2 R^-1 B^T, precomputed once (1/2 R^-1 with g(x))
+        self.register_buffer("G", 0.5 * torch.linalg.solve(R, B.mT if B is not None else
+                                                           torch.eye(m, dtype=R.dtype,
+                                                                     device=R.device)))
         W0 = torch.zeros(l) if W0 is None else W0
-        self.register_buffer("W0", check.batched("W0", W0, bs, (l,), dtype=B.dtype,
-                                                 device=B.device))
+        self.register_buffer("W0", check.batched("W0", W0, bs, (l,), dtype=like.dtype,
+                                                 device=like.device))
         self.W_hat = nn.Parameter(self.W0.clone(), requires_grad=False)
 
     @property
@@ -80,15 +92,23 @@ class Critic(nn.Module):
         return (self.basis(e) * self.W_hat).sum(-1)
 
     def control(self, e: torch.Tensor, grad_phi: torch.Tensor | None = None,
-                W_hat: torch.Tensor | None = None) -> torch.Tensor:
+                W_hat: torch.Tensor | None = None,
+                input_matrix: torch.Tensor | None = None) -> torch.Tensor:
         """``ue = -1/2 R^-1 B^T grad Phi(e)^T W_hat``, shape ``(B, m)`` (eq. (28)).
 
-        ``W_hat`` defaults to the module's own weights.
+        ``W_hat`` defaults to the module's own weights. With a state-dependent
+        input gain, ``input_matrix = g(x)`` ``(B, n, m)`` at the measured state
+        takes the place of ``B``.
         """
         grad_phi = self.basis.jacobian(e) if grad_phi is None else grad_phi
         W_hat = self.W_hat if W_hat is None else W_hat
         dV = small.matmul(W_hat.unsqueeze(1), grad_phi).squeeze(1)  # (B, n): dV/de
-        return -small.linear(dV, self.G)
+        if self.input_gain is None:
+            return -small.linear(dV, self.G)
+        if input_matrix is None:
+            raise ValueError("this critic has a state-dependent input gain: pass "
+                             "input_matrix = g(x) at the measured state")
+        return -small.linear(small.matmul(dV.unsqueeze(1), input_matrix).squeeze(1), self.G)
 
     def hjb_regression(self, e, e_dot, ue, grad_phi=None):
         """Sample ``(Xi, -Theta)`` of the HJB relation (33), shapes ``(B, l)`` and ``(B,)``."""

@@ -23,7 +23,9 @@ class Identifier(nn.Module):
     ``phi = f_f``,  ``y = x_f' - A x_f - B u_f = C^T f_f + eps_f``,
 
     that the law consumes, where ``x_f' = (x - x_f)/k`` (10) is the filtered
-    derivative of ``x``.
+    derivative of ``x``. With a known state-dependent input gain ``g(x)`` in
+    place of ``B`` (``x' = A x + g(x) u + C^T f(x)``), ``u_f`` is the filtered
+    ``g(x) u`` (``n`` entries) and ``y = x_f' - A x_f - u_f``.
 
     **Discretisation.** Only samples of ``x`` are known, every ``dt``. Each
     filter is discretised exactly for an input held over the interval, and the
@@ -52,8 +54,9 @@ class Identifier(nn.Module):
     ----------
     A : array-like (n, n)
         Known linear part.
-    B : array-like (n, m)
-        Known input matrix.
+    B : array-like (n, m), or callable
+        Known input matrix; or a known state-dependent input gain
+        ``g: (B, n) -> (B, n, m)`` (a function or module of torch operations).
     regressor : Basis
         The regressor ``f: R^n -> R^p``.
     k : float
@@ -75,7 +78,7 @@ class Identifier(nn.Module):
         n = A.shape[0]
         if A.shape != (n, n):
             raise ValueError(f"A must be square (n, n), got {tuple(A.shape)}")
-        B = check.matrix("B", B, (n, None), dtype=A.dtype, device=A.device)
+        B, self.input_gain = check.input_gain("B", B, n, A)
         if regressor.n_inputs != n:
             raise ValueError(f"regressor takes {regressor.n_inputs} inputs but the plant has "
                              f"n = {n} states (from A)")
@@ -85,17 +88,18 @@ class Identifier(nn.Module):
             raise ValueError(f"filter_start must be 'sample' or 'zero', got {filter_start!r}")
         self.filter_start = filter_start
         bs = check.batch_size(batch_size)
-        p, m = regressor.n_features, B.shape[1]
+        p = regressor.n_features
+        m = B.shape[1] if B is not None else self.input_gain(A.new_zeros(1, n)).shape[-1]
         self.n, self.m, self.p = n, m, p
         self.regressor = regressor
         self.register_buffer("A", A)
-        self.register_buffer("B", B)
+        self.register_buffer("B", B)  # None with a state-dependent input gain
         C0 = torch.zeros(p, n) if C0 is None else C0
         self.register_buffer("C0", check.batched("C0", C0, bs, (p, n), dtype=A.dtype,
                                                  device=A.device))
         self.C_hat = nn.Parameter(self.C0.clone(), requires_grad=False)
-        for name, size in (("x", n), ("f_x", p), ("x_f", n), ("dx_f", n), ("u_f", m),
-                           ("f_f", p)):
+        for name, size in (("x", n), ("f_x", p), ("x_f", n), ("dx_f", n),
+                           ("u_f", m if B is not None else n), ("f_f", p)):
             self.register_buffer(name, A.new_zeros(bs, size))
 
     @property
@@ -135,6 +139,9 @@ class Identifier(nn.Module):
         decay = math.exp(-dt / self.k)
         gain = -math.expm1(-dt / self.k)  # 1 - decay, exact for a held input
         f_x = self.regressor(x)
+        if self.input_gain is not None:  # g(x) u over the interval: its trapezoidal mean
+            g = (self.input_gain(x0) + self.input_gain(x)) * 0.5
+            u_held = small.matmul(g, u_held.unsqueeze(-1)).squeeze(-1)
         return (x, f_x, x_f * decay + (x0 + x) * (0.5 * gain),
                 dx_f * decay + (x - x0) * (gain / dt), u_f * decay + u_held * gain,
                 f_f * decay + (f0 + f_x) * (0.5 * gain))
@@ -153,7 +160,18 @@ class Identifier(nn.Module):
         x, _, x_f, dx_f, u_f, f_f = self.filters() if filters is None else filters
         if self.filter_start == "zero":
             dx_f = (x - x_f) / self.k
-        return f_f, dx_f - small.linear(x_f, self.A) - small.linear(u_f, self.B)
+        input_f = u_f if self.input_gain is not None else small.linear(u_f, self.B)
+        return f_f, dx_f - small.linear(x_f, self.A) - input_f
+
+    def input_matrix(self, x: torch.Tensor) -> torch.Tensor | None:
+        """``g(x)``, shape ``(B, n, m)``, for a state-dependent input gain; None for a constant ``B``."""
+        return None if self.input_gain is None else self.input_gain(x)
+
+    def input_effect(self, u: torch.Tensor, input_matrix: torch.Tensor | None = None):
+        """``B u``, or ``g(x) u`` with ``input_matrix = g(x)``, shape ``(B, n)``."""
+        if input_matrix is None:
+            return small.linear(u, self.B)
+        return small.matmul(input_matrix, u.unsqueeze(-1)).squeeze(-1)
 
     def drift(self, x: torch.Tensor, f_x: torch.Tensor | None = None,
               C_hat: torch.Tensor | None = None) -> torch.Tensor:

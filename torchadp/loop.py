@@ -94,9 +94,14 @@ COMPILE_MIN_STEPS = 10_000
 _CHUNK_RECORD_NUMBERS = 4_000_000
 
 
-def _wants_compile(compile, steps, p, l) -> bool:
+def _wants_compile(compile, steps, p, l, input_gain=None) -> bool:
     if compile not in (True, False, "auto"):
         raise ValueError(f"compile must be True, False or 'auto', got {compile!r}")
+    if input_gain is not None:  # its pseudo-inverse is a linalg call: the chunk is not built for it
+        if compile is True:
+            raise ValueError("compile=True needs a constant input matrix B; this plant has a "
+                             "state-dependent input gain g(x) (use compile=False or 'auto')")
+        return False
     small = max(p, l) <= COMPILE_MAX_FEATURES
     if compile is True and not small:
         raise ValueError(f"compile=True needs at most {COMPILE_MAX_FEATURES} regressor and "
@@ -205,7 +210,7 @@ class OnlineLoop:
         its exact step (once a run is masked, the loop goes on eagerly). The first chunk compiles (about 15 s on a small CPU the
         first time; inductor's disk cache serves later processes). Needs
         ``p``, ``l`` at most :data:`COMPILE_MAX_FEATURES` (the chunk's solves
-        are written out). ``'auto'``: compiled for runs of at least
+        are written out) and a constant input matrix ``B``. ``'auto'``: compiled for runs of at least
         :data:`COMPILE_MIN_STEPS` steps where that is possible, else eager.
     chunk_steps : int, optional
         Samples per compiled chunk; default: up to 1000, fewer for large
@@ -347,7 +352,7 @@ class OnlineLoop:
         self._compile = compile
         # the compiled chunk, and the one for chunks that end early (compiled when first needed)
         self._chunk_steps = self._chunk = self._part_chunk = self._chunk_step = None
-        if _wants_compile(compile, N, ident.p, critic.l):
+        if _wants_compile(compile, N, ident.p, critic.l, ident.input_gain):
             self._chunk_steps = _chunk_steps(chunk_steps, B, ident, critic, record_every,
                                              self.checkpoint_steps)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,

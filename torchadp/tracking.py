@@ -24,13 +24,17 @@ class ControlSample:
     target: torch.Tensor    # (B,) -Theta, eq. (33)
     grad_phi: torch.Tensor  # (B, l, n) critic basis Jacobian at e
     drift: torch.Tensor     # (B, n) identified error dynamics (19) without the feedback
+    x: torch.Tensor         # (B, n) measured state
+    xd_dot: torch.Tensor    # (B, n) reference derivative
+    input_matrix: torch.Tensor | None = None  # (B, n, m) g(x), for a state-dependent gain
 
 
 class TrackingController(nn.Module):
     """Adaptive optimal tracking control from an identifier and a critic.
 
     * steady-state control (18): ``us = B^+ (xd' - A xd - C_hat^T f(xd))``,
-      ``B^+`` the Moore-Penrose inverse;
+      ``B^+`` the Moore-Penrose inverse (``g(xd)^+`` for a state-dependent
+      input gain ``g``);
     * feedback (28): ``ue = -1/2 R^-1 B^T grad Phi(e)^T W_hat``;
     * control (29): ``u = us + ue``.
 
@@ -47,18 +51,25 @@ class TrackingController(nn.Module):
             raise ValueError(f"identifier must be an Identifier, got {type(identifier).__name__}")
         if not isinstance(critic, Critic):
             raise ValueError(f"critic must be a Critic, got {type(critic).__name__}")
-        if (critic.B.dtype, critic.B.device) != (identifier.B.dtype, identifier.B.device):
+        if (critic.Q.dtype, critic.Q.device) != (identifier.A.dtype, identifier.A.device):
             raise ValueError(
                 f"critic and identifier must share dtype and device, got "
-                f"{critic.B.dtype}/{critic.B.device} and {identifier.B.dtype}/{identifier.B.device}")
-        if critic.B.shape != identifier.B.shape or not torch.allclose(critic.B, identifier.B):
+                f"{critic.Q.dtype}/{critic.Q.device} and "
+                f"{identifier.A.dtype}/{identifier.A.device}")
+        if (critic.input_gain is None) != (identifier.input_gain is None) or (
+                critic.input_gain is not None and critic.input_gain is not identifier.input_gain):
+            raise ValueError("critic and identifier must have the same input gain: the same "
+                             "constant matrix B, or the same callable g(x)")
+        if critic.B is not None and (critic.B.shape != identifier.B.shape
+                                     or not torch.allclose(critic.B, identifier.B)):
             raise ValueError("critic.B must equal identifier.B (the same known input matrix), got "
                              f"{critic.B.tolist()} and {identifier.B.tolist()}")
         if critic.batch_size != identifier.batch_size:
             raise ValueError(f"critic and identifier must have the same batch_size, got "
                              f"{critic.batch_size} and {identifier.batch_size}")
         self.identifier, self.critic = identifier, critic
-        self.register_buffer("B_pinv", torch.linalg.pinv(identifier.B))
+        self.register_buffer("B_pinv", None if identifier.B is None
+                             else torch.linalg.pinv(identifier.B))
 
     def reset(self) -> None:
         """Reset the identifier and the critic (``C_hat = C0``, ``W_hat = W0``, filters zero)."""
@@ -68,8 +79,16 @@ class TrackingController(nn.Module):
     def steady_state(self, xd: torch.Tensor, xd_dot: torch.Tensor,
                      f_xd: torch.Tensor | None = None,
                      C_hat: torch.Tensor | None = None) -> torch.Tensor:
-        """``us = B^+ (xd' - A xd - C_hat^T f(xd))``, shape ``(B, m)`` (eq. (18))."""
-        return small.linear(xd_dot - self.identifier.drift(xd, f_xd, C_hat), self.B_pinv)
+        """``us = B^+ (xd' - A xd - C_hat^T f(xd))``, shape ``(B, m)`` (eq. (18)).
+
+        With a state-dependent input gain, ``g(xd)^+ = (g^T g)^-1 g^T`` in place
+        of ``B^+`` (``g(xd)`` of full column rank ``m``, as an input gain is).
+        """
+        v = xd_dot - self.identifier.drift(xd, f_xd, C_hat)
+        if self.B_pinv is not None:
+            return small.linear(v, self.B_pinv)
+        g = self.identifier.input_gain(xd)
+        return torch.linalg.solve(g.mT @ g, g.mT @ v.unsqueeze(-1)).squeeze(-1)
 
     def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None, C_hat=None,
                 W_hat=None, hold: float | None = None) -> ControlSample:
@@ -90,7 +109,7 @@ class TrackingController(nn.Module):
               else self.steady_state(*feedforward, C_hat))
         # identified error dynamics (19) before the feedback (eps terms unknown, left out)
         drift = ident.drift(e, f_x - f_xd, C_hat)
-        return self._feedback(e, us, self.critic.basis.jacobian(e), drift, W_hat, hold)
+        return self._feedback(e, us, self.critic.basis.jacobian(e), drift, W_hat, hold, x, xd_dot)
 
     def with_weights(self, sample: ControlSample, W_hat=None,
                      hold: float | None = None) -> ControlSample:
@@ -103,13 +122,23 @@ class TrackingController(nn.Module):
         control then matches the continuous control (29) to ``O(hold^2)``, as
         the mid-interval feed-forward does; without, ``ue`` at the sample.
         """
-        return self._feedback(sample.e, sample.us, sample.grad_phi, sample.drift, W_hat, hold)
+        return self._feedback(sample.e, sample.us, sample.grad_phi, sample.drift, W_hat, hold,
+                              sample.x, sample.xd_dot, sample.input_matrix)
 
-    def _feedback(self, e, us, grad_phi, drift, W_hat, hold) -> ControlSample:
-        critic = self.critic
-        ue = critic.control(e, grad_phi, W_hat)
-        e_dot = drift + small.linear(ue, self.identifier.B)
+    def _feedback(self, e, us, grad_phi, drift, W_hat, hold, x, xd_dot,
+                  input_matrix=None) -> ControlSample:
+        critic, ident = self.critic, self.identifier
+        if input_matrix is None:
+            input_matrix = ident.input_matrix(x)
+        ue = critic.control(e, grad_phi, W_hat, input_matrix)
+        e_dot = drift + ident.input_effect(ue, input_matrix)
         xi, target = critic.hjb_regression(e, e_dot, ue, grad_phi)
-        held = ue if hold is None else critic.control(e + (0.5 * hold) * e_dot, W_hat=W_hat)
+        held = ue
+        if hold is not None:
+            half = 0.5 * hold
+            g_mid = None if input_matrix is None else ident.input_matrix(
+                x + half * (e_dot + xd_dot))
+            held = critic.control(e + half * e_dot, W_hat=W_hat, input_matrix=g_mid)
         return ControlSample(u=us + held, us=us, ue=ue, e=e, xi=xi, target=target,
-                             grad_phi=grad_phi, drift=drift)
+                             grad_phi=grad_phi, drift=drift, x=x, xd_dot=xd_dot,
+                             input_matrix=input_matrix)

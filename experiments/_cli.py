@@ -1,0 +1,27 @@
+"""What the experiments' command lines share: one-line errors, and no files left by a refused run."""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit status 2, no usage dump
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        sys.exit(2)
+
+
+def remove_new(out, before) -> None:
+    """Remove what this run created under ``out`` (all of it if ``out`` was new)."""
+    if out is None or not out.exists():
+        return
+    if before is None:
+        shutil.rmtree(out)
+        return
+    for path in sorted(set(out.rglob("*")) - before, reverse=True):
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
