@@ -41,11 +41,12 @@ class LinearPlant:
 
     def dynamics(self, dtype=torch.float64, device=None):
         """The true plant ``(B, n), (B, m) -> (B, n)`` as a function."""
-        M = torch.as_tensor(self.A + self.C.T, dtype=dtype, device=device)
-        Bt = torch.as_tensor(self.B, dtype=dtype, device=device)
+        # transposed once: a fresh .mT view per call would give a compiled loop aliased inputs
+        Mt = torch.tensor((self.A + self.C.T).T, dtype=dtype, device=device)
+        Bt = torch.tensor(self.B.T, dtype=dtype, device=device)
 
         def dynamics(x, u):
-            return x @ M.mT + u @ Bt.mT
+            return x @ Mt + u @ Bt
         return dynamics
 
     def riccati(self) -> np.ndarray:

@@ -84,7 +84,7 @@ def test_state_dict_round_trip(make):
     torch.save(basis.state_dict(), buf)
     other = make()
     for b in other.buffers():  # make sure loading is what restores the values
-        b.add_(1.0)
+        b.add_(1)
     buf.seek(0)
     other.load_state_dict(torch.load(buf))
     x = _x(basis)

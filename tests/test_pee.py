@@ -277,3 +277,41 @@ def test_unrolled_law_step_agrees_with_the_library_solve(gain):
     L = ParameterEstimationError._checked_gain(gain, theta)
     torch.testing.assert_close(law_step(theta, P, Q, L, 1e-3, unrolled=True),
                                law_step(theta, P, Q, L, 1e-3), rtol=1e-12, atol=1e-12)
+
+
+def _large_problem(p=40, q=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    phi = torch.randn(3, p, 3 * p, generator=g)
+    return (phi @ phi.mT / p, torch.randn(3, p, q, generator=g),
+            torch.randn(3, p, q, generator=g))
+
+
+@pytest.mark.parametrize("gain", [1000.0, "matrix"])
+def test_krylov_law_step_agrees_with_the_dense_one(gain):
+    """A full Krylov space is the dense step; half of it is already within 1e-9 at p = 40."""
+    P, Q, theta = _large_problem()
+    if gain == "matrix":
+        gain = torch.linalg.cholesky(30.0 * torch.eye(40) + 3.0)
+    dense = law_step(theta, P, Q, gain, 1e-3)
+    torch.testing.assert_close(law_step(theta, P, Q, gain, 1e-3, krylov_dim=39), dense,
+                               rtol=1e-10, atol=1e-10)
+    assert (law_step(theta, P, Q, gain, 1e-3, krylov_dim=20) - dense).abs().max() < 1e-9
+    assert (dense - theta).abs().max() > 0.1  # the step is not trivially small
+
+
+def test_krylov_law_step_is_stable_for_stiff_gains():
+    """Gamma lambda_max dt up to 1e8 with a space of 8: the estimate heads for P^-1 Q, bounded."""
+    P, _, _ = _large_problem(q=1)
+    truth = torch.ones(3, 40, 1)
+    theta = torch.zeros(3, 40, 1)
+    for gain in (1e3, 1e6, 1e9):
+        new = law_step(theta, P, P @ truth, gain, 1e-3, krylov_dim=8)
+        assert (new - truth).norm() < (theta - truth).norm()
+
+
+def test_krylov_dim_is_chosen_by_size_and_checked():
+    small, large = torch.zeros(1, 64), torch.zeros(1, 65)
+    assert ParameterEstimationError([small], gain=1.0).param_groups[0]["krylov_dim"] is None
+    assert ParameterEstimationError([large], gain=1.0).param_groups[0]["krylov_dim"] == 16
+    with pytest.raises(ValueError, match="krylov_dim"):
+        ParameterEstimationError([large], gain=1.0, krylov_dim=0)

@@ -82,7 +82,8 @@ CASES = [
     ("checkpoint_every without path", lambda: simulate(checkpoint_every=1.0),
      ["checkpoint_every needs a checkpoint_path"]),
     ("basis of another dtype",
-     lambda: ta.Critic(na2014.critic_basis(), torch.tensor(B, dtype=torch.float32), Q, R),
+     lambda: ta.Critic(ta.bases.GaussianRBF([[0.0, 0.0], [1.0, 0.5]]),
+                       torch.tensor(B, dtype=torch.float32), Q, R),
      ["basis maps torch.float32 on cpu to torch.float64", "move it"]),
     ("mixed dtypes", lambda: ta.TrackingController(
         identifier(), ta.Critic(na2014.critic_basis().float(), torch.tensor(B, dtype=torch.float32),

@@ -37,8 +37,13 @@ def positive_tensor(name: str, value, shape_hint: str) -> torch.Tensor:
 
 
 def matrix(name: str, value, shape: tuple, dtype=None, device=None) -> torch.Tensor:
-    """``value`` as a finite float tensor of exactly ``shape`` (``None`` entries: any size)."""
-    t = _float_tensor(value, dtype, device)
+    """``value`` as a finite float tensor of exactly ``shape`` (``None`` entries: any size).
+
+    Always a copy: a module's buffer must not share memory with the caller's
+    array (later edits to it would reach the module, and a compiled graph
+    refuses constants that alias one another).
+    """
+    t = _float_tensor(value, dtype, device).clone()
     want = "(" + ", ".join("?" if s is None else str(s) for s in shape) + ")"
     if t.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, t.shape)):
         raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")

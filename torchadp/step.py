@@ -3,7 +3,7 @@
 The online state is a flat ``dict`` of tensors: the plant state ``x``, the
 held control ``u``, the identifier's filters (``identifier.<name>`` for each
 name of ``Identifier.STATE``), the estimates ``C_hat``, ``W_hat`` and each
-law's ``PQ`` and ``products`` (``identifier_law.PQ``, ...). :class:`OnlineStep`
+law's ``PQ`` and ``sample`` (``identifier_law.PQ``, ...). :class:`OnlineStep`
 maps it, with the inputs of one sample (reference, feed-forward, noise,
 probing), to the state one sample later; the modules (identifier, critic,
 controller, laws) supply the pure functions and the constants, so the eager
@@ -23,7 +23,7 @@ import types
 
 import torch
 
-from .optim.pee import sample_products
+from .optim.pee import regression_sample
 
 
 def rk4_step(dynamics, x, u, dt):
@@ -88,10 +88,10 @@ class OnlineStep:
         C_hat = state["C_hat"]
         if self.identifier_law is not None:
             phi, y = ident.regression(filters)
-            new["identifier_law.PQ"], new["identifier_law.products"], C_hat = (
+            new["identifier_law.PQ"], new["identifier_law.sample"], C_hat = (
                 self._laws["identifier_law"](state["identifier_law.PQ"],
-                                             state["identifier_law.products"],
-                                             sample_products(phi, y), C_hat))
+                                             state["identifier_law.sample"],
+                                             regression_sample(phi, y), C_hat))
         W_hat = state["W_hat"]
         cs = ctrl(xm, *ref[:2], f_x=filters[1], f_xd=ref[2], feedforward=feedforward,
                   C_hat=C_hat, W_hat=W_hat, hold=dt)
@@ -104,14 +104,14 @@ class OnlineStep:
                 learning = update = self.identifier_law.error_bound_below_of(
                     self.critic_gate, PQ1[..., :p], PQ1[..., p:], C_hat, unrolled=self.unrolled)
             law = functools.partial(self._laws["critic_law"], state["critic_law.PQ"],
-                                    state["critic_law.products"])
+                                    state["critic_law.sample"])
             # Xi, Theta depend on W_hat through ue: a sample taken with the previous weights
             # lags the law by a step, an O(dt Gamma2) error. Predict W at t_i, then take the
             # sample at t_i with it and step again (the corrector).
-            W_next = law(sample_products(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)[2]
+            W_next = law(regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)[2]
             cs = ctrl.with_weights(cs, W_next, hold=dt)
-            PQ2, new["critic_law.products"], W_hat = law(
-                sample_products(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)
+            PQ2, new["critic_law.sample"], W_hat = law(
+                regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)
             if learning is not None:  # data seen through a wrong model must not stay in P2, Q2
                 PQ2 = PQ2 * learning.to(PQ2.dtype)[:, None, None]
             new["critic_law.PQ"] = PQ2

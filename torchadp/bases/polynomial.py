@@ -15,7 +15,9 @@ class Polynomial(Basis):
     Monomials are ordered by degree, then lexicographically, so
     ``Polynomial(2, degree=2, min_degree=2)`` is ``[x0^2, x0 x1, x1^2]``, the
     critic basis of the paper's example (Section V). The Jacobian is the
-    closed form ``d/dx_j prod_i x_i^a_i = a_j x^(a - e_j)``.
+    closed form ``d/dx_j prod_i x_i^a_i = a_j x^(a - e_j)``, computed as the
+    sum, over the monomial's factors equal to ``x_j``, of the product of the
+    others.
 
     Parameters
     ----------
@@ -58,15 +60,29 @@ class Polynomial(Basis):
         self.n_features = len(exponents)
         E = torch.tensor(exponents, dtype=torch.get_default_dtype())
         self.register_buffer("exponents", E)  # (F, n)
-        # exponents of d/dx_j: E - e_j, clamped (the factor a_j kills the clamped ones)
-        self.register_buffer(
-            "d_exponents", (E[:, None, :] - torch.eye(n_inputs)).clamp(min=0))  # (F, n, n)
+        # each monomial as the indices of its factors, padded with n (a constant 1): products
+        # of gathered entries cost O(F degree) where powers of every input would be O(F n)
+        factors = [[i for i, a in enumerate(row) for _ in range(a)] for row in exponents]
+        self.register_buffer("factors", torch.tensor(
+            [f + [n_inputs] * (degree - len(f)) for f in factors], dtype=torch.long))  # (F, D)
+
+    def _gathered(self, x):
+        padded = torch.cat([x, torch.ones_like(x[:, :1])], dim=1)
+        return padded[:, self.factors]  # (B, F, D)
 
     def _features(self, x):
-        return torch.pow(x[:, None, :], self.exponents).prod(-1)
+        return self._gathered(x).prod(-1)
 
     def _jacobian(self, x):
-        return self.exponents * torch.pow(x[:, None, None, :], self.d_exponents).prod(-1)
+        # d/dx_j prod_k x_{i_k} = sum over the factors k with i_k = j of the product of the others
+        G = self._gathered(x)
+        B, F, D = G.shape
+        J = x.new_zeros(B, F, self.n_inputs + 1)
+        for k in range(D):
+            others = torch.cat([G[..., :k], G[..., k + 1:]], dim=-1).prod(-1)
+            J = J.scatter_add(2, self.factors[:, k].expand(B, F).unsqueeze(-1),
+                              others.unsqueeze(-1))
+        return J[..., :self.n_inputs]
 
     def feature_names(self, input_names=None):
         names = self._input_names(input_names)

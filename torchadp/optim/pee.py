@@ -13,19 +13,41 @@ from ..discretize import foh_coefficients
 
 
 def sample_products(phi, y):
-    """``phi [phi; y]^T`` of one sample, shape ``(B, p, p + n)``: the inputs of (5)/(34)."""
-    return phi.unsqueeze(-1) * torch.cat([phi, y], dim=-1).unsqueeze(-2)
+    """``phi [phi; y]^T`` of one sample, shape ``(B, p, p + n)``: what (5)/(34) integrate."""
+    return phi.unsqueeze(-1) * regression_sample(phi, y).unsqueeze(-2)
 
 
-def regressor_filter_step(PQ, products0, products1, decay, c0, c1):
+def regression_sample(phi, y):
+    """``[phi; y]`` of one sample, shape ``(B, p + n)``: what the law keeps of a sample.
+
+    The products :func:`sample_products` are formed only inside
+    :func:`regressor_filter_step`, as a rank-two update, so a large ``p``
+    costs one pass over ``P``, ``Q`` per step.
+    """
+    return torch.cat([phi, y], dim=-1)
+
+
+def _rank_two(sample0, sample1, c0, c1, p):
+    """``U (B, p, 2)``, ``V (B, 2, p + n)`` with ``U V = c0 prod(sample0) + c1 prod(sample1)``."""
+    U = torch.stack([sample0[:, :p], sample1[:, :p]], dim=-1)
+    V = torch.stack([sample0 * c0, sample1 * c1], dim=-2)
+    return U, V
+
+
+def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False):
     """Exact step of the filtered regressor matrices, eqs. (5) and (34).
 
     ``P' = -ell P + phi phi^T`` and ``Q' = -ell Q + phi y^T``, packed as
     ``PQ = [P | Q]`` of shape ``(B, p, p + n)``, with the products linear
-    between two samples (:func:`sample_products` at each end). The coefficients
-    come from :func:`torchadp.discretize.foh_coefficients` with rate ``ell``.
+    between two samples (``sample0``, ``sample1``: :func:`regression_sample`
+    at each end). The coefficients come from
+    :func:`torchadp.discretize.foh_coefficients` with rate ``ell``.
+    ``unrolled``: the rank-two update as a broadcast sum (for a compiled loop).
     """
-    return torch.add(PQ * decay, products0, alpha=c0).add_(products1, alpha=c1)
+    U, V = _rank_two(sample0, sample1, c0, c1, PQ.shape[1])
+    if unrolled:
+        return PQ * decay + (U.unsqueeze(-1) * V.unsqueeze(-3)).sum(-2)
+    return torch.baddbmm(PQ, U, V, beta=decay)
 
 
 def solve_unrolled(D, r):
@@ -64,7 +86,53 @@ def positive_definite_unrolled(S):
     return ok
 
 
-def law_step(theta, P, Q, gain, dt, unrolled=False):
+def krylov_step(matvec, r, h, dim):
+    """``h (I + 2hS/3 + (hS)^2/6)^-1 (I + hS/6) r`` in a Krylov space of ``S`` of size ``dim``.
+
+    The rational function of :func:`law_step` applied to each column of
+    ``r (B, p, q)`` through ``dim`` steps of Lanczos (with full
+    reorthogonalisation) on the symmetric positive semi-definite ``S``, given
+    by ``matvec(V) = S V`` for ``V (B, p, q)``: ``dim + 1`` products with
+    ``S`` and no ``p x p`` solve, so ``O(dim p^2)`` per step where the dense
+    step is ``O(p^3)``. The function is bounded by 1 on the spectrum of ``S``
+    and the Lanczos tridiagonal's eigenvalues lie inside it, so the step stays
+    L-stable at any ``dim``; with ``dim >= p`` (or once the Krylov space is
+    exhausted) it is the dense step up to rounding.
+    """
+    tiny = torch.finfo(r.dtype).tiny
+    beta0 = r.norm(dim=1, keepdim=True)  # (B, 1, q)
+    V = [r / beta0.clamp_min(tiny)]
+    alphas, betas = [], []
+    scale = None
+    for j in range(dim):
+        w = matvec(V[j])
+        a = (w * V[j]).sum(1, keepdim=True)
+        alphas.append(a)
+        if j == dim - 1:
+            break
+        basis = torch.stack(V)  # (j + 1, B, p, q): full reorthogonalisation, twice
+        for _ in range(2):
+            w = w - (basis * (basis * w).sum(2, keepdim=True)).sum(0)
+        b = w.norm(dim=1, keepdim=True)
+        scale = a.abs() if scale is None else torch.maximum(scale, a.abs())
+        ok = b > 1e-10 * scale  # the space is exhausted: no more directions
+        betas.append(torch.where(ok, b, torch.zeros_like(b)))
+        V.append(torch.where(ok, w / b.clamp_min(tiny), torch.zeros_like(w)))
+    k = len(alphas)
+    T = torch.diag_embed(torch.cat(alphas, 1).mT)  # (B, q, k, k)
+    if k > 1:
+        off = torch.cat(betas, 1).mT
+        T = T + torch.diag_embed(off, 1) + torch.diag_embed(off, -1)
+    hT = h * T
+    eye = torch.eye(k, dtype=r.dtype, device=r.device)
+    D = eye + hT * (2 / 3) + hT @ hT * (1 / 6)
+    e1 = eye[:, :1]
+    y = torch.linalg.solve_ex(D, e1 + hT[..., :1] * (1 / 6))[0][..., 0]  # (B, q, k)
+    y = y * beta0.mT  # (B, q, k)
+    return h * torch.einsum("kbpq,bqk->bpq", torch.stack(V), y)
+
+
+def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None):
     """One step of the law ``theta' = -Gamma (P theta - Q)``, eqs. (7) and (38).
 
     With ``Gamma = L L^T`` and ``theta = L z`` the law is ``z' = -S z + b``,
@@ -94,11 +162,31 @@ def law_step(theta, P, Q, gain, dt, unrolled=False):
     unrolled : bool, default False
         Solve with :func:`solve_unrolled` (for a compiled loop, small ``p``)
         instead of ``torch.linalg.solve_ex``.
+    krylov_dim : int, optional
+        Apply the step's rational function in a Krylov space of this size
+        (:func:`krylov_step`, ``O(krylov_dim p^2)``) instead of the dense
+        ``O(p^3)`` solve; used when smaller than ``p``.
+    matvec : callable, optional
+        ``V -> P V`` for the Krylov step, where ``P`` is not formed (then ``P``
+        may be None).
 
     Returns
     -------
     Tensor (B, p, n)
     """
+    if krylov_dim is not None and krylov_dim < Q.shape[-2] and not unrolled:
+        P_times = matvec or (lambda V: torch.bmm(P, V))
+        if isinstance(gain, torch.Tensor):  # S = L^T P L, never formed
+            def S_times(V):
+                return gain.mT @ P_times(gain @ V)
+            z = torch.linalg.solve_triangular(gain, theta, upper=False)
+            b = gain.mT @ Q
+        else:
+            def S_times(V):
+                return P_times(V) * gain
+            z, b = theta, gain * Q
+        z = z + krylov_step(S_times, b - S_times(z), dt, krylov_dim)
+        return gain @ z if isinstance(gain, torch.Tensor) else z
     if isinstance(gain, torch.Tensor):
         S = gain.mT @ P @ gain
         z = (torch.linalg.solve_triangular(gain, theta, upper=False) if not unrolled
@@ -169,6 +257,12 @@ class ParameterEstimationError(Optimizer):
     lower, upper : float or Tensor, optional
         Box projection of the estimate after each step (broadcast against it),
         e.g. to keep a critic's weights in an admissible set. None: unbounded.
+    krylov_dim : int, 'auto' or None, default 'auto'
+        Size of the Krylov space in which the law's step is applied
+        (:func:`krylov_step`): ``O(krylov_dim p^2)`` per step instead of the
+        dense solve's ``O(p^3)``, for large ``p`` (a critic of a 32-state plant
+        has ``p = 528``). ``'auto'``: :data:`KRYLOV_DIM` from
+        ``p >`` :data:`KRYLOV_ABOVE` on, dense below; None: always dense.
 
     Examples
     --------
@@ -183,7 +277,8 @@ class ParameterEstimationError(Optimizer):
     [2.0, -1.0]
     """
 
-    def __init__(self, params, gain, ell: float = 1.0, lower=None, upper=None):
+    def __init__(self, params, gain, ell: float = 1.0, lower=None, upper=None,
+                 krylov_dim="auto"):
         if isinstance(ell, bool) or not (isinstance(ell, (int, float)) and math.isfinite(ell)
                                          and ell > 0):
             raise ValueError(f"ell must be a finite number > 0, got {ell!r}")
@@ -196,8 +291,15 @@ class ParameterEstimationError(Optimizer):
             raise ValueError(
                 f"the estimate must have shape (B, p, n) or (B, p), got {tuple(theta.shape)}")
         self._gain = self._checked_gain(gain, theta)
+        if krylov_dim == "auto":
+            krylov_dim = KRYLOV_DIM if theta.shape[1] > KRYLOV_ABOVE else None
+        if krylov_dim is not None and (isinstance(krylov_dim, bool) or not isinstance(
+                krylov_dim, int) or krylov_dim < 1):
+            raise ValueError(f"krylov_dim must be a positive integer, 'auto' or None, got "
+                             f"{krylov_dim!r}")
         self._coefficients = (None, None)
-        super().__init__(params, dict(gain=gain, ell=float(ell), lower=lower, upper=upper))
+        super().__init__(params, dict(gain=gain, ell=float(ell), lower=lower, upper=upper,
+                                      krylov_dim=krylov_dim))
 
     @staticmethod
     def _checked_gain(gain, like):
@@ -274,11 +376,11 @@ class ParameterEstimationError(Optimizer):
         """
         phi, y = self._checked_sample(phi, y)
         state = self._state()
-        products = sample_products(phi, y)
+        sample = regression_sample(phi, y)
         _forget_eigenvalues(state)  # excitation() recomputes them when asked
         if "PQ" not in state:
-            state["PQ"] = torch.zeros_like(products)
-            state["products"] = products
+            state["PQ"] = sample.new_zeros(sample.shape[0], phi.shape[1], sample.shape[1])
+            state["sample"] = sample
             return
         if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt)
                                         and dt > 0):
@@ -286,17 +388,17 @@ class ParameterEstimationError(Optimizer):
         if isinstance(update, torch.Tensor) and update.shape != (phi.shape[0],):
             raise ValueError(f"update must be a bool or a ({phi.shape[0]},) tensor, "
                              f"got shape {tuple(update.shape)}")
-        state["PQ"], state["products"], new = self.interval_function(float(dt))(
-            state["PQ"], state["products"], products, self.estimate, update)
+        state["PQ"], state["sample"], new = self.interval_function(float(dt))(
+            state["PQ"], state["sample"], sample, self.estimate, update)
         self.estimate.copy_(new)
 
     def interval_function(self, dt: float, unrolled: bool = False):
         """The law over one sample interval as a pure function, this law's settings bound.
 
-        Returns ``f(PQ, products_before, products, theta, update=True) -> (PQ,
-        products, theta)``: ``P``, ``Q`` (packed as ``PQ``) go from the
-        previous sample, whose :func:`sample_products` were
-        ``products_before``, to the new one's ``products``; then the law moves
+        Returns ``f(PQ, sample_before, sample, theta, update=True) -> (PQ,
+        sample, theta)``: ``P``, ``Q`` (packed as ``PQ``) go from the
+        previous sample (its :func:`regression_sample` ``sample_before``) to
+        the new one's ``sample``; then the law moves
         ``theta`` (the estimate's shape) if ``update`` (a bool or a ``(B,)``
         mask). :meth:`step` applies it to the optimizer's own state; the
         online loop's compiled chunk calls it directly (``unrolled=True``: see
@@ -308,7 +410,7 @@ class ParameterEstimationError(Optimizer):
             self._coefficients = (key, foh_coefficients(*key))
         return functools.partial(_interval, coefficients=self._coefficients[1], gain=self._gain,
                                  dt=dt, lower=group["lower"], upper=group["upper"],
-                                 unrolled=unrolled)
+                                 unrolled=unrolled, krylov_dim=group.get("krylov_dim"))
 
     @torch.no_grad()
     def restart(self, runs: torch.Tensor | None = None) -> None:
@@ -410,6 +512,12 @@ def eigenvalue_range(P):
     return ev[..., 0], ev[..., -1]
 
 
+#: with krylov_dim='auto', estimates with more rows than this take the Krylov step
+KRYLOV_ABOVE = 64
+#: and its Krylov space has this size
+KRYLOV_DIM = 16
+
+
 def _matrix(theta):
     """An estimate as a matrix: ``(B, p)`` becomes ``(B, p, 1)``, ``(B, p, n)`` stays."""
     return theta.unsqueeze(-1) if theta.ndim == 2 else theta
@@ -419,22 +527,39 @@ def _matrix(theta):
 EIGENVALUE_KEYS = ("lambda_min", "lambda_max")
 
 
-def _interval(PQ, products_before, products, theta, update=True, *, coefficients, gain, dt,
-              lower, upper, unrolled):
+def _interval(PQ, sample_before, sample, theta, update=True, *, coefficients, gain, dt,
+              lower, upper, unrolled, krylov_dim=None):
     """See :meth:`ParameterEstimationError.interval_function`."""
-    start, PQ = PQ, regressor_filter_step(PQ, products_before, products, *coefficients)
+    decay, c0, c1 = coefficients
+    start = PQ
+    PQ = regressor_filter_step(start, sample_before, sample, decay, c0, c1, unrolled)
     if not isinstance(update, torch.Tensor) and not update:
-        return PQ, products, theta
+        return PQ, sample, theta
     p = PQ.shape[1]
     # P, Q at the middle of the interval (their trapezoidal mean): the law's step is then
     # second order in dt for P, Q that change over it (the end values would give first)
-    mid = (start + PQ) * 0.5
-    new = law_step(_matrix(theta), mid[..., :p], mid[..., p:], gain, dt, unrolled).view_as(theta)
+    if krylov_dim is not None and krylov_dim < p and not unrolled:
+        # the mean, (1 + decay)/2 P_start + U V / 2, applied without forming it: one
+        # pass over P per product, where forming it would be two more
+        U, V = _rank_two(sample_before, sample, c0, c1, p)
+        P0, h = start[..., :p], 0.5 * (1 + decay)
+
+        def mean_P_times(X):
+            return torch.baddbmm(torch.bmm(P0, X), U, torch.bmm(V[..., :p], X), beta=h,
+                                 alpha=0.5)
+        Q_mid = torch.baddbmm(start[..., p:], U, V[..., p:], beta=h, alpha=0.5)
+        new = law_step(_matrix(theta), None, Q_mid, gain, dt, krylov_dim=krylov_dim,
+                       matvec=mean_P_times)
+    else:
+        mid = (start + PQ) * 0.5
+        new = law_step(_matrix(theta), mid[..., :p], mid[..., p:], gain, dt, unrolled,
+                       krylov_dim)
+    new = new.view_as(theta)
     if lower is not None or upper is not None:
         new = new.clamp(min=_as(lower, new), max=_as(upper, new))
     if isinstance(update, torch.Tensor):
         new = torch.where(update.view(-1, *([1] * (theta.ndim - 1))), new, theta)
-    return PQ, products, new
+    return PQ, sample, new
 
 
 def _forget_eigenvalues(state):
