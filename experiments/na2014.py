@@ -66,11 +66,13 @@ PAPER = {  # what the paper reports (Section V, Figs. 1-6)
     "e_rms_last_5s": "tracking error converges",
     "lambda_min_P1_min_after_0_5s": "> 0 at all times",
     "lambda_min_P2_final": "large until 2 s (noise-free) / 4 s (noise), then small",
+    "critic_regret": "- (its W* = [0.5, 0, 1] has regret 0.105)",
 }
 
 
 #: what the printed table says of a figure where its key alone would not
-LABELS = {"c_err_final": "c_err_final (||C_hat - C||_F)"}
+LABELS = {"c_err_final": "c_err_final (||C_hat - C||_F)",
+          "critic_regret": "critic_regret ((J(W_hat) - J(W_best)) / J(W_best))"}
 
 
 def _gate(text):
@@ -224,7 +226,27 @@ def _finite_or_none(values):
 
 #: the per-run figures of a summary
 SUMMARY_KEYS = ("C_hat", "W_hat", "c_err_final", "c_settle_s", "e_rms_last_5s",
-                "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final")
+                "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final", "J_W_hat",
+                "critic_regret", "critic_admissible")
+
+
+def _critic_cost(W_hat: torch.Tensor) -> dict:
+    """``J(W_hat)``, the regret ``(J(W_hat) - J_best) / J_best`` and admissibility, per run.
+
+    ``J`` is ``models.na2014.policy_cost`` (in float64); a run whose weights are
+    not finite or whose policy is not admissible gets None for ``J`` and the
+    regret.
+    """
+    W = W_hat.detach().to(device="cpu", dtype=torch.float64)
+    finite = torch.isfinite(W).all(-1)
+    J = torch.full((W.shape[0],), float("inf"), dtype=torch.float64)
+    if finite.any():
+        J[finite] = model.policy_cost(W[finite])[0]
+    ok = torch.isfinite(J)
+    return {"J_W_hat": [float(j) if o else None for j, o in zip(J.tolist(), ok.tolist())],
+            "critic_regret": [float((j - model.J_BEST) / model.J_BEST) if o else None
+                              for j, o in zip(J.tolist(), ok.tolist())],
+            "critic_admissible": ok.tolist()}
 
 
 def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
@@ -248,10 +270,12 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
             "lambda_min_P1_min_after_0_5s": _finite_or_none(
                 metrics.min_after(t, tr.excitation_identifier, 0.5).tolist()),
             "lambda_min_P2_final": tr.excitation_critic[-1].tolist(),
+            **_critic_cost(tr.W_hat[-1]),
         }
     if tr.C_hat.shape[1] == 1:
         per_run = {key: value[0] for key, value in per_run.items()}
     summary = {"settings": dict(settings), "C_true": model.C_TRUE, "W_star": model.W_STAR,
+               "W_best": model.W_BEST, "J_best": model.J_BEST, "J_W0": model.J_W0,
                **per_run, "masked_runs": sorted(tr.extra.get("masked", {})),
                "wall_s": tr.wall_s, "steps": tr.steps,
                "threads": threads or torch.get_num_threads(),
@@ -295,7 +319,7 @@ def table(summary: dict) -> str:
             f" ({len(masked)} of {B} masked, left out)" if masked else "")
     rows = [("quantity", head, "paper")]
     for key in ("c_settle_s", "c_err_final", "W_hat", "e_rms_last_5s",
-                "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final"):
+                "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final", "critic_regret"):
         if B == 1:
             value = _fmt(summary[key])
         else:
@@ -422,6 +446,9 @@ def main(argv=None) -> int:
             summary = summarize(tr, settings, loop.threads)
             finals = {f"final/{key}": float(torch.tensor(summary[key]).float().mean())
                       for key in ("c_err_final", "e_rms_last_5s")}
+            regrets = [r for r in torch.tensor(summary["critic_regret"], dtype=torch.float64)
+                       .flatten().tolist() if math.isfinite(r)]
+            finals["final/critic_regret_worst"] = max(regrets) if regrets else math.nan
             logger.log_hyperparams(settings, finals)
         finally:
             logger.finalize()

@@ -138,7 +138,12 @@ def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="lin
     """Run the plant of size ``n`` and return its figures (lists per run where ``batch > 1``)."""
     loop, plant = build(n, settings, logger, plant_kind)
     start = time.perf_counter()
-    tr = loop.run()
+    diverged = None
+    try:
+        tr = loop.run()
+    except ta.Divergence as err:  # a result too: the row shows how far it got
+        tr, diverged = err.trajectory, {"time": err.time, "message": str(err)}
+        tr.steps, tr.extra = err.step, {**tr.extra, **loop.rec.extra}
     wall = time.perf_counter() - start
     first = tr.extra["first_step_s"]  # the first chunk (or step): where a compile happens
     done = loop._chunk_steps or 1
@@ -162,6 +167,7 @@ def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="lin
         "compile_s": first if loop._chunk is not None else 0.0,
         "peak_mem_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "compiled": loop._chunk is not None,
+        "diverged": diverged,
     }
 
 
@@ -176,7 +182,11 @@ def _fmt(value):
 
 def table(rows: list[dict]) -> str:
     lines = ["  ".join(f"{k:>14}" for k in ROW_KEYS)]
-    lines += ["  ".join(f"{_fmt(r[k]):>14}" for k in ROW_KEYS) for r in rows]
+    for r in rows:
+        lines.append("  ".join(f"{_fmt(r[k]):>14}" for k in ROW_KEYS))
+        if r.get("diverged"):
+            lines.append(f"{'':>14}  diverged at t = {r['diverged']['time']:.2f} s: the figures "
+                         f"above are of the run up to then")
     return "\n".join(lines)
 
 
@@ -231,7 +241,7 @@ def main(argv=None) -> int:
                 rows.append(row(n, settings, logger, kind))
             finally:
                 logger.finalize()
-            print(table(rows[-1:]).splitlines()[-1] if len(rows) > 1 else table(rows),
+            print("\n".join(table(rows[-1:]).splitlines()[0 if len(rows) == 1 else 1:]),
                   flush=True)
     except ValueError as err:
         remove_new(out, before)

@@ -11,6 +11,11 @@ the regressor ``f(x) = [x2, x2 (cos(2 x1) + 2)^2, cos(2 x1)]`` and the true
 critic basis ``Phi(e) = [e1^2, e1 e2, e2^2]`` with the optimal weights
 ``W* = [0.5, 0, 1]`` of (44) (``V*(e) = 0.5 e1^2 + e2^2``, ``ue* = -2 e2``).
 Reference ``xd = [sin t, cos t + sin t]``.
+
+That ``W*`` is not optimal for (42) (it is for the plant of ``models.vl2010``,
+whose input gain is ``cos(2 x1) + 2``). The truth for the critic here is the
+cost of its policy, :func:`policy_cost`, and the best weights in the basis,
+``W_BEST``.
 """
 
 from __future__ import annotations
@@ -61,3 +66,85 @@ def reference(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def value(e: torch.Tensor) -> torch.Tensor:
     """The optimal value (44), ``V*(e) = 0.5 e1^2 + e2^2``, shape ``(B,)``."""
     return 0.5 * e[:, 0] ** 2 + e[:, 1] ** 2
+
+
+# -- the truth for the critic: the cost of the policy a weight vector gives ---------------------
+
+#: the start set of :func:`policy_cost`: tracking errors at radii 0.1 and 0.5 in 8 directions,
+#: at 4 phases of the reference (t0 = 0, pi/2, pi, 3 pi/2), each cost normalised by |e0|^2
+START_RADII = (0.1, 0.5)
+START_DIRECTIONS = 8
+START_PHASES = 4
+#: horizon and RK4 step of the cost integral (halving the step changes J by < 1e-9)
+COST_HORIZON = 10.0
+COST_DT = 0.01
+
+
+def starts(dtype=torch.float64):
+    """``(e0 (S, 2), t0 (S,))``: the 64 starting errors and start times of :func:`policy_cost`."""
+    angles = torch.arange(START_DIRECTIONS, dtype=dtype) * (2 * torch.pi / START_DIRECTIONS)
+    unit = torch.stack([torch.cos(angles), torch.sin(angles)], -1)
+    e0 = torch.cat([r * unit for r in START_RADII])
+    t0 = torch.arange(START_PHASES, dtype=dtype) * (2 * torch.pi / START_PHASES)
+    return e0.repeat(START_PHASES, 1), t0.repeat_interleave(len(e0))
+
+
+def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST_DT):
+    """``J(W)`` per weight vector, and whether each closed loop is admissible.
+
+    ``W (K, 3)`` (or ``(3,)``). The true plant (42) with the exact steady-state
+    control (18) (``C_hat = C``) and the feedback (28) of ``W``,
+    ``ue = -1/2 R^-1 B^T grad Phi(e)^T W``, tracks the reference from each of
+    the :func:`starts`; ``J`` is the mean over them of
+    ``int_0^horizon (e^T Q e + ue^T R ue) dt / |e0|^2``, integrated with the
+    state by RK4 (the control continuous, not sampled). Differentiable in
+    ``W`` (autograd through the integration). Returns ``(J (K,), admissible
+    (K,))``; admissible: every start's error at the horizon is below 1e-3 of
+    where it began (the closed loop is stable from all of them), else ``J`` is
+    inf. ``W1`` (the weight of ``e1^2``) does not act on the control, so ``J``
+    does not depend on it.
+    """
+    W = torch.as_tensor(W, dtype=torch.float64)
+    single = W.ndim == 1
+    W = W.reshape(-1, 3)
+    e0, t0 = starts(W.dtype)
+    S, K = len(t0), W.shape[0]
+    t = t0.repeat(K)                                  # (K S,)
+    Wk = W.repeat_interleave(S, 0)                    # (K S, 3)
+    xd0, _ = reference(t)
+    x = xd0 + e0.repeat(K, 1)
+    C = torch.tensor(C_TRUE, dtype=W.dtype)
+    A_, B_ = torch.tensor(A, dtype=W.dtype), torch.tensor(B, dtype=W.dtype)
+
+    def feedback(e):  # ue = -1/2 R^-1 B^T dV/de, dV/de = [2 W1 e1 + W2 e2, W2 e1 + 2 W3 e2]
+        return -(Wk[:, 1] * e[:, 0] + 2 * Wk[:, 2] * e[:, 1])  # B = [0; 2], R = 1
+
+    def f(tt, z):
+        x, xd, xd_dot = z[:, :2], *reference(tt)
+        us = (xd_dot - xd @ A_.T - _f(xd) @ C)[:, 1] / 2  # B^+ = [0, 1/2]
+        ue = feedback(x - xd)
+        e = x - xd
+        return torch.cat([dynamics(x, (us + ue)[:, None]),
+                          ((e * e).sum(-1) + ue * ue)[:, None]], -1)
+
+    z = torch.cat([x, torch.zeros(K * S, 1, dtype=W.dtype)], -1)
+    for i in range(round(horizon / dt)):
+        ti = t + i * dt
+        k1 = f(ti, z)
+        k2 = f(ti + dt / 2, z + dt / 2 * k1)
+        k3 = f(ti + dt / 2, z + dt / 2 * k2)
+        k4 = f(ti + dt, z + dt * k3)
+        z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    e_end = z[:, :2] - reference(t + horizon)[0]
+    norm0 = (e0 * e0).sum(-1).repeat(K)
+    cost = (z[:, 2] / norm0).reshape(K, S).mean(-1)
+    admissible = ((e_end * e_end).sum(-1) < 1e-6 * norm0).reshape(K, S).all(-1)
+    cost = torch.where(admissible, cost, torch.full_like(cost, float("inf")))
+    return (cost[0], admissible[0]) if single else (cost, admissible)
+
+
+#: ``W_best = argmin J(W)`` (``W1`` free; the paper's 0.5), from
+#: ``python -m experiments.na2014_best`` (L-BFGS on the autograd gradient, |dJ/dW| = 2e-8 there)
+W_BEST = [0.5, 0.071742248, 1.556009165]
+#: ``J`` of ``W_BEST``, of ``W_hat(0) = [1, 1, 1]`` and of the paper's ``W*``, same command
+J_BEST, J_W0, J_PAPER = 1.8943504, 2.3391633, 2.0932520

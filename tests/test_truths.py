@@ -7,8 +7,9 @@ import pytest
 import torch
 
 import torchadp as ta
+from experiments import scaling
 from experiments import vl2010 as vl_experiment
-from models import linear, vl2010
+from models import converse_hjb, linear, vl2010
 
 
 def linear_controller(plant, W0, batch_size=1):
@@ -110,4 +111,37 @@ def test_vl2010_experiment_reports_and_refuses_bad_flags(tmp_path):
     assert summary["t_w_1pct_s"] is None  # 0.3 s is too short: reported as never
     assert 0 < summary["w_rel_err_final"] < 1
     assert vl_experiment.main(["--dt", "-1", "--out", str(tmp_path / "bad")]) == 2
+    assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("n, m", [(4, 4), (6, 3)])
+def test_converse_hjb_value_solves_its_hjb_equation(n, m):
+    """grad V* (F + g u*) + x^T Q x + u*^T R u* = 0 at random points, u* its minimiser."""
+    plant = converse_hjb.seeded(n, m, seed=2)
+    x = 2 * torch.randn(500, n, generator=torch.Generator().manual_seed(1))
+    u = plant.optimal_control(x)
+    dV = 2 * x @ torch.tensor(plant.P)
+    residual = ((dV * plant.dynamics()(x, u)).sum(-1) + (x @ torch.tensor(plant.Q) * x).sum(-1)
+                + (u @ torch.tensor(plant.R) * u).sum(-1))
+    assert residual.abs().max() < 1e-8 * (1 + plant.value(x).abs().max())
+    # u* minimises the Hamiltonian: any other control costs more
+    other = u + 0.1 * torch.randn(500, m, generator=torch.Generator().manual_seed(2))
+    worse = ((dV * plant.dynamics()(x, other)).sum(-1) + (x * x).sum(-1)
+             + (other @ torch.tensor(plant.R) * other).sum(-1))
+    assert (worse > residual).all()
+    # the identifier's model with the true C is the plant
+    ident = ta.Identifier(plant.A, plant.input_gain(), plant.regressor(), k=1e-3, C0=plant.C)
+    g = ident.input_matrix(x)
+    torch.testing.assert_close(ident.drift(x) + ident.input_effect(u, g), plant.dynamics()(x, u))
+
+
+def test_scaling_experiment_writes_its_rows(tmp_path):
+    assert scaling.main(["--n", "2", "--converse-n", "2", "--T", "0.2", "--out", str(tmp_path),
+                         "--no-figures"]) == 0
+    rows = json.loads((tmp_path / "summary.json").read_text())["rows"]
+    assert [(r["plant"], r["n"], r["l"]) for r in rows] == [("linear", 2, 3),
+                                                            ("converse-hjb", 2, 3)]
+    assert set(scaling.ROW_KEYS) <= set(rows[0])
+    assert rows[0]["t_w_1e_2_s"] is None and rows[0]["diverged"] is None
+    assert scaling.main(["--n", "0", "--out", str(tmp_path / "bad")]) == 2
     assert not (tmp_path / "bad").exists()
