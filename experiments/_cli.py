@@ -25,3 +25,12 @@ def remove_new(out, before) -> None:
             shutil.rmtree(path, ignore_errors=True)
         else:
             path.unlink(missing_ok=True)
+
+
+def optional_figure(make, *args) -> str:
+    """``', PATH'`` of the figure ``make(*args)`` writes, or ``''`` (and a note) without matplotlib."""
+    try:
+        return f", {make(*args)}"
+    except ImportError:
+        print("matplotlib is not installed: figure skipped (pip install '.[plots]')")
+        return ""

@@ -55,9 +55,9 @@ DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[
                 w0=[1.0, 1.0, 1.0], noise_until=4.0, noise_hold=1e-3, seed=0, batch=1,
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
                 checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
-                threads="auto", compile="auto")
+                threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0)
 COMPILE = {"auto": "auto", "on": True, "off": False}
-NOISE = {"noise-free": 0.0, "noise": 0.1}
+NOISE = {"noise-free": 0.0, "noise": 0.1, "probing": 0.0}
 
 PAPER = {  # what the paper reports (Section V, Figs. 1-6)
     "c_settle_s": "3.5 (noise-free; slightly faster with noise)",
@@ -89,7 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
     d = DEFAULTS
     p.add_argument("--scenario", choices=sorted(NOISE), default="noise-free",
                    help="the paper's two: without noise, or noise on the measured x until "
-                        "--noise-until")
+                        "--noise-until; or 'probing': clean measurements and a "
+                        "sum-of-sinusoids probing signal on the control")
+    p.add_argument("--probe-amplitude", type=float, default=d["probe_amplitude"],
+                   help="bound of the probing signal (scenario probing)")
+    p.add_argument("--probe-until", type=float, default=d["probe_until"],
+                   help="the probing fades out over 1 s to this time, s (scenario probing)")
     p.add_argument("--T", type=float, default=d["T"], help="horizon in s")
     p.add_argument("--dt", type=float, default=d["dt"], help="sample step in s")
     p.add_argument("--k", type=float, default=d["k"], help="filter constant of (4)")
@@ -141,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: flags that must be finite and > 0 (the library checks them too, but by its own names)
 POSITIVE = ("T", "dt", "k", "ell", "gamma1", "gamma2", "noise_until", "noise_hold",
-            "state_bound", "weight_bound")
+            "state_bound", "weight_bound", "probe_until")
 
 
 def _flag(key):
@@ -160,6 +165,9 @@ def settings_from_args(args) -> dict:
                                              and s["critic_gate"] > 0):
         raise ValueError(f"--critic-gate must be a finite number > 0 or 'none', got "
                          f"{s['critic_gate']!r}")
+    if s["probe_amplitude"] < 0 or not math.isfinite(s["probe_amplitude"]):
+        raise ValueError(f"--probe-amplitude must be a finite amplitude >= 0, got "
+                         f"{s['probe_amplitude']!r}")
     if s["noise"] < 0 or not math.isfinite(s["noise"]):
         raise ValueError(f"--noise must be a finite amplitude >= 0, got {s['noise']!r}")
     for key in ("batch", "log_every"):
@@ -199,11 +207,17 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
     if s["noise"] > 0:
         noise = ta.HeldUniformNoise(s["noise"], s["noise_hold"], s["noise_until"], (Bn, 2),
                                     seed=s["seed"], **like)
+    probe = None
+    if s.get("scenario") == "probing" and s["probe_amplitude"] > 0:
+        probe = ta.SumOfSinusoids(s["probe_amplitude"], (Bn, 1), n_frequencies=8,
+                                  seed=s["seed"], until=s["probe_until"],
+                                  fade_time=min(1.0, s["probe_until"]), **like)
     record_every = max(1, round(0.01 / ta.positive_float("dt", s["dt"])))
     truth = {"C": torch.tensor(model.C_TRUE), "W": torch.tensor(model.W_STAR)}
     guard = ta.FaultGuard(s["state_bound"], s["weight_bound"], s["on_fault"])
     every = s["checkpoint_every"] if checkpoint_path is not None and s["checkpoint_every"] else None
-    loop_options = dict(measurement_noise=noise, critic_gate=s["critic_gate"], logger=logger,
+    loop_options = dict(measurement_noise=noise, probing=probe, critic_gate=s["critic_gate"],
+                        logger=logger,
                         log_every=s["log_every"], record_every=record_every, truth=truth,
                         guard=guard, checkpoint_path=checkpoint_path, checkpoint_every=every,
                         metadata={"settings": dict(s)}, threads=s.get("threads", "auto"),
@@ -446,8 +460,9 @@ def main(argv=None) -> int:
             summary = summarize(tr, settings, loop.threads)
             finals = {f"final/{key}": float(torch.tensor(summary[key]).float().mean())
                       for key in ("c_err_final", "e_rms_last_5s")}
-            regrets = [r for r in torch.tensor(summary["critic_regret"], dtype=torch.float64)
-                       .flatten().tolist() if math.isfinite(r)]
+            regret = summary["critic_regret"]
+            regrets = [r for r in (regret if isinstance(regret, list) else [regret])
+                       if r is not None]
             finals["final/critic_regret_worst"] = max(regrets) if regrets else math.nan
             logger.log_hyperparams(settings, finals)
         finally:

@@ -42,9 +42,9 @@ import torchadp as ta
 from models import converse_hjb, linear
 from torchadp import metrics
 
-from ._cli import Parser, remove_new
+from ._cli import Parser, optional_figure, remove_new
 
-DEFAULTS = dict(T=60.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=500.0, gamma2=1e4, seed=0, batch=1,
+DEFAULTS = dict(T=60.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=500.0, gamma2=1e3, seed=0, batch=1,
                 probe=1.0, probe_until=0.75, w0_scale=1.0, record_dt=0.1, krylov_dim="auto",
                 critic_gate=1e-3)
 SIZES = (2, 4, 8, 16, 32)
@@ -248,12 +248,7 @@ def main(argv=None) -> int:
         sys.stderr.write(f"{parser.prog}: error: {err}\n")
         return 2
     (out / "summary.json").write_text(json.dumps({"settings": settings, "rows": rows}, indent=2))
-    written = ""
-    if not args.no_figures:
-        try:
-            written = f", {figure(rows, out)}"
-        except ImportError:
-            print("matplotlib is not installed: figure skipped (pip install '.[plots]')")
+    written = "" if args.no_figures else optional_figure(figure, rows, out)
     print(f"wrote {out / 'summary.json'}, {out / 'tb'}{written}")
     return 0
 

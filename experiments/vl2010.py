@@ -27,7 +27,7 @@ import torchadp as ta
 from models import vl2010 as model
 from torchadp import metrics
 
-from ._cli import Parser, remove_new
+from ._cli import Parser, optional_figure, remove_new
 
 DEFAULTS = dict(T=10.0, dt=1e-3, gamma2=1000.0, ell=1.0, probe_amplitude=1.0, k=1e-3)
 
@@ -133,12 +133,7 @@ def main(argv=None) -> int:
     print(f"  ||W_hat - W*|| / ||W*|| below 5%: {_fmt(summary['t_w_5pct_s'])}, below 1%: "
           f"{_fmt(summary['t_w_1pct_s'])}, final {summary['w_rel_err_final']:.2e}")
     print(f"  W_hat = {[round(w, 4) for w in summary['W_hat']]}, W* = {model.W_STAR}")
-    written = ""
-    if not args.no_figures:
-        try:
-            written = f", {figure(tr, out)}"
-        except ImportError:
-            print("matplotlib is not installed: figure skipped (pip install '.[plots]')")
+    written = "" if args.no_figures else optional_figure(figure, tr, out)
     print(f"wrote {out / 'summary.json'}, {out / 'tb'}{written}")
     return 0
 

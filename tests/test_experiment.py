@@ -36,7 +36,20 @@ def test_batch_gives_lists_per_run(tmp_path):
     assert len(set(map(tuple, summary["W_hat"]))) > 1 or len(set(summary["c_err_final"])) > 1
 
 
+def test_probing_scenario_excites_through_the_input_and_reports_the_regret(tmp_path):
+    na2014.main(["--scenario", "probing", "--T", "2", "--batch", "2", "--gamma2", "50",
+                 "--compile", "off", "--out", str(tmp_path), "--no-figures"])
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["settings"]["noise"] == 0.0 and summary["settings"]["probe_amplitude"] == 0.5
+    assert summary["W_best"] == na2014.model.W_BEST and summary["J_best"] == na2014.model.J_BEST
+    assert len(summary["critic_regret"]) == 2 and all(summary["critic_admissible"])
+    # independent phases per run: the two runs' critics moved differently
+    assert summary["W_hat"][0] != summary["W_hat"][1]
+
+
 @pytest.mark.parametrize("flags,word", [
+    (["--probe-amplitude", "-1"], "--probe-amplitude"),
+    (["--probe-until", "0"], "--probe-until"),
     (["--dt", "0"], "dt"),
     (["--gamma1", "-3"], "--gamma1"),
     (["--dt", "-1"], "--dt"),

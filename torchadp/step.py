@@ -93,8 +93,9 @@ class OnlineStep:
                                              state["identifier_law.sample"],
                                              regression_sample(phi, y), C_hat))
         W_hat = state["W_hat"]
+        # with a critic law the corrector recomputes the held control: not needed here then
         cs = ctrl(xm, *ref[:2], f_x=filters[1], f_xd=ref[2], feedforward=feedforward,
-                  C_hat=C_hat, W_hat=W_hat, hold=dt)
+                  C_hat=C_hat, W_hat=W_hat, hold=dt if self.critic_law is None else None)
         learning = None
         if self.critic_law is not None:
             update = True
