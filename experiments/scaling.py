@@ -197,12 +197,16 @@ def figure(rows: list[dict], out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    ls = [r["l"] for r in rows]
-    us = [1e6 / r["steps_per_s"] for r in rows]
-    ax.loglog(ls, us, "o-")
-    for r, x, y in zip(rows, ls, us):
-        ax.annotate(f"n = {r['n']}", (x, y), textcoords="offset points", xytext=(4, -10),
-                    fontsize=8)
+    for kind, style in (("linear", "o-"), ("converse-hjb", "s")):
+        mine = [r for r in rows if r["plant"] == kind]
+        if not mine:
+            continue
+        ls, us = [r["l"] for r in mine], [1e6 / r["steps_per_s"] for r in mine]
+        ax.loglog(ls, us, style, label=kind)
+        for r, x, y in zip(mine, ls, us):
+            ax.annotate(f"n = {r['n']}{' (compiled)' if r['compiled'] else ''}", (x, y),
+                        textcoords="offset points", xytext=(4, -10), fontsize=8)
+    ax.legend(fontsize=8)
     ax.set(xlabel="critic features l = n(n+1)/2", ylabel="wall time per step [us]",
            title="cost per step, B = 1, float64, CPU")
     ax.grid(True, which="both", lw=0.3)
