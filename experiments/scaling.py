@@ -9,8 +9,9 @@ reference with a sum-of-sinusoids probing signal on every input
 (``max(4, n)`` frequencies of amplitude ``--probe`` each, random phases, faded
 out over 5 s at ``0.75 T``, so the last 5 s show the tracking without it);
 ``max(4, n)`` frequencies make the error span ``2n`` functions, whose
-products excite all ``l = n(n+1)/2`` quadratic monomials of the critic.
-``C_hat(0) = 0``, ``W_hat(0)`` the weights of ``e^T e`` (admissible:
+products can excite all ``l = n(n+1)/2`` quadratic monomials of the critic
+(from n = 16 on, only weakly within a minute: see the README).
+``Gamma1 = 500``, ``Gamma2 = 1e3``, ``ell = 1``, ``k = 1e-3``; ``C_hat(0) = 0``, ``W_hat(0)`` the weights of ``e^T e`` (admissible:
 ``ue = -B^T e``). The identifier learns from t = 0; the critic once the
 identifier's online error bound (Remark 3) is below ``critic_gate = 1e-3``
 (learning through the model while it is still far off diverged at n = 8).
@@ -22,7 +23,8 @@ without the first compiled chunk, which holds the compile; ``compile_s``
 is that chunk), and the process's peak resident memory so far.
 ``OUT/summary.json`` (``rows``), a table on stdout,
 ``OUT/cost_per_step.png`` (log-log against ``l``) and TensorBoard runs side
-by side under ``OUT/tb/n<n>``.
+by side under ``OUT/tb/n<n>``. With no ``--n``, the table also has a
+4-state converse-HJB row (``models.converse_hjb``, regulated to zero).
 """
 
 from __future__ import annotations

@@ -230,8 +230,11 @@ def test_cli_interrupt_saves_and_resume_finishes_the_run(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "experiments.na2014", "--T", "20", "--no-figures", "--out",
            str(out), "--checkpoint-every", "0.5", "--compile", "off"]
+    # a shell starts background jobs with SIGINT ignored, and Python then installs no handler:
+    # give the run the default disposition, whatever started the tests
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while not (out / "checkpoint.pt").exists():  # the first periodic save: the loop is running
         assert time.time() < deadline and proc.poll() is None, "the run never started"
