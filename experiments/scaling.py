@@ -137,8 +137,14 @@ def build(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="l
 
 
 def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="linear") -> dict:
-    """Run the plant of size ``n`` and return its figures (lists per run where ``batch > 1``)."""
-    loop, plant = build(n, settings, logger, plant_kind)
+    """Run the plant of size ``n`` and return its figures (lists per run where ``batch > 1``).
+
+    ``logger`` receives, per recorded sample of run 0, the relative errors
+    (``error/c_rel``, ``error/w_rel``), ``tracking/e_norm`` and ``time_s``,
+    and the row's figures as HParams: one chart per figure with a line per
+    row, where the loop's own per-entry charts would be 1,552 at n = 32.
+    """
+    loop, plant = build(n, settings, None, plant_kind)
     start = time.perf_counter()
     diverged = None
     try:
@@ -153,11 +159,19 @@ def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="lin
     c_err = metrics.relative_error(tr.C_hat, plant.C)
     w_err = metrics.relative_error(tr.W_hat, plant.critic_weights())
 
+    if logger is not None:
+        e_norm = tr.e[:, 0].norm(dim=-1)
+        for k in range(len(tr.t)):
+            logger.log_metrics({"error/c_rel": float(c_err[k, 0]),
+                                "error/w_rel": float(w_err[k, 0]),
+                                "tracking/e_norm": float(e_norm[k]), "time_s": float(tr.t[k])},
+                               k * loop.record_every)
+
     def per_run(values):
         values = [None if v is None or not math.isfinite(v) else v for v in values]
         return values[0] if len(values) == 1 else values
 
-    return {
+    result = {
         "plant": plant_kind, "n": n, "l": n * (n + 1) // 2,
         "c_rel_err": per_run(c_err[-1].tolist()),
         "w_rel_err": per_run(w_err[-1].tolist()),
@@ -171,6 +185,12 @@ def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="lin
         "compiled": loop._chunk is not None,
         "diverged": diverged,
     }
+    if logger is not None:
+        logger.log_hyperparams({"plant": plant_kind, "n": n, **{k: v for k, v in settings.items()
+                                                               if k != "krylov_dim"}},
+                               {f"final/{k}": float(result[k]) for k in ("c_rel_err", "w_rel_err")
+                                if isinstance(result[k], float)})
+    return result
 
 
 def _fmt(value):
