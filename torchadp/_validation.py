@@ -101,13 +101,14 @@ def basis_follows(name: str, basis, like: torch.Tensor) -> None:
 
 
 def input_gain(name: str, value, n: int, like: torch.Tensor):
-    """``value`` as ``(matrix, None)`` for a constant ``(n, m)`` input matrix, or ``(None, g)``.
+    """``(matrix, None, m)`` for a constant ``(n, m)`` input matrix, or ``(None, g, m)``.
 
     A callable ``g: (B, n) -> (B, n, m)`` is a state-dependent input gain; it is
     tried on a zero state of ``like``'s dtype and device.
     """
     if not callable(value):
-        return matrix(name, value, (n, None), dtype=like.dtype, device=like.device), None
+        B = matrix(name, value, (n, None), dtype=like.dtype, device=like.device)
+        return B, None, B.shape[1]
     try:
         out = value(like.new_zeros(2, n))
     except Exception as err:  # noqa: BLE001 - any failure of the user's callable is reported
@@ -120,4 +121,4 @@ def input_gain(name: str, value, n: int, like: torch.Tensor):
     if (out.dtype, out.device) != (like.dtype, like.device):
         raise ValueError(f"{name} maps {like.dtype} on {like.device} to {out.dtype} on "
                          f"{out.device}")
-    return None, value
+    return None, value, out.shape[2]

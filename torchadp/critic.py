@@ -51,8 +51,7 @@ class Critic(nn.Module):
         if callable(B):
             n = basis.n_inputs
             like = check.matrix("Q", Q, (n, n))
-            B, self.input_gain = check.input_gain("B", B, n, like)
-            m = self.input_gain(like.new_zeros(1, n)).shape[-1]
+            B, self.input_gain, m = check.input_gain("B", B, n, like)
         else:
             B, self.input_gain = check.matrix("B", B, (None, None)), None
             like = B

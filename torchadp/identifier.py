@@ -78,7 +78,7 @@ class Identifier(nn.Module):
         n = A.shape[0]
         if A.shape != (n, n):
             raise ValueError(f"A must be square (n, n), got {tuple(A.shape)}")
-        B, self.input_gain = check.input_gain("B", B, n, A)
+        B, self.input_gain, m = check.input_gain("B", B, n, A)
         if regressor.n_inputs != n:
             raise ValueError(f"regressor takes {regressor.n_inputs} inputs but the plant has "
                              f"n = {n} states (from A)")
@@ -89,7 +89,6 @@ class Identifier(nn.Module):
         self.filter_start = filter_start
         bs = check.batch_size(batch_size)
         p = regressor.n_features
-        m = B.shape[1] if B is not None else self.input_gain(A.new_zeros(1, n)).shape[-1]
         self.n, self.m, self.p = n, m, p
         self.regressor = regressor
         self.register_buffer("A", A)

@@ -1,7 +1,5 @@
 """Adaptive laws as non-gradient ``torch.optim.Optimizer`` subclasses."""
 
-from .pee import (ParameterEstimationError, law_step, regression_sample, regressor_filter_step,
-                  sample_products)
+from .pee import ParameterEstimationError, law_step, regression_sample, regressor_filter_step
 
-__all__ = ["ParameterEstimationError", "law_step", "regression_sample", "regressor_filter_step",
-           "sample_products"]
+__all__ = ["ParameterEstimationError", "law_step", "regression_sample", "regressor_filter_step"]

@@ -12,17 +12,12 @@ from .. import _small as small
 from ..discretize import foh_coefficients
 
 
-def sample_products(phi, y):
-    """``phi [phi; y]^T`` of one sample, shape ``(B, p, p + n)``: what (5)/(34) integrate."""
-    return phi.unsqueeze(-1) * regression_sample(phi, y).unsqueeze(-2)
-
-
 def regression_sample(phi, y):
     """``[phi; y]`` of one sample, shape ``(B, p + n)``: what the law keeps of a sample.
 
-    The products :func:`sample_products` are formed only inside
-    :func:`regressor_filter_step`, as a rank-two update, so a large ``p``
-    costs one pass over ``P``, ``Q`` per step.
+    The products ``phi [phi; y]^T`` that (5)/(34) integrate are formed only
+    inside :func:`regressor_filter_step`, as a rank-two update, so a large
+    ``p`` costs one pass over ``P``, ``Q`` per step.
     """
     return torch.cat([phi, y], dim=-1)
 
