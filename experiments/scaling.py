@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, default=d["dt"], help="sample step in s")
     p.add_argument("--gamma1", type=float, default=d["gamma1"], help="identifier gain (7)")
     p.add_argument("--gamma2", type=float, default=d["gamma2"], help="critic gain (38)")
+    p.add_argument("--ell", type=float, default=d["ell"], help="forgetting rate of (5), (34)")
+    p.add_argument("--critic-gate", type=float, default=d["critic_gate"],
+                   help="identifier error bound below which the critic learns")
     p.add_argument("--probe", type=float, default=d["probe"],
                    help="probing amplitude of each sinusoid (max(4, n) per input)")
     p.add_argument("--seed", type=int, default=d["seed"], help="plant and probing seed")
@@ -244,7 +247,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     settings = {**DEFAULTS, **{k: getattr(args, k) for k in ("T", "dt", "gamma1", "gamma2",
                                                              "probe", "seed", "batch",
-                                                             "krylov_dim")}}
+                                                             "krylov_dim", "ell",
+                                                             "critic_gate")}}
     rows_to_run = [("linear", n) for n in (args.n or SIZES)]
     converse = args.converse_n if args.converse_n is not None else ([] if args.n else [4])
     rows_to_run += [("converse-hjb", n) for n in converse]
@@ -252,8 +256,8 @@ def main(argv=None) -> int:
     before = set(out.rglob("*")) if out.exists() else None
     rows = []
     try:
-        for key in ("T", "dt", "gamma1", "gamma2"):
-            ta.positive_float(f"--{key}", settings[key])
+        for key in ("T", "dt", "gamma1", "gamma2", "ell", "critic_gate"):
+            ta.positive_float("--" + key.replace("_", "-"), settings[key])
         for kind, n in rows_to_run:
             if n < (1 if kind == "linear" else 2):
                 raise ValueError(f"--{'n' if kind == 'linear' else 'converse-n'} must be "
