@@ -1,7 +1,7 @@
 """torchadp: online adaptive optimal tracking control (Na & Herrmann, 2014) in PyTorch.
 
 The public surface: bases for the identifier regressor and the critic, the
-parameter-estimation-error law as a non-gradient optimizer, the identifier,
+parameter-estimation-error law and its baselines as non-gradient optimizers, the identifier,
 critic and tracking controller modules, the online loop, and loggers.
 """
 
@@ -13,7 +13,8 @@ from .checkpoint import save_atomic
 from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, MemoryLogger, NullLogger, TensorBoardLogger
 from .loop import OnlineLoop, Trajectory, simulate
-from .optim import ParameterEstimationError
+from .optim import (AdaptiveLaw, NormalisedGradient, ObserverGradient, ParameterEstimationError,
+                    RecursiveLeastSquares)
 from .signals import HeldUniformNoise, SumOfSinusoids, VamvoudakisLewisProbe
 from .step import OnlineStep, rk4_step
 from .tracking import ControlSample, TrackingController
@@ -21,7 +22,8 @@ from .tracking import ControlSample, TrackingController
 __all__ = [
     "bases", "metrics", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
     "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "OnlineLoop", "FaultGuard",
-    "ExcitationWatch", "ExcitationWarning", "Divergence", "save_atomic", "ParameterEstimationError",
+    "ExcitationWatch", "ExcitationWarning", "Divergence", "save_atomic", "AdaptiveLaw",
+    "ParameterEstimationError", "NormalisedGradient", "RecursiveLeastSquares", "ObserverGradient",
     "HeldUniformNoise", "SumOfSinusoids", "VamvoudakisLewisProbe", "ControlSample", "TrackingController", "OnlineStep", "positive_float",
 ]
 __version__ = "0.1.0"

@@ -17,8 +17,8 @@ from .charts import _charts, _metrics, _truth_metrics
 from .checkpoint import save_atomic
 from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
-from .optim import ParameterEstimationError
-from .optim.pee import EIGENVALUE_KEYS, eigenvalue_range
+from .optim import AdaptiveLaw, ParameterEstimationError
+from .optim.base import EIGENVALUE_KEYS, eigenvalue_range
 from .step import OnlineStep, compiled_chunk
 from .tracking import TrackingController
 
@@ -172,9 +172,10 @@ class OnlineLoop:
         True dynamics ``(x (B, n), u (B, m)) -> x_dot (B, n)``; unknown to the
         controller.
     controller : TrackingController
-    identifier_law, critic_law : ParameterEstimationError or None
-        Laws on ``controller.identifier.C_hat`` and ``controller.critic.W_hat``;
-        None freezes that estimate.
+    identifier_law, critic_law : AdaptiveLaw or None
+        Laws on ``controller.identifier.C_hat`` and ``controller.critic.W_hat``
+        (:class:`~torchadp.optim.ParameterEstimationError`, the paper's, or a
+        baseline of :mod:`torchadp.optim`); None freezes that estimate.
     x0 : array-like (n,) or (B, n)
         Initial true state.
     T, dt : float
@@ -240,8 +241,8 @@ class OnlineLoop:
     """
 
     def __init__(self, plant: Callable, controller: TrackingController,
-                 identifier_law: ParameterEstimationError | None,
-                 critic_law: ParameterEstimationError | None, x0, T: float, dt: float,
+                 identifier_law: AdaptiveLaw | None,
+                 critic_law: AdaptiveLaw | None, x0, T: float, dt: float,
                  reference: Callable, *, measurement_noise: Callable | None = None,
                  probing: Callable | None = None, critic_gate: float | None = None,
                  logger: Logger | None = None, log_every: int = 100, log_runs=(0,),
@@ -262,13 +263,17 @@ class OnlineLoop:
                 raise ValueError(f"{name} must be a positive integer, got {every!r}")
         for name, law, param in (("identifier_law", identifier_law, ident.C_hat),
                                  ("critic_law", critic_law, critic.W_hat)):
+            if law is not None and not isinstance(law, AdaptiveLaw):
+                raise ValueError(f"{name} must be an AdaptiveLaw (torchadp.optim) or None, got "
+                                 f"{type(law).__name__}")
             if law is not None and law.estimate is not param:
                 raise ValueError(f"{name} must be a law on the controller's own estimate "
                                  f"({'identifier.C_hat' if param is ident.C_hat else 'critic.W_hat'})")
         if critic_gate is not None:
             critic_gate = check.positive_float("critic_gate", critic_gate)
-            if identifier_law is None:
-                raise ValueError("critic_gate needs an identifier_law (it gates on its error bound)")
+            if not isinstance(identifier_law, ParameterEstimationError):
+                raise ValueError("critic_gate needs a ParameterEstimationError identifier_law "
+                                 "(it gates on that law's online error bound)")
         if dt > 2 * ident.k:
             warnings.warn(f"dt = {dt} is more than twice the filter constant k = {ident.k}: the "
                           f"filters (4) are then shorter than a sample and smooth nothing",
@@ -357,7 +362,7 @@ class OnlineLoop:
                                              self.checkpoint_steps)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
-            self._chunk = compiled_chunk(self._chunk_step, ident.p, device)
+            self._chunk = compiled_chunk(self._chunk_step, device)
         self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
 
     @property
@@ -378,8 +383,9 @@ class OnlineLoop:
         noise, probe, ref, ff = self._inputs(0)
         xm = self.x if noise is None else self.x + noise
         ident.start(xm)
-        if self.identifier_law is not None:
-            self.identifier_law.step(*ident.regression(), dt)
+        if self.identifier_law is not None:  # no control held before the first sample
+            self.identifier_law.step(*self.identifier_law.identifier_sample(
+                ident, ident.filters(), xm.new_zeros(xm.shape[0], ident.m)), dt)
         cs = self.controller(xm, ref[0], ref[1], f_x=ident.f_x, f_xd=ref[2], feedforward=ff,
                              hold=dt)
         if self.critic_law is not None:
@@ -559,7 +565,8 @@ class OnlineLoop:
         if i % self.record_every and (not self._logging or i % self.log_every):
             return
         ident, critic = self.controller.identifier, self.controller.critic
-        ranges = {name: None if law is None else tuple(v[None] for v in law.eigenvalue_range())
+        ranges = {name: None if law is None or law.eigenvalue_range() is None
+                  else tuple(v[None] for v in law.eigenvalue_range())
                   for name, law in (("P1", self.identifier_law), ("P2", self.critic_law))}
         self._book([i], self.x[None], self.u[None], ident.C_hat[None], critic.W_hat[None],
                    ranges, None if self._learning is None else self._learning[None])
@@ -744,8 +751,7 @@ class OnlineLoop:
             chunk = self._chunk
         else:
             if self._part_chunk is None:
-                self._part_chunk = compiled_chunk(self._chunk_step, self.controller.identifier.p,
-                                                  self.x.device, masked=True)
+                self._part_chunk = compiled_chunk(self._chunk_step, self.x.device, masked=True)
             chunk = self._part_chunk
         try:
             new, ys = chunk(state, inputs)
@@ -809,8 +815,8 @@ class OnlineLoop:
 
 
 def simulate(plant: Callable, controller: TrackingController,
-             identifier_law: ParameterEstimationError | None,
-             critic_law: ParameterEstimationError | None,
+             identifier_law: AdaptiveLaw | None,
+             critic_law: AdaptiveLaw | None,
              x0, T: float, dt: float, reference: Callable, **options) -> Trajectory:
     """Run an :class:`OnlineLoop` from ``t = 0`` to ``T`` and return its :class:`Trajectory`.
 

@@ -3,7 +3,8 @@
 The online state is a flat ``dict`` of tensors: the plant state ``x``, the
 held control ``u``, the identifier's filters (``identifier.<name>`` for each
 name of ``Identifier.STATE``), the estimates ``C_hat``, ``W_hat`` and each
-law's ``PQ`` and ``sample`` (``identifier_law.PQ``, ...). :class:`OnlineStep`
+law's state (``identifier_law.<name>`` for each name of the law's ``STATE``:
+``identifier_law.PQ``, ``identifier_law.sample`` for the PEE law). :class:`OnlineStep`
 maps it, with the inputs of one sample (reference, feed-forward, noise,
 probing), to the state one sample later; the modules (identifier, critic,
 controller, laws) supply the pure functions and the constants, so the eager
@@ -23,7 +24,7 @@ import types
 
 import torch
 
-from .optim.pee import regression_sample
+from .optim.base import regression_sample
 
 
 def rk4_step(dynamics, x, u, dt):
@@ -87,11 +88,11 @@ class OnlineStep:
         new.update({f"identifier.{k}": v for k, v in zip(ident.STATE, filters)})
         C_hat = state["C_hat"]
         if self.identifier_law is not None:
-            phi, y = ident.regression(filters)
-            new["identifier_law.PQ"], new["identifier_law.sample"], C_hat = (
-                self._laws["identifier_law"](state["identifier_law.PQ"],
-                                             state["identifier_law.sample"],
-                                             regression_sample(phi, y), C_hat))
+            law = self.identifier_law
+            phi, y = law.identifier_sample(ident, filters, state["u"])
+            law_state, C_hat = self._laws["identifier_law"](
+                self.law_state(state, "identifier_law"), regression_sample(phi, y), C_hat)
+            new.update({f"identifier_law.{k}": v for k, v in law_state.items()})
         W_hat = state["W_hat"]
         # with a critic law the corrector recomputes the held control: not needed here then
         cs = ctrl(xm, *ref[:2], f_x=filters[1], f_xd=ref[2], feedforward=feedforward,
@@ -104,18 +105,17 @@ class OnlineStep:
                 PQ1 = new["identifier_law.PQ"]
                 learning = update = self.identifier_law.error_bound_below_of(
                     self.critic_gate, PQ1[..., :p], PQ1[..., p:], C_hat, unrolled=self.unrolled)
-            law = functools.partial(self._laws["critic_law"], state["critic_law.PQ"],
-                                    state["critic_law.sample"])
+            law = functools.partial(self._laws["critic_law"], self.law_state(state, "critic_law"))
             # Xi, Theta depend on W_hat through ue: a sample taken with the previous weights
             # lags the law by a step, an O(dt Gamma2) error. Predict W at t_i, then take the
             # sample at t_i with it and step again (the corrector).
-            W_next = law(regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)[2]
+            W_next = law(regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)[1]
             cs = ctrl.with_weights(cs, W_next, hold=dt)
-            PQ2, new["critic_law.sample"], W_hat = law(
-                regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)
-            if learning is not None:  # data seen through a wrong model must not stay in P2, Q2
-                PQ2 = PQ2 * learning.to(PQ2.dtype)[:, None, None]
-            new["critic_law.PQ"] = PQ2
+            law_state, W_hat = law(regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat,
+                                   update)
+            if learning is not None:  # data seen through a wrong model must not stay in the law
+                law_state = self.critic_law.restart_state(law_state, ~learning)
+            new.update({f"critic_law.{k}": v for k, v in law_state.items()})
         u = cs.u if probe is None else cs.u + probe
         new.update(x=x, u=u, C_hat=C_hat, W_hat=W_hat)
         bad = None
@@ -124,6 +124,23 @@ class OnlineStep:
             z = torch.cat([s.reshape(B, -1) for s in (x, xm, u, C_hat, W_hat)], dim=1)
             bad = ~(z.abs() <= self.bounds).all(dim=1)  # NaN compares False: counted as bad
         return new, {"xm": xm, "learning": learning, "bad": bad}
+
+    def law_state(self, state: dict, name: str) -> dict:
+        """The state of the law ``name`` (``'identifier_law'``, ``'critic_law'``) in ``state``."""
+        return {k: state[f"{name}.{k}"] for k in getattr(self, name).STATE}
+
+    def excitation_matrices(self, state: dict) -> dict:
+        """``{'P1': ..., 'P2': ...}``: each law's :meth:`~torchadp.optim.AdaptiveLaw.excitation_matrix`.
+
+        A law that is absent or has none is left out.
+        """
+        out = {}
+        for key, name in (("P1", "identifier_law"), ("P2", "critic_law")):
+            law = getattr(self, name)
+            matrix = None if law is None else law.excitation_matrix(self.law_state(state, name))
+            if matrix is not None:
+                out[key] = matrix
+        return out
 
 
 #: inductor settings for the chunk: the C++ wrapper makes the scan a C++ loop,
@@ -134,10 +151,10 @@ class OnlineStep:
 #: run and cost 1.8x at 256 runs (values recomputed inside the fused kernels).
 INDUCTOR_OPTIONS = {"cpp_wrapper": True,
                     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan":
-                                                          "torchadp-2"}}
+                                                          "torchadp-3"}}
 
 
-def _chunk(step: OnlineStep, p: int, masked: bool, state: dict, inputs: dict):
+def _chunk(step: OnlineStep, masked: bool, state: dict, inputs: dict):
     from torch._higher_order_ops.scan import scan
 
     def body(carry, xs):
@@ -146,12 +163,8 @@ def _chunk(step: OnlineStep, p: int, masked: bool, state: dict, inputs: dict):
             new = {k: torch.where(xs["active"], v, carry[k]) for k, v in new.items()}
         else:
             new = {k: v.clone() for k, v in new.items()}
-        record = {"x": new["x"], "u": new["u"], "C_hat": new["C_hat"], "W_hat": new["W_hat"]}
-        for name, law_key, size in (("P1", "identifier_law.PQ", p),
-                                    ("P2", "critic_law.PQ", None)):
-            if law_key in new:
-                PQ = new[law_key]
-                record[name] = PQ[..., :PQ.shape[1] if size is None else size]
+        record = {"x": new["x"], "u": new["u"], "C_hat": new["C_hat"], "W_hat": new["W_hat"],
+                  **step.excitation_matrices(new)}
         for key in ("learning", "bad"):
             if out[key] is not None:
                 record[key] = out[key]
@@ -161,7 +174,7 @@ def _chunk(step: OnlineStep, p: int, masked: bool, state: dict, inputs: dict):
     return scan(body, state, inputs)
 
 
-def compiled_chunk(step: OnlineStep, p: int, device: torch.device, masked: bool = False):
+def compiled_chunk(step: OnlineStep, device: torch.device, masked: bool = False):
     """``chunk(state, inputs) -> (state, records)`` over the leading dimension of ``inputs``.
 
     ``inputs`` holds ``ref``, ``feedforward`` (tuples of ``(K, B, .)``),
@@ -177,7 +190,7 @@ def compiled_chunk(step: OnlineStep, p: int, device: torch.device, masked: bool 
     options = INDUCTOR_OPTIONS if device.type == "cpu" else {}
 
     def chunk(state, inputs):
-        return _chunk(step, p, masked, state, inputs)
+        return _chunk(step, masked, state, inputs)
 
     # dynamo keeps compiled graphs per code object: a fresh copy of the code per loop
     # keeps many loops in one process under its recompile limit, and lets a loop's

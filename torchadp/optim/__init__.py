@@ -1,5 +1,15 @@
-"""Adaptive laws as non-gradient ``torch.optim.Optimizer`` subclasses."""
+"""Adaptive laws as non-gradient ``torch.optim.Optimizer`` subclasses.
 
-from .pee import ParameterEstimationError, law_step, regression_sample, regressor_filter_step
+:class:`AdaptiveLaw` is the extension point (its docstring holds the contract);
+:class:`ParameterEstimationError` is the paper's law, the others are the
+baselines it is compared with (``experiments/compare_laws.py``).
+"""
 
-__all__ = ["ParameterEstimationError", "law_step", "regression_sample", "regressor_filter_step"]
+from .base import AdaptiveLaw, regression_sample
+from .gradient import NormalisedGradient
+from .observer import ObserverGradient
+from .pee import ParameterEstimationError, law_step, regressor_filter_step
+from .rls import RecursiveLeastSquares
+
+__all__ = ["AdaptiveLaw", "NormalisedGradient", "ObserverGradient", "ParameterEstimationError",
+           "RecursiveLeastSquares", "law_step", "regression_sample", "regressor_filter_step"]

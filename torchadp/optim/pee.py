@@ -6,20 +6,14 @@ import functools
 import math
 
 import torch
-from torch.optim import Optimizer
 
 from .. import _small as small
 from ..discretize import foh_coefficients
+from .base import (AdaptiveLaw, eigenvalue_range, matrix as _matrix, positive_gain,
+                   regression_sample, where_update)
 
-
-def regression_sample(phi, y):
-    """``[phi; y]`` of one sample, shape ``(B, p + n)``: what the law keeps of a sample.
-
-    The products ``phi [phi; y]^T`` that (5)/(34) integrate are formed only
-    inside :func:`regressor_filter_step`, as a rank-two update, so a large
-    ``p`` costs one pass over ``P``, ``Q`` per step.
-    """
-    return torch.cat([phi, y], dim=-1)
+__all__ = ["ParameterEstimationError", "law_step", "regression_sample", "regressor_filter_step",
+           "eigenvalue_range"]
 
 
 def _rank_two(sample0, sample1, c0, c1, p):
@@ -150,9 +144,9 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
     theta : Tensor (B, p, n)
     P : Tensor (B, p, p)
     Q : Tensor (B, p, n)
-    gain : float or Tensor (p, p)
-        ``Gamma``: a positive scalar, or the lower Cholesky factor ``L`` of a
-        symmetric positive definite matrix.
+    gain : float, Tensor (B, 1, 1) or Tensor (p, p)
+        ``Gamma``: a positive scalar, one per run, or the lower Cholesky factor
+        ``L`` of a symmetric positive definite matrix.
     dt : float
     unrolled : bool, default False
         Solve with :func:`solve_unrolled` (for a compiled loop, small ``p``)
@@ -169,9 +163,10 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
     -------
     Tensor (B, p, n)
     """
+    factor = isinstance(gain, torch.Tensor) and gain.ndim == 2
     if krylov_dim is not None and krylov_dim < Q.shape[-2] and not unrolled:
         P_times = matvec or (lambda V: torch.bmm(P, V))
-        if isinstance(gain, torch.Tensor):  # S = L^T P L, never formed
+        if factor:  # S = L^T P L, never formed
             def S_times(V):
                 return gain.mT @ P_times(gain @ V)
             z = torch.linalg.solve_triangular(gain, theta, upper=False)
@@ -181,8 +176,8 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
                 return P_times(V) * gain
             z, b = theta, gain * Q
         z = z + krylov_step(S_times, b - S_times(z), dt, krylov_dim)
-        return gain @ z if isinstance(gain, torch.Tensor) else z
-    if isinstance(gain, torch.Tensor):
+        return gain @ z if factor else z
+    if factor:
         S = gain.mT @ P @ gain
         z = (torch.linalg.solve_triangular(gain, theta, upper=False) if not unrolled
              else solve_unrolled(gain.expand(theta.shape[0], -1, -1), theta))
@@ -200,10 +195,10 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
         r = torch.baddbmm(b, S, z, alpha=-1)
         step = torch.linalg.solve_ex(D, torch.baddbmm(r, hS, r, alpha=1 / 6))[0]
     z = torch.add(z, step, alpha=dt)
-    return gain @ z if isinstance(gain, torch.Tensor) else z
+    return gain @ z if factor else z
 
 
-class ParameterEstimationError(Optimizer):
+class ParameterEstimationError(AdaptiveLaw):
     r"""Parameter-estimation-error law for ``y = theta^T phi + error``.
 
     A non-gradient optimizer (like gpytorch's ``NGD``): ``step`` takes the
@@ -244,9 +239,10 @@ class ParameterEstimationError(Optimizer):
     params : iterable
         Exactly one tensor, the estimate ``theta_hat``: shape ``(B, p, n)``, or
         ``(B, p)`` for a vector parameter (then ``y`` is ``(B,)``).
-    gain : float or Tensor (p, p)
-        Learning gain ``Gamma``: a positive scalar or a symmetric positive
-        definite matrix.
+    gain : float, sequence of B floats, or Tensor (p, p)
+        Learning gain ``Gamma``: a positive scalar, one positive scalar per run
+        (a 1-D tensor or list of length ``B``: a gain sweep in one batched
+        loop), or a symmetric positive definite matrix.
     ell : float, default 1.0
         Forgetting rate ``ell > 0`` of the filtered matrices.
     lower, upper : float or Tensor, optional
@@ -278,13 +274,9 @@ class ParameterEstimationError(Optimizer):
                                          and ell > 0):
             raise ValueError(f"ell must be a finite number > 0, got {ell!r}")
         params = list(params)
-        if len(params) != 1 or not isinstance(params[0], torch.Tensor):
-            raise ValueError(
-                f"params must hold exactly one tensor (the estimate), got {len(params)} items")
-        theta = params[0]
-        if theta.ndim not in (2, 3):
-            raise ValueError(
-                f"the estimate must have shape (B, p, n) or (B, p), got {tuple(theta.shape)}")
+        super().__init__(params, dict(gain=gain, ell=float(ell), lower=lower, upper=upper,
+                                      krylov_dim=krylov_dim))
+        theta = self.estimate
         self._gain = self._checked_gain(gain, theta)
         if krylov_dim == "auto":
             krylov_dim = KRYLOV_DIM if theta.shape[1] > KRYLOV_ABOVE else None
@@ -292,18 +284,18 @@ class ParameterEstimationError(Optimizer):
                 krylov_dim, int) or krylov_dim < 1):
             raise ValueError(f"krylov_dim must be a positive integer, 'auto' or None, got "
                              f"{krylov_dim!r}")
+        self.param_groups[0]["krylov_dim"] = krylov_dim
         self._coefficients = (None, None)
-        super().__init__(params, dict(gain=gain, ell=float(ell), lower=lower, upper=upper,
-                                      krylov_dim=krylov_dim))
+
+    STATE = ("PQ", "sample")
 
     @staticmethod
     def _checked_gain(gain, like):
-        """The gain as law_step takes it: a float, or the Cholesky factor of a matrix."""
+        """The gain as law_step takes it: a float, ``(B, 1, 1)`` per run, or a Cholesky factor."""
         p = like.shape[1]
-        if isinstance(gain, (int, float)) and not isinstance(gain, bool):
-            if not (math.isfinite(gain) and gain > 0):
-                raise ValueError(f"gain must be finite and > 0, got {gain!r}")
-            return float(gain)
+        G = gain if isinstance(gain, (int, float)) else torch.as_tensor(gain)
+        if isinstance(gain, (int, float)) or G.ndim == 1:
+            return positive_gain("gain", gain, like)
         G = torch.as_tensor(gain, dtype=like.dtype, device=like.device)
         if G.shape != (p, p) or not torch.isfinite(G).all():
             raise ValueError(f"gain must be a positive scalar or a finite ({p}, {p}) matrix, "
@@ -315,24 +307,12 @@ class ParameterEstimationError(Optimizer):
             raise ValueError("gain must be symmetric positive definite, got a matrix that is not")
         return L
 
-    @property
-    def estimate(self) -> torch.Tensor:
-        """The estimated parameter ``theta_hat`` (the optimizer's one tensor)."""
-        return self.param_groups[0]["params"][0]
-
-    def _checked_sample(self, phi, y):
-        """Check a sample and return ``phi (B, p)``, ``y (B, n)``."""
-        theta = self.estimate
-        B, p = theta.shape[:2]
-        y_shape = (B,) if theta.ndim == 2 else (B, theta.shape[2])
-        if not isinstance(phi, torch.Tensor) or phi.shape != (B, p):
-            raise ValueError(f"phi must have shape ({B}, {p}), got {_shape(phi)}")
-        if not isinstance(y, torch.Tensor) or y.shape != y_shape:
-            raise ValueError(f"y must have shape {y_shape}, got {_shape(y)}")
-        return phi, (y.unsqueeze(-1) if theta.ndim == 2 else y)
-
-    def _state(self):
-        return self.state[self.estimate]
+    def initial_state(self, sample):
+        """``P = Q = 0`` at the first sample."""
+        theta = _matrix(self.estimate)
+        p = theta.shape[1]
+        return {"PQ": sample.new_zeros(sample.shape[0], p, p + theta.shape[2]),
+                "sample": sample}
 
     def filtered_matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(P, Q)`` of eqs. (5)/(34), shapes ``(B, p, p)`` and ``(B, p, n)`` (zero before a step).
@@ -347,57 +327,11 @@ class ParameterEstimationError(Optimizer):
             PQ = theta.new_zeros(theta.shape[0], p, p + theta.shape[2])
         return PQ[..., :p], PQ[..., p:]
 
-    @torch.no_grad()
-    def step(self, phi: torch.Tensor, y: torch.Tensor, dt: float, update=True):
-        """Advance filters and estimate by one sample interval of length ``dt``.
+    def _interval(self, dt: float, unrolled: bool):
+        """``P``, ``Q`` go from the previous sample to the new one; then the law moves ``theta``.
 
-        The first call only records the sample: ``P`` and ``Q`` start at zero at
-        that instant. Each later call integrates ``P``, ``Q`` from the previous
-        sample to this one, then (if ``update``) the law over the same interval.
-        ``update=False`` keeps ``P``, ``Q`` current but holds the estimate, e.g.
-        to start learning only once a condition is met; a boolean tensor
-        ``(B,)`` does so run by run.
-
-        Parameters
-        ----------
-        phi : Tensor (B, p)
-            Regressor at the new sample time.
-        y : Tensor (B, n) or (B,)
-            Target at the new sample time.
-        dt : float
-            Time since the previous sample (> 0).
-        update : bool or Tensor (B,) of bool, default True
-            Whether the estimate moves in this interval.
-        """
-        phi, y = self._checked_sample(phi, y)
-        state = self._state()
-        sample = regression_sample(phi, y)
-        _forget_eigenvalues(state)  # excitation() recomputes them when asked
-        if "PQ" not in state:
-            state["PQ"] = sample.new_zeros(sample.shape[0], phi.shape[1], sample.shape[1])
-            state["sample"] = sample
-            return
-        if isinstance(dt, bool) or not (isinstance(dt, (int, float)) and math.isfinite(dt)
-                                        and dt > 0):
-            raise ValueError(f"dt must be finite and > 0, got {dt!r}")
-        if isinstance(update, torch.Tensor) and update.shape != (phi.shape[0],):
-            raise ValueError(f"update must be a bool or a ({phi.shape[0]},) tensor, "
-                             f"got shape {tuple(update.shape)}")
-        state["PQ"], state["sample"], new = self.interval_function(float(dt))(
-            state["PQ"], state["sample"], sample, self.estimate, update)
-        self.estimate.copy_(new)
-
-    def interval_function(self, dt: float, unrolled: bool = False):
-        """The law over one sample interval as a pure function, this law's settings bound.
-
-        Returns ``f(PQ, sample_before, sample, theta, update=True) -> (PQ,
-        sample, theta)``: ``P``, ``Q`` (packed as ``PQ``) go from the
-        previous sample (its :func:`regression_sample` ``sample_before``) to
-        the new one's ``sample``; then the law moves
-        ``theta`` (the estimate's shape) if ``update`` (a bool or a ``(B,)``
-        mask). :meth:`step` applies it to the optimizer's own state; the
-        online loop's compiled chunk calls it directly (``unrolled=True``: see
-        :func:`law_step`). The settings (gain, ``ell``, bounds) are read now.
+        The settings (gain, ``ell``, bounds) are read now; ``unrolled=True``:
+        see :func:`law_step`.
         """
         group = self.param_groups[0]
         key = (group["ell"], dt)
@@ -407,50 +341,14 @@ class ParameterEstimationError(Optimizer):
                                  dt=dt, lower=group["lower"], upper=group["upper"],
                                  unrolled=unrolled, krylov_dim=group.get("krylov_dim"))
 
-    @torch.no_grad()
-    def restart(self, runs: torch.Tensor | None = None) -> None:
-        """Zero ``P`` and ``Q`` of the runs in the boolean mask ``runs`` ``(B,)`` (all if None).
-
-        The estimate is kept; the filters (5)/(34) start afresh from the next
-        sample, as ``P(0) = Q(0) = 0`` at the start of learning.
-        """
-        state = self._state()
-        if "PQ" not in state:
-            return
+    def restart_state(self, state, runs):
+        """``P``, ``Q`` of the runs in ``runs`` back to zero: (5)/(34) start afresh."""
         # a new tensor: a reference to the old state stays valid
-        state["PQ"] = (torch.zeros_like(state["PQ"]) if runs is None
-                       else state["PQ"] * (~runs).to(state["PQ"].dtype)[:, None, None])
-        _forget_eigenvalues(state)
+        return {**state, "PQ": state["PQ"] * (~runs).to(state["PQ"].dtype)[:, None, None]}
 
-    def excitation(self) -> torch.Tensor:
-        """``lambda_min(P)`` per run, shape ``(B,)`` (Remark 3, Lemma 3); 0 before any step."""
-        return self.eigenvalue_range()[0]
-
-    def eigenvalue_range(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(lambda_min(P), lambda_max(P))`` per run, each ``(B,)``; zeros before any step.
-
-        Computed when asked (an eigenvalue problem per run) and kept until the
-        next step.
-        """
-        state = self._state()
-        if "lambda_min" not in state:
-            P, _ = self.filtered_matrices()
-            state["lambda_min"], state["lambda_max"] = eigenvalue_range(P)
-        return state["lambda_min"], state["lambda_max"]
-
-    @property
-    def stepped(self) -> bool:
-        """Whether the law holds filtered matrices from earlier samples (see :meth:`reset`)."""
-        return "PQ" in self._state()
-
-    @torch.no_grad()
-    def reset(self) -> None:
-        """Forget every sample: ``P``, ``Q`` back to zero, the next :meth:`step` starts afresh.
-
-        The estimate itself is not touched (reset the module that owns it, e.g.
-        :meth:`torchadp.TrackingController.reset`).
-        """
-        self._state().clear()
+    def excitation_matrix(self, state):
+        """``P`` (Remark 3, Lemma 3)."""
+        return state["PQ"][..., :self.estimate.shape[1]]
 
     def estimation_error(self) -> torch.Tensor:
         """``M = P theta_hat - Q`` (eqs. (6), (36)), same shape as the estimate."""
@@ -501,35 +399,20 @@ class ParameterEstimationError(Optimizer):
         self._gain = self._checked_gain(self.param_groups[0]["gain"], self.estimate)
 
 
-def eigenvalue_range(P):
-    """``(lambda_min, lambda_max)`` of each symmetric PSD ``P (..., p, p)``, clamped at 0."""
-    ev = torch.linalg.eigvalsh(P).clamp(min=0)
-    return ev[..., 0], ev[..., -1]
-
-
 #: with krylov_dim='auto', estimates with more rows than this take the Krylov step
 KRYLOV_ABOVE = 64
 #: and its Krylov space has this size
 KRYLOV_DIM = 16
 
 
-def _matrix(theta):
-    """An estimate as a matrix: ``(B, p)`` becomes ``(B, p, 1)``, ``(B, p, n)`` stays."""
-    return theta.unsqueeze(-1) if theta.ndim == 2 else theta
-
-
-#: keys of the law's state that cache eigenvalues of ``P`` (not part of the online state)
-EIGENVALUE_KEYS = ("lambda_min", "lambda_max")
-
-
-def _interval(PQ, sample_before, sample, theta, update=True, *, coefficients, gain, dt,
-              lower, upper, unrolled, krylov_dim=None):
+def _interval(state, sample, theta, update=True, *, coefficients, gain, dt, lower, upper,
+              unrolled, krylov_dim=None):
     """See :meth:`ParameterEstimationError.interval_function`."""
     decay, c0, c1 = coefficients
-    start = PQ
+    start, sample_before = state["PQ"], state["sample"]
     PQ = regressor_filter_step(start, sample_before, sample, decay, c0, c1, unrolled)
     if not isinstance(update, torch.Tensor) and not update:
-        return PQ, sample, theta
+        return {"PQ": PQ, "sample": sample}, theta
     p = PQ.shape[1]
     # P, Q at the middle of the interval (their trapezoidal mean): the law's step is then
     # second order in dt for P, Q that change over it (the end values would give first)
@@ -552,19 +435,9 @@ def _interval(PQ, sample_before, sample, theta, update=True, *, coefficients, ga
     new = new.view_as(theta)
     if lower is not None or upper is not None:
         new = new.clamp(min=_as(lower, new), max=_as(upper, new))
-    if isinstance(update, torch.Tensor):
-        new = torch.where(update.view(-1, *([1] * (theta.ndim - 1))), new, theta)
-    return PQ, sample, new
-
-
-def _forget_eigenvalues(state):
-    for key in EIGENVALUE_KEYS:
-        state.pop(key, None)
+    return {"PQ": PQ, "sample": sample}, where_update(update, new, theta)
 
 
 def _as(bound, like):
     return None if bound is None else torch.as_tensor(bound, dtype=like.dtype, device=like.device)
 
-
-def _shape(t):
-    return tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__
