@@ -33,7 +33,7 @@ Every law runs on the same plant, excitation and seeds, with no critic gate
 (the gate is the PEE law's own error bound: it would favour one law), from
 the same initial estimates (``C_hat(0) = 0``; ``W_hat(0)`` the benchmark's
 admissible start), ``dt = 1e-3``, float64. **The sweep.** Each law's gains
-are swept over five log-spaced values each (:data:`SWEEPS`), every pair of
+are swept over five to seven log-spaced values each (:data:`SWEEPS`), every pair of
 identifier and critic gains over all ``--batch`` seeds, in one batched loop
 per law and benchmark (per-run gains). The identifier's gain is the one with
 the smallest median time to 1% (for good) over all its runs, the critic's,
@@ -73,14 +73,16 @@ from ._cli import Parser, optional_figure, remove_new
 
 BENCHMARKS = ("vl2010", "linear", "na2014")
 LAWS = ("pee", "gradient", "rls")
-#: identifier and critic gains swept per law (each a grid of five log-spaced values)
+#: identifier and critic gains swept per law: log-spaced, wide enough that each law's best
+#: lies inside on some benchmark (the paper's plant wants a critic gain near 0.2, the exact
+#: benchmarks a large one)
 SWEEPS = {
     "pee": {"identifier": (30.0, 100.0, 300.0, 1000.0, 3000.0),
-            "critic": (10.0, 100.0, 1000.0, 10000.0, 100000.0)},
+            "critic": (0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0, 100000.0)},
     "gradient": {"identifier": (1.0, 10.0, 100.0, 1000.0, 10000.0),
-                 "critic": (1.0, 5.0, 20.0, 100.0, 500.0)},
+                 "critic": (0.1, 1.0, 5.0, 20.0, 100.0, 500.0)},
     "rls": {"identifier": (0.1, 1.0, 10.0, 100.0, 1000.0),
-            "critic": (1.0, 10.0, 100.0, 1000.0, 10000.0)},
+            "critic": (0.01, 0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0)},
 }
 HORIZON = {"vl2010": 40.0, "linear": 30.0, "na2014": 20.0}
 DEFAULTS = dict(batch=32, seed=0, dt=1e-3, k=1e-3, ell=1.0, observer_gain=10.0, T=None)

@@ -89,10 +89,13 @@ def starts(dtype=torch.float64):
     return e0.repeat(START_PHASES, 1), t0.repeat_interleave(len(e0))
 
 
-def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST_DT):
+def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST_DT,
+                basis=None):
     """``J(W)`` per weight vector, and whether each closed loop is admissible.
 
-    ``W (K, 3)`` (or ``(3,)``). The true plant (42) with the exact steady-state
+    ``W (K, 3)`` (or ``(3,)``) in :func:`critic_basis`; or ``W (K, l)`` in
+    another critic ``basis`` (a :class:`~torchadp.bases.Basis` of the error,
+    its gradient by its ``jacobian``). The true plant (42) with the exact steady-state
     control (18) (``C_hat = C``) and the feedback (28) of ``W``,
     ``ue = -1/2 R^-1 B^T grad Phi(e)^T W``, tracks the reference from each of
     the :func:`starts`; ``J`` is the mean over them of
@@ -106,7 +109,7 @@ def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST
     """
     W = torch.as_tensor(W, dtype=torch.float64)
     single = W.ndim == 1
-    W = W.reshape(-1, 3)
+    W = W.reshape(-1, 3 if basis is None else basis.n_features)
     e0, t0 = starts(W.dtype)
     S, K = len(t0), W.shape[0]
     t = t0.repeat(K)                                  # (K S,)
@@ -116,8 +119,10 @@ def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST
     C = torch.tensor(C_TRUE, dtype=W.dtype)
     A_, B_ = torch.tensor(A, dtype=W.dtype), torch.tensor(B, dtype=W.dtype)
 
-    def feedback(e):  # ue = -1/2 R^-1 B^T dV/de, dV/de = [2 W1 e1 + W2 e2, W2 e1 + 2 W3 e2]
-        return -(Wk[:, 1] * e[:, 0] + 2 * Wk[:, 2] * e[:, 1])  # B = [0; 2], R = 1
+    def feedback(e):  # ue = -1/2 R^-1 B^T dV/de = -dV/de2 (B = [0; 2], R = 1)
+        if basis is not None:
+            return (Wk.unsqueeze(1) @ basis.jacobian(e)).squeeze(1)[:, 1].neg()
+        return -(Wk[:, 1] * e[:, 0] + 2 * Wk[:, 2] * e[:, 1])  # dV/de2 = W2 e1 + 2 W3 e2
 
     def f(tt, z):
         x, xd, xd_dot = z[:, :2], *reference(tt)

@@ -19,7 +19,9 @@ def test_compare_runs_every_benchmark_and_writes_the_table(tmp_path, capsys):
         vl = summary["laws"][law]["vl2010"]
         assert vl["identifier"] is None and vl["identifier_gain"] is None  # the critic alone
         assert vl["runs"] == 2 and vl["sweep_runs"] == 2 * len(cmp.SWEEPS[law]["critic"])
-        assert len(summary["laws"][law]["linear"]["sweep"]) == 25
+        sweep = cmp.SWEEPS[law]
+        assert len(summary["laws"][law]["linear"]["sweep"]) == len(sweep["identifier"]) * len(
+            sweep["critic"])
         assert "regret" in summary["laws"][law]["na2014"]["critic"]
     text = capsys.readouterr().out
     assert all(f"{b:<8} {law:<9}" in text for b in cmp.BENCHMARKS for law in cmp.LAWS)
