@@ -34,3 +34,13 @@ def optional_figure(make, *args) -> str:
     except ImportError:
         print("matplotlib is not installed: figure skipped (pip install '.[plots]')")
         return ""
+
+
+def save_figure(fig, path, dpi: int = 110):
+    """Lay out ``fig``, write it to ``path``, close it; returns ``path``."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path

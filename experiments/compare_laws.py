@@ -35,12 +35,12 @@ the same initial estimates (``C_hat(0) = 0``; ``W_hat(0)`` the benchmark's
 admissible start), ``dt = 1e-3``, float64. **The sweep.** Each law's gains
 are swept over five to seven log-spaced values each (:data:`SWEEPS`), every pair of
 identifier and critic gains over all ``--batch`` seeds, in one batched loop
-per law and benchmark (per-run gains). The identifier's gain is the one with
-the smallest median time to 1% (for good) over all its runs, the critic's,
-among the runs with that identifier gain, the one with the smallest median
-time to 1% of ``W*`` (on ``na2014``: the smallest median regret); a gain with a
-diverged run is not chosen while another has none; ties go to the smaller
-median final error. The figures are those of the chosen pair's ``--batch``
+per law and benchmark (per-run gains). A gain pair with a diverged run is not
+chosen while another has none. Of the others, the identifier's gain is the
+one with the smallest median time to 1% (for good) over its runs, the
+critic's, among the pairs with that identifier gain, the one with the
+smallest median time to 1% of ``W*`` (on ``na2014``: the smallest median
+regret); ties go to the smaller median final error. The figures are those of the chosen pair's ``--batch``
 runs: median and worst of the times to 5% and 1% (None where a run never gets
 there for good: the worst is then None), final errors, the tracking cost
 ``int e^T Q e + u^T R u dt``, and the count of diverged (masked) runs.
@@ -69,7 +69,7 @@ import torchadp as ta
 from models import linear, na2014, vl2010
 from torchadp import metrics
 
-from ._cli import Parser, optional_figure, remove_new
+from ._cli import Parser, optional_figure, remove_new, save_figure
 
 BENCHMARKS = ("vl2010", "linear", "na2014")
 LAWS = ("pee", "gradient", "rls")
@@ -264,35 +264,34 @@ def _key(values):
 
 
 def choose(figures: dict, truth: dict, benchmark: str) -> dict:
-    """The chosen gains and the sweep table (see the module docstring)."""
+    """The chosen gains and the sweep table (see the module docstring).
+
+    Only gain pairs none of whose runs diverged are candidates (all pairs when
+    every one has a diverged run). The identifier's gain is the candidates'
+    with the smallest median time to 1% over their runs (ties: median final
+    error), the critic's the best of the candidates with that identifier gain.
+    """
     S, g1, g2 = truth["seeds"], truth["g1"], truth["g2"]
     R = len(g2)
     alive = np.array(figures["alive"])
-    rows = np.arange(R)
-    sweep = []
+    pairs = [np.arange(start, start + S) for start in range(0, R, S)]
+    candidates = [idx for idx in pairs if alive[idx].all()] or pairs
+    best1 = None
     if g1 is not None:
+        ident = figures["identifier"]
         options = []
-        for g in sorted(set(g1.tolist())):
-            idx = rows[g1 == g]
-            ident = figures["identifier"]
-            options.append((not alive[idx].all(), _key([ident["t_1pct_s"][i] for i in idx]),
+        for g in sorted({float(g1[idx[0]]) for idx in candidates}):
+            idx = np.concatenate([i for i in candidates if g1[i[0]] == g])
+            options.append((_key([ident["t_1pct_s"][i] for i in idx]),
                             _key([ident["final"][i] for i in idx]), g))
-        best1 = min(options)[3]
-        rows = rows[g1 == best1]
-    else:
-        best1 = None
+        best1 = min(options)[2]
+        candidates = [idx for idx in candidates if g1[idx[0]] == best1]
     critic = figures["critic"]
-    options = []
-    for g in sorted(set(g2[rows].tolist())):
-        idx = rows[g2[rows] == g]
-        if benchmark == "na2014":
-            primary = _key([critic["regret"][i] for i in idx])
-        else:
-            primary = _key([critic["t_1pct_s"][i] for i in idx])
-        options.append((not alive[idx].all(), primary, _key([critic["final"][i] for i in idx]),
-                        g))
-    best2 = min(options)[3]
-    chosen = rows[g2[rows] == best2]
+    primary = "regret" if benchmark == "na2014" else "t_1pct_s"
+    best2, chosen = min(((_key([critic[primary][i] for i in idx]),
+                          _key([critic["final"][i] for i in idx]), float(g2[idx[0]]), idx)
+                         for idx in candidates), key=lambda o: o[:3])[2:]
+    sweep = []
     for start in range(0, R, S):  # the sweep table: medians per gain pair
         idx = range(start, start + S)
         row = {"identifier_gain": None if g1 is None else float(g1[start]),
@@ -302,8 +301,7 @@ def choose(figures: dict, truth: dict, benchmark: str) -> dict:
                 for key, values in figures[part].items():
                     row[f"{part}_{key}_median"] = _median_worst([values[i] for i in idx])[0]
         sweep.append(row)
-    return {"identifier_gain": best1, "critic_gain": float(best2), "rows": chosen,
-            "sweep": sweep}
+    return {"identifier_gain": best1, "critic_gain": best2, "rows": chosen, "sweep": sweep}
 
 
 def summarize(figures: dict, chosen: dict) -> dict:
@@ -419,21 +417,19 @@ def figure(curves: dict, out: Path) -> Path:
         for col, (name, k) in enumerate((("identifier: ||C_hat - C|| / ||C||", 1),
                                          ("critic: ||W_hat - W*|| / ||W*||", 2))):
             ax = axes[row, col]
-            for law, curve in laws.items():
-                if curve[k] is not None:
-                    ax.semilogy(curve[0], curve[k].clamp(min=1e-12), label=law)
+            drawn = [(law, c) for law, c in laws.items() if c[k] is not None]
+            if not drawn:  # the critic alone: no identifier curve
+                ax.set_axis_off()
+                ax.text(0.5, 0.5, f"{benchmark}: known dynamics, the critic alone",
+                        ha="center", va="center", transform=ax.transAxes)
+                continue
+            for law, curve in drawn:
+                ax.semilogy(curve[0], curve[k].clamp(min=1e-12), label=law)
             what = name if benchmark != "na2014" or k == 1 else name.replace("W*", "W_best")
             ax.set(title=f"{benchmark}, {what} (median)", xlabel="t [s]")
             ax.axhline(0.01, color="grey", lw=0.6, ls=":")
-            if ax.get_lines()[:-1]:
-                ax.legend()
-            else:
-                ax.set_axis_off()  # the critic alone: no identifier curve
-    fig.tight_layout()
-    path = out / "error_curves.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+            ax.legend()
+    return save_figure(fig, out / "error_curves.png", dpi=100)
 
 
 def main(argv=None) -> int:

@@ -32,8 +32,9 @@ the training run. ``lambda_min_P1`` is the excitation at the end, and
 ``lambda_min_P1_rel`` the same over ``lambda_max(P1)``.
 
 The critic basis too (``--critic``): with the exact regressor, the critic
-learns in the probing scenario of ``experiments.na2014`` (``Gamma2 = 0.2``,
-gate 0.05, 20 s) in the paper's quadratic basis, in all monomials of degree 2
+learns in the probing scenario of ``experiments.na2014`` (20 s) with the gains
+``experiments.compare_laws`` chose for the PEE law there (``Gamma1 = 3000``,
+``Gamma2 = 1``, learning from ``t = 0``), in the paper's quadratic basis, in all monomials of degree 2
 to 4 of ``e`` (12), and in the quadratic basis plus a 5 x 5 RBF grid over
 ``[-1, 1]^2`` centred so each RBF has zero value and gradient at ``e = 0``
 (28; a plain RBF would make ``ue(0) != 0``); each is judged by the cost of its
@@ -62,7 +63,7 @@ from models import na2014 as model
 from torchadp import metrics
 from torchadp.bases import Custom, GaussianRBF, Polynomial, RandomFourier
 
-from ._cli import Parser, optional_figure, remove_new
+from ._cli import Parser, optional_figure, remove_new, save_figure
 
 FAMILIES = ("exact", "poly", "rbf", "rff", "poly+rbf")
 #: the default table: (family, features) of every row
@@ -71,6 +72,9 @@ TABLE = (("exact", 3), ("poly", 10), ("poly", 15), ("poly", 21), ("poly", 28), (
 CRITICS = ("quadratic", "poly4", "quadratic+rbf")
 DEFAULTS = dict(T=40.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, probe_amplitude=2.0,
                 probe_until=25.0, seed=0, heldout_T=10.0, critic_T=20.0)
+#: the critic rows' gains: the pair experiments.compare_laws chose for the PEE law on this
+#: plant (critic learning from t = 0, no gate; every one of 32 seeds stable)
+CRITIC_GAINS = {"gamma1": 3000.0, "gamma2": 1.0, "critic_gate": None}
 POLY_SIZES = {math.comb(d + 2, 2): d for d in range(1, 9)}  # features -> degree (2 states)
 
 
@@ -228,7 +232,7 @@ def critic_row(name: str, settings: dict) -> dict:
 
     basis, W0 = critic_basis(name)
     s = {**na2014.DEFAULTS, "scenario": "probing", "noise": 0.0, "T": settings["critic_T"],
-         "seed": settings["seed"], "compile": "auto"}
+         "seed": settings["seed"], "compile": "auto", **CRITIC_GAINS}
     loop = na2014.build(s, excitation_watch=None)
     # the same loop with this critic basis in place of the quadratic one
     old = loop.controller
@@ -240,16 +244,21 @@ def critic_row(name: str, settings: dict) -> dict:
                          critic_gate=s["critic_gate"], excitation_watch=None, record_every=10,
                          compile="auto")
     start = time.perf_counter()
-    tr = loop.run()
-    wall = time.perf_counter() - start
+    row = {"critic": name, "features": basis.n_features, "diverged_at_s": None}
+    try:
+        tr = loop.run()
+    except ta.Divergence as err:  # a finding of the row, not a failure of the table
+        row.update(diverged_at_s=err.time, W_hat=None, moved=None, J_W_hat=None,
+                   critic_regret=None, wall_s=time.perf_counter() - start)
+        return row
     W = tr.W_hat[-1]
     J, ok = model.policy_cost(W, basis=None if name == "quadratic" else basis)
     J = J[0].item()
-    return {"critic": name, "features": basis.n_features, "W_hat": W[0].tolist(),
-            "moved": (W[0] - torch.tensor(W0, **F64)).abs().max().item(),
-            "J_W_hat": J if bool(ok[0]) else None,
-            "critic_regret": (J - model.J_BEST) / model.J_BEST if bool(ok[0]) else None,
-            "J_best_quadratic": model.J_BEST, "wall_s": wall}
+    row.update(W_hat=W[0].tolist(), moved=(W[0] - torch.tensor(W0, **F64)).abs().max().item(),
+               J_W_hat=J if bool(ok[0]) else None,
+               critic_regret=(J - model.J_BEST) / model.J_BEST if bool(ok[0]) else None,
+               wall_s=time.perf_counter() - start)
+    return row
 
 
 def _fmt(v, spec=".3g"):
@@ -268,6 +277,10 @@ def table(rows, critic_rows) -> str:
         lines += ["", f"{'critic':<14} {'features':>8} {'J(W_hat)':>9} {'regret':>8} "
                       f"{'moved':>7}   (J(W_best), quadratic basis: {model.J_BEST:.4f})"]
         for r in critic_rows:
+            if r["diverged_at_s"] is not None:
+                lines.append(f"{r['critic']:<14} {r['features']:>8}   diverged at "
+                             f"{r['diverged_at_s']:.3f} s")
+                continue
             lines.append(f"{r['critic']:<14} {r['features']:>8} {_fmt(r['J_W_hat'], '.4f'):>9} "
                          f"{_fmt(r['critic_regret'], '.3f'):>8} {r['moved']:>7.3f}")
     return "\n".join(lines)
@@ -296,11 +309,7 @@ def figure(rows, out: Path) -> Path:
             axes[2].loglog(*zip(*pts), "o-", label=family)
     axes[2].set(title="lambda_min(P1) / lambda_max(P1) at the end", xlabel="features")
     axes[2].legend()
-    fig.tight_layout()
-    path = out / "generic_bases.png"
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out / "generic_bases.png", dpi=100)
 
 
 def main(argv=None) -> int:
@@ -338,6 +347,11 @@ def main(argv=None) -> int:
                   f"e_rms_last_5s {rows[-1]['e_rms_last_5s']:.4f}", flush=True)
         for name in critics:
             critic_rows.append(critic_row(name, settings))
+            r = critic_rows[-1]
+            print(f"critic {name}: " + (f"diverged at {r['diverged_at_s']:.3f} s"
+                                        if r["diverged_at_s"] is not None
+                                        else f"regret {_fmt(r['critic_regret'], '.3f')}"),
+                  flush=True)
     except KeyboardInterrupt:
         remove_new(out, before)
         raise

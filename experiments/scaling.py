@@ -44,7 +44,7 @@ import torchadp as ta
 from models import converse_hjb, linear
 from torchadp import metrics
 
-from ._cli import Parser, optional_figure, remove_new
+from ._cli import Parser, optional_figure, remove_new, save_figure
 
 DEFAULTS = dict(T=60.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=500.0, gamma2=1e3, seed=0, batch=1,
                 probe=1.0, probe_until=0.75, w0_scale=1.0, record_dt=0.1, krylov_dim="auto",
@@ -235,11 +235,7 @@ def figure(rows: list[dict], out: Path) -> Path:
     ax.set(xlabel="critic features l = n(n+1)/2", ylabel="wall time per step [us]",
            title="cost per step, B = 1, float64, CPU")
     ax.grid(True, which="both", lw=0.3)
-    fig.tight_layout()
-    path = out / "cost_per_step.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out / "cost_per_step.png", dpi=110)
 
 
 def main(argv=None) -> int:

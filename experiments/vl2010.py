@@ -27,7 +27,7 @@ import torchadp as ta
 from models import vl2010 as model
 from torchadp import metrics
 
-from ._cli import Parser, optional_figure, remove_new
+from ._cli import Parser, optional_figure, remove_new, save_figure
 
 DEFAULTS = dict(T=10.0, dt=1e-3, gamma2=1000.0, ell=1.0, probe_amplitude=1.0, k=1e-3)
 
@@ -96,11 +96,7 @@ def figure(tr: ta.Trajectory, out: Path) -> Path:
         bx.plot(t, tr.x[:, 0, i].cpu(), label=f"x{i + 1}")
     bx.set(title="state x (regulated to 0)", xlabel="t [s]")
     bx.legend()
-    fig.tight_layout()
-    path = out / "fig_critic.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out / "fig_critic.png", dpi=110)
 
 
 def _fmt(value):

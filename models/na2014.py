@@ -117,7 +117,7 @@ def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST
     xd0, _ = reference(t)
     x = xd0 + e0.repeat(K, 1)
     C = torch.tensor(C_TRUE, dtype=W.dtype)
-    A_, B_ = torch.tensor(A, dtype=W.dtype), torch.tensor(B, dtype=W.dtype)
+    A_ = torch.tensor(A, dtype=W.dtype)
 
     def feedback(e):  # ue = -1/2 R^-1 B^T dV/de = -dV/de2 (B = [0; 2], R = 1)
         if basis is not None:

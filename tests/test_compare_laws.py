@@ -30,12 +30,8 @@ def test_compare_runs_every_benchmark_and_writes_the_table(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv,flag", [(["--batch", "0"], "--batch"), (["--T", "-1"], "--T"),
                                        (["--benchmark", "nope"], "--benchmark")])
-def test_bad_flags_name_themselves_and_leave_nothing(tmp_path, capsys, argv, flag):
-    out = tmp_path / "bad"
-    with pytest.raises(SystemExit) as info:
-        cmp.main(argv + ["--out", str(out)])
-    assert info.value.code == 2 and flag in capsys.readouterr().err
-    assert not out.exists()
+def test_bad_flags_name_themselves_and_leave_nothing(refused, argv, flag):
+    refused(cmp.main, argv, flag)
 
 
 def test_choice_skips_a_gain_with_a_diverged_run_and_takes_the_fastest():

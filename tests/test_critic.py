@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import torchadp as ta
-from models import linear, na2014
+from models import na2014
 from problems import (LIN_A, LIN_B, linear_plant, linear_setup, riccati,
                       zero_reference)
 from torchadp.bases import Polynomial

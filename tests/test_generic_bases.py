@@ -68,12 +68,8 @@ def test_policy_cost_in_a_basis_equals_the_closed_form():
                                        (["--basis", "poly", "--features", "11"], "--features"),
                                        (["--basis", "rff"], "--features"),
                                        (["--T", "0"], "--T")])
-def test_bad_flags_name_themselves_and_leave_nothing(tmp_path, capsys, argv, flag):
-    out = tmp_path / "bad"
-    with pytest.raises(SystemExit) as info:
-        gb.main(argv + ["--out", str(out)])
-    assert info.value.code == 2 and flag in capsys.readouterr().err
-    assert not out.exists()
+def test_bad_flags_name_themselves_and_leave_nothing(refused, argv, flag):
+    refused(gb.main, argv, flag)
 
 
 def test_one_row_writes_its_figures(tmp_path):
