@@ -28,13 +28,15 @@ learnt model frozen, a different reference ``x1d = 0.8 sin(1.3 t + 0.5)``,
 derivative error ``||x' - (A x + B u + C_hat^T f(x))|| / ||x'||`` (root of
 sums of squares over the run's samples, ``x'`` the true plant's), and by the
 closed loop: ``e_rms_last_5s`` and the cost ``int e^T Q e + u^T R u dt`` of
-the training run. ``lambda_min_P1`` is the excitation at the end, and
-``lambda_min_P1_rel`` the same over ``lambda_max(P1)``.
+the training run. ``lambda_min_P1`` is the excitation at the end,
+``lambda_min_P1_rel`` the same over ``lambda_max(P1)``, and
+``excited_directions`` the number of eigenvalues of ``P1`` above ``1e-8``
+of the largest: the directions the law can correct.
 
 The critic basis too (``--critic``): with the exact regressor, the critic
-learns in the probing scenario of ``experiments.na2014`` (20 s) with the gains
-``experiments.compare_laws`` chose for the PEE law there (``Gamma1 = 3000``,
-``Gamma2 = 1``, learning from ``t = 0``), in the paper's quadratic basis, in all monomials of degree 2
+learns in the probing scenario of ``experiments.na2014`` (20 s, its gains
+``Gamma1 = 3000``, ``Gamma2 = 1``, learning from ``t = 0``) in the paper's
+quadratic basis, in all monomials of degree 2
 to 4 of ``e`` (12), and in the quadratic basis plus a 5 x 5 RBF grid over
 ``[-1, 1]^2`` centred so each RBF has zero value and gradient at ``e = 0``
 (28; a plain RBF would make ``ue(0) != 0``); each is judged by the cost of its
@@ -72,9 +74,8 @@ TABLE = (("exact", 3), ("poly", 10), ("poly", 15), ("poly", 21), ("poly", 28), (
 CRITICS = ("quadratic", "poly4", "quadratic+rbf")
 DEFAULTS = dict(T=40.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, probe_amplitude=2.0,
                 probe_until=25.0, seed=0, heldout_T=10.0, critic_T=20.0)
-#: the critic rows' gains: the pair experiments.compare_laws chose for the PEE law on this
-#: plant (critic learning from t = 0, no gate; every one of 32 seeds stable)
-CRITIC_GAINS = {"gamma1": 3000.0, "gamma2": 1.0, "critic_gate": None}
+#: an eigenvalue of P1 above this fraction of the largest counts as an excited direction
+EXCITED = 1e-8
 POLY_SIZES = {math.comb(d + 2, 2): d for d in range(1, 9)}  # features -> degree (2 states)
 
 
@@ -184,6 +185,7 @@ def identifier_row(family: str, features: int, settings: dict, logger=None) -> d
                      compile="auto")
     wall = time.perf_counter() - start
     lam_min, lam_max = (v.item() for v in law.eigenvalue_range())
+    ev = torch.linalg.eigvalsh(law.filtered_matrices()[0][0])
     e = tr.x - tr.xd
     row = {"basis": family, "features": reg.n_features,
            "heldout_rel_err": heldout_error(reg, ident.C_hat.detach()[0], settings),
@@ -191,6 +193,7 @@ def identifier_row(family: str, features: int, settings: dict, logger=None) -> d
            "cost": metrics.tracking_cost(tr.t, e, tr.u, model.Q, model.R)[0].item(),
            "lambda_min_P1": lam_min,
            "lambda_min_P1_rel": lam_min / lam_max if lam_max > 0 else 0.0,
+           "excited_directions": int((ev > EXCITED * ev.max()).sum()),
            "gamma1": settings["gamma1"] * scale, "wall_s": wall}
     if logger is not None:
         for i in range(0, len(tr.t), 10):
@@ -231,8 +234,8 @@ def critic_row(name: str, settings: dict) -> dict:
     from . import na2014
 
     basis, W0 = critic_basis(name)
-    s = {**na2014.DEFAULTS, "scenario": "probing", "noise": 0.0, "T": settings["critic_T"],
-         "seed": settings["seed"], "compile": "auto", **CRITIC_GAINS}
+    s = {**na2014.scenario_settings("probing"), "scenario": "probing", "noise": 0.0,
+         "T": settings["critic_T"], "seed": settings["seed"], "compile": "auto"}
     loop = na2014.build(s, excitation_watch=None)
     # the same loop with this critic basis in place of the quadratic one
     old = loop.controller
@@ -267,12 +270,12 @@ def _fmt(v, spec=".3g"):
 
 def table(rows, critic_rows) -> str:
     lines = [f"{'basis':<9} {'features':>8} {'heldout_rel_err':>15} {'e_rms_last_5s':>13} "
-             f"{'cost':>8} {'lambda_min_P1':>13} {'(rel)':>9} {'wall_s':>7}"]
+             f"{'cost':>8} {'lambda_min_P1':>13} {'(rel)':>9} {'excited':>7} {'wall_s':>7}"]
     for r in rows:
         lines.append(f"{r['basis']:<9} {r['features']:>8} {r['heldout_rel_err']:>15.4f} "
                      f"{r['e_rms_last_5s']:>13.4f} {r['cost']:>8.3f} "
                      f"{r['lambda_min_P1']:>13.2e} {r['lambda_min_P1_rel']:>9.1e} "
-                     f"{r['wall_s']:>7.1f}")
+                     f"{r['excited_directions']:>7} {r['wall_s']:>7.1f}")
     if critic_rows:
         lines += ["", f"{'critic':<14} {'features':>8} {'J(W_hat)':>9} {'regret':>8} "
                       f"{'moved':>7}   (J(W_best), quadratic basis: {model.J_BEST:.4f})"]
@@ -303,11 +306,14 @@ def figure(rows, out: Path) -> Path:
         ax.set_yscale("log")
         ax.set_xticks(range(len(rows)), labels, rotation=60, ha="right")
         ax.set_title(f"{title} (dotted: 0.05)")
-    for family in FAMILIES[1:4]:
-        pts = [(r["features"], r["lambda_min_P1_rel"]) for r in rows if r["basis"] == family]
+    for family in FAMILIES[1:]:
+        pts = [(r["features"], r["excited_directions"]) for r in rows if r["basis"] == family]
         if pts:
-            axes[2].loglog(*zip(*pts), "o-", label=family)
-    axes[2].set(title="lambda_min(P1) / lambda_max(P1) at the end", xlabel="features")
+            axes[2].plot(*zip(*pts), "o-", label=family)
+    top = max(r["features"] for r in rows)
+    axes[2].plot([0, top], [0, top], "k:", lw=0.8, label="all features")
+    axes[2].set(title=f"excited directions of P1 (eigenvalues > {EXCITED:g} of the largest)",
+                xlabel="features")
     axes[2].legend()
     return save_figure(fig, out / "generic_bases.png", dpi=100)
 

@@ -22,6 +22,12 @@ Settings the paper gives: ``k = 0.001``, ``ell = 1``, ``Gamma1 = 350``,
   model, as the paper does, diverged in most noise seeds (``--critic-gate
   none`` runs it);
 * noise: a new uniform draw every 1 ms (each sample of a 1 kHz sampler);
+* ``--scenario probing`` (not the paper's): clean measurements, a sum of 8
+  sinusoids (bound 0.5, random phases per run) on the control until 15 s,
+  and its own gains, :data:`SCENARIO_GAINS`: ``Gamma1 = 3000``,
+  ``Gamma2 = 1``, the critic learning from t = 0 (no gate), the pair
+  ``python -m experiments.compare_laws`` chose for the PEE law on this
+  plant (every one of 32 seeds stable, median regret 0.050);
 * a sampled controller: ``dt = 1e-3`` (1 kHz), the control held between
   samples, the plant integrated by RK4; the filters and laws are discretised
   so that any step is stable (see ``torchadp.Identifier`` and
@@ -52,11 +58,29 @@ from torchadp import metrics
 from ._cli import Parser as _Parser, remove_new as _remove_new
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
+                x0_box=None,
                 w0=[1.0, 1.0, 1.0], noise_until=4.0, noise_hold=1e-3, seed=0, batch=1,
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
                 checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
                 threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0)
+#: gains a scenario sets unless their flags are given (the paper's scenarios: DEFAULTS)
+SCENARIO_GAINS = {"probing": {"gamma1": 3000.0, "gamma2": 1.0, "critic_gate": None}}
 COMPILE = {"auto": "auto", "on": True, "off": False}
+
+
+class _ScenarioDefault:
+    """The default of a flag whose value depends on ``--scenario``."""
+
+    def __repr__(self):
+        return "the scenario's"
+
+
+SCENARIO_DEFAULT = _ScenarioDefault()
+
+
+def scenario_settings(scenario: str) -> dict:
+    """:data:`DEFAULTS` with the gains of ``scenario`` (:data:`SCENARIO_GAINS`)."""
+    return {**DEFAULTS, **SCENARIO_GAINS.get(scenario, {})}
 NOISE = {"noise-free": 0.0, "noise": 0.1, "probing": 0.0}
 
 PAPER = {  # what the paper reports (Section V, Figs. 1-6)
@@ -99,10 +123,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, default=d["dt"], help="sample step in s")
     p.add_argument("--k", type=float, default=d["k"], help="filter constant of (4)")
     p.add_argument("--ell", type=float, default=d["ell"], help="forgetting rate of (5), (34)")
-    p.add_argument("--gamma1", type=float, default=d["gamma1"], help="identifier gain (7)")
-    p.add_argument("--gamma2", type=float, default=d["gamma2"], help="critic gain (38)")
+    probing = SCENARIO_GAINS["probing"]
+    p.add_argument("--gamma1", type=float, default=SCENARIO_DEFAULT,
+                   help=f"identifier gain (7): {d['gamma1']:g}, {probing['gamma1']:g} with "
+                        f"--scenario probing")
+    p.add_argument("--gamma2", type=float, default=SCENARIO_DEFAULT,
+                   help=f"critic gain (38): {d['gamma2']:g}, {probing['gamma2']:g} with "
+                        f"--scenario probing")
     p.add_argument("--x0", type=float, nargs=2, metavar=("X1", "X2"), default=d["x0"],
                    help="initial state")
+    p.add_argument("--x0-box", type=float, default=d["x0_box"], metavar="H",
+                   help="initial states drawn per run, uniformly in [-H, H]^2 from --seed "
+                        "(in place of --x0)")
     p.add_argument("--w0", type=float, nargs=3, metavar=("W1", "W2", "W3"), default=d["w0"],
                    help="initial critic weights (must give a stabilising control)")
     p.add_argument("--noise", type=float, default=None,
@@ -114,8 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d["seed"], help="noise seed (run b: its own draws)")
     p.add_argument("--batch", type=int, default=d["batch"],
                    help="independent runs (noise realisations) at once")
-    p.add_argument("--critic-gate", type=_gate, default=d["critic_gate"],
-                   help="identifier error bound below which the critic learns; 'none': always")
+    p.add_argument("--critic-gate", type=_gate, default=SCENARIO_DEFAULT,
+                   help=f"identifier error bound below which the critic learns; 'none': always "
+                        f"({d['critic_gate']:g}; none with --scenario probing)")
     p.add_argument("--device", default=d["device"], help="torch device, e.g. cpu or cuda")
     p.add_argument("--dtype", choices=["float32", "float64"], default=d["dtype"],
                    help="floating-point type of the whole run")
@@ -155,7 +188,9 @@ def _flag(key):
 
 def settings_from_args(args) -> dict:
     """The run's settings from the parsed flags; a bad value raises ValueError naming its flag."""
+    defaults = scenario_settings(args.scenario)
     s = {key: getattr(args, key) for key in DEFAULTS}
+    s.update({key: defaults[key] for key, value in s.items() if value is SCENARIO_DEFAULT})
     s["scenario"] = args.scenario
     s["noise"] = NOISE[args.scenario] if args.noise is None else args.noise
     for key in POSITIVE:
@@ -168,6 +203,8 @@ def settings_from_args(args) -> dict:
     if s["probe_amplitude"] < 0 or not math.isfinite(s["probe_amplitude"]):
         raise ValueError(f"--probe-amplitude must be a finite amplitude >= 0, got "
                          f"{s['probe_amplitude']!r}")
+    if s["x0_box"] is not None and not (math.isfinite(s["x0_box"]) and s["x0_box"] > 0):
+        raise ValueError(f"--x0-box must be a finite number > 0, got {s['x0_box']!r}")
     if s["noise"] < 0 or not math.isfinite(s["noise"]):
         raise ValueError(f"--noise must be a finite amplitude >= 0, got {s['noise']!r}")
     for key in ("batch", "log_every"):
@@ -213,7 +250,8 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
                                   seed=s["seed"], until=s["probe_until"],
                                   fade_time=min(1.0, s["probe_until"]), **like)
     record_every = max(1, round(0.01 / ta.positive_float("dt", s["dt"])))
-    truth = {"C": torch.tensor(model.C_TRUE), "W": torch.tensor(model.W_STAR)}
+    # the critic's truth is the best policy in its basis (the paper's W* is not optimal here)
+    truth = {"C": torch.tensor(model.C_TRUE), "W": torch.tensor(model.W_BEST)}
     guard = ta.FaultGuard(s["state_bound"], s["weight_bound"], s["on_fault"])
     every = s["checkpoint_every"] if checkpoint_path is not None and s["checkpoint_every"] else None
     loop_options = dict(measurement_noise=noise, probing=probe, critic_gate=s["critic_gate"],
@@ -223,8 +261,19 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
                         metadata={"settings": dict(s)}, threads=s.get("threads", "auto"),
                         compile=COMPILE[s.get("compile", "off")])
     loop_options.update(options)
-    return ta.OnlineLoop(model.dynamics, controller, id_law, critic_law, s["x0"], s["T"], s["dt"],
+    return ta.OnlineLoop(model.dynamics, controller, id_law, critic_law, initial_states(s, like),
+                         s["T"], s["dt"],
                          model.reference, **loop_options)
+
+
+def initial_states(settings: dict, like: dict):
+    """``x(0)``: ``--x0``, or ``(B, 2)`` draws in ``[-H, H]^2`` with ``--x0-box H``."""
+    H = settings.get("x0_box")
+    if H is None:
+        return torch.tensor(settings["x0"], **like)
+    g = torch.Generator().manual_seed(settings["seed"] + 12345)  # not the noise's stream
+    draws = torch.rand(settings["batch"], 2, generator=g, dtype=torch.float64)
+    return ((2 * draws - 1) * H).to(**like)
 
 
 def run(settings: dict, logger: ta.Logger | None = None):
@@ -346,8 +395,28 @@ def table(summary: dict) -> str:
     return "\n".join(f"{a:<{width[0]}}  {b:<{width[1]}}  {c}" for a, b, c in rows)
 
 
-def figures(tr: ta.Trajectory, out: Path) -> list[Path]:
-    """Figs. 1-6 of the paper for run 0 (needs matplotlib)."""
+def policy_cost_curve(tr: ta.Trajectory, dt: float, every_s: float = 0.5) -> dict:
+    """``J(W_hat(t))`` and the regret of run 0 every ``every_s`` s (None: not admissible).
+
+    Returns lists ``t``, ``step`` (the loop's sample index, ``dt`` its step),
+    ``J`` and ``regret``.
+    """
+    stride = max(1, round(every_s / float(tr.t[1] - tr.t[0]))) if len(tr.t) > 1 else 1
+    idx = list(range(0, len(tr.t), stride))
+    W = tr.W_hat[idx, 0].detach().to(device="cpu", dtype=torch.float64)
+    finite = torch.isfinite(W).all(-1)
+    J = torch.full((len(idx),), math.inf, dtype=torch.float64)
+    if finite.any():
+        J[finite] = model.policy_cost(W[finite])[0]
+    t = tr.t[idx].tolist()
+    return {"t": t, "step": [round(v / dt) for v in t],
+            "J": [j if math.isfinite(j) else None for j in J.tolist()],
+            "regret": [(j - model.J_BEST) / model.J_BEST if math.isfinite(j) else None
+                       for j in J.tolist()]}
+
+
+def figures(tr: ta.Trajectory, out: Path, cost: dict | None = None) -> list[Path]:
+    """Figs. 1-6 of the paper for run 0, and Fig. 7, ``cost``'s ``J(W_hat(t))`` (needs matplotlib)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -374,12 +443,31 @@ def figures(tr: ta.Trajectory, out: Path) -> list[Path]:
     save(fig, "fig1_identifier.png")
 
     fig, ax = plt.subplots(figsize=(7, 4))
+    best = torch.tensor(model.W_BEST)
     for i in range(W.shape[0]):
         line, = ax.plot(t, tr.W_hat[:, 0, i].cpu(), label=f"W{i + 1}")
-        ax.axhline(W[i], ls="--", lw=0.8, color=line.get_color())
-    ax.set(title="Fig. 2: critic weights W_hat (dashed: the paper's W*)", xlabel="t [s]")
+        ax.axhline(best[i], ls="--", lw=0.9, color=line.get_color())
+        ax.axhline(W[i], ls=":", lw=0.9, color=line.get_color())
+    # a y-range on the learnt weights and W_best: the motion stays visible
+    shown = torch.cat([tr.W_hat[:, 0].flatten().cpu(), best])
+    shown = shown[torch.isfinite(shown)]
+    low, high = float(shown.min()), float(shown.max())
+    pad = 0.1 * max(high - low, 0.05)
+    ax.set_ylim(low - pad, high + pad)
+    ax.set(title="Fig. 2: critic weights W_hat (dashed: W_best; dotted: the paper's W*)",
+           xlabel="t [s]")
     ax.legend()
     save(fig, "fig2_critic.png")
+
+    if cost is not None:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        ax.plot(cost["t"], cost["J"], "o-", ms=3, label="J(W_hat(t))")
+        ax.axhline(model.J_BEST, ls="--", color="k", lw=0.9, label="J(W_best)")
+        ax.axhline(model.J_W0, ls=":", color="grey", lw=0.9, label="J(W(0))")
+        ax.set(title="Fig. 7: cost of the critic's policy while it learns (run 0; gaps: not "
+                     "admissible)", xlabel="t [s]", ylabel="J")
+        ax.legend()
+        save(fig, "fig7_policy_cost.png")
 
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.semilogy(t, tr.excitation_identifier[:, 0].cpu().clamp(min=1e-16), label="lambda_min(P1)")
@@ -465,6 +553,13 @@ def main(argv=None) -> int:
                        if r is not None]
             finals["final/critic_regret_worst"] = max(regrets) if regrets else math.nan
             logger.log_hyperparams(settings, finals)
+            cost = policy_cost_curve(tr, settings["dt"])
+            summary["critic_regret_curve"] = {k: cost[k] for k in ("t", "regret")}
+            prefix = "run0/" if settings["batch"] > 1 else ""
+            for step, J, r in zip(cost["step"], cost["J"], cost["regret"]):
+                if J is not None:  # not admissible: no point
+                    logger.log_metrics({f"{prefix}critic/J_W_hat": J,
+                                        f"{prefix}critic/regret": r}, step=step)
         finally:
             logger.finalize()
     except ValueError as err:
@@ -480,7 +575,7 @@ def main(argv=None) -> int:
     written = []
     if not args.no_figures:
         try:
-            written = figures(tr, out)
+            written = figures(tr, out, cost)
         except ImportError:
             print("matplotlib is not installed: figures skipped (pip install '.[plots]')")
     print(f"Na & Herrmann (2014), scenario {settings['scenario']}, batch {settings['batch']}, "

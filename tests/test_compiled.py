@@ -123,7 +123,9 @@ def test_compiled_run_logs_what_the_eager_run_logs():
     assert sorted(compiled) == sorted(eager) and len(eager) > 20
     for tag, points in eager.items():
         assert [s for s, _ in compiled[tag]] == [s for s, _ in points], tag
-        assert max(abs(a - b) for (_, a), (_, b) in zip(compiled[tag], points)) < 1e-10, tag
+        # log10 of a lambda_min near rounding: a relative difference, 1e-6 in log10 is 2e-6
+        tol = 1e-6 if "log10_" in tag else 1e-10
+        assert max(abs(a - b) for (_, a), (_, b) in zip(compiled[tag], points)) < tol, tag
 
 
 def test_compiled_probing_matches_eager():

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from experiments import na2014
 
@@ -37,7 +38,7 @@ def test_batch_gives_lists_per_run(tmp_path):
 
 
 def test_probing_scenario_excites_through_the_input_and_reports_the_regret(tmp_path):
-    na2014.main(["--scenario", "probing", "--T", "2", "--batch", "2", "--gamma2", "50",
+    na2014.main(["--scenario", "probing", "--T", "2", "--batch", "2",
                  "--compile", "off", "--out", str(tmp_path), "--no-figures"])
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["settings"]["noise"] == 0.0 and summary["settings"]["probe_amplitude"] == 0.5
@@ -45,6 +46,33 @@ def test_probing_scenario_excites_through_the_input_and_reports_the_regret(tmp_p
     assert len(summary["critic_regret"]) == 2 and all(summary["critic_admissible"])
     # independent phases per run: the two runs' critics moved differently
     assert summary["W_hat"][0] != summary["W_hat"][1]
+    # the regret of run 0 over time, every 0.5 s, starting at W(0)'s
+    curve = summary["critic_regret_curve"]
+    assert curve["t"] == [0.0, 0.5, 1.0, 1.5, 2.0] and len(curve["regret"]) == 5
+    j0 = (na2014.model.J_W0 - na2014.model.J_BEST) / na2014.model.J_BEST
+    assert curve["regret"][0] == pytest.approx(j0, abs=1e-6)
+
+
+def test_a_box_of_initial_states_is_drawn_per_run_from_the_seed():
+    like = {"dtype": torch.float64}
+    s = {**na2014.DEFAULTS, "batch": 64, "x0_box": 0.5}
+    x0 = na2014.initial_states(s, like)
+    assert x0.shape == (64, 2) and x0.abs().max() <= 0.5 and x0.abs().max() > 0.4
+    assert torch.equal(x0, na2014.initial_states(s, like))
+    assert not torch.equal(x0, na2014.initial_states({**s, "seed": 1}, like))
+    assert torch.equal(na2014.initial_states(na2014.DEFAULTS, like), torch.zeros(2, **like))
+
+
+def test_each_scenario_has_its_gains_and_flags_override_them():
+    def settings(*flags):
+        return na2014.settings_from_args(na2014.build_parser().parse_args(list(flags)))
+    gains = ("gamma1", "gamma2", "critic_gate")
+    assert [settings()[k] for k in gains] == [350.0, 0.2, 0.05]
+    assert [settings("--scenario", "noise")[k] for k in gains] == [350.0, 0.2, 0.05]
+    assert [settings("--scenario", "probing")[k] for k in gains] == [3000.0, 1.0, None]
+    changed = settings("--scenario", "probing", "--gamma1", "500", "--critic-gate", "0.1")
+    assert [changed[k] for k in gains] == [500.0, 1.0, 0.1]
+    assert settings("--critic-gate", "none")["critic_gate"] is None
 
 
 @pytest.mark.parametrize("flags,word", [
@@ -59,6 +87,7 @@ def test_probing_scenario_excites_through_the_input_and_reports_the_regret(tmp_p
     (["--k", "nan"], "k"),
     (["--scenario", "loud"], "scenario"),
     (["--x0", "1"], "x0"),
+    (["--x0-box", "0"], "--x0-box"),
     (["--batch", "0"], "batch"),
     (["--device", "nosuchdevice"], "device"),
 ])

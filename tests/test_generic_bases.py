@@ -78,6 +78,7 @@ def test_one_row_writes_its_figures(tmp_path):
                     "--out", str(out), "--no-figures"]) == 0
     row, = json.loads((out / "summary.json").read_text())["rows"]
     assert row["basis"] == "rff" and row["features"] == 20 and row["gamma1"] == 350.0 * 10
-    for key in ("heldout_rel_err", "e_rms_last_5s", "cost", "wall_s", "lambda_min_P1"):
+    for key in ("heldout_rel_err", "e_rms_last_5s", "cost", "wall_s", "lambda_min_P1",
+                "excited_directions"):
         assert row[key] >= 0
     assert (out / "tb" / "rff-20").is_dir()

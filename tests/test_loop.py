@@ -47,13 +47,17 @@ def test_logger_receives_every_signal_of_the_figures():
     for i in range(3):
         for j in range(2):
             assert {f"C_hat/{i}_{j}", f"C_true/{i}_{j}"} <= tags
-        assert {f"W_hat/{i}", f"W_star/{i}"} <= tags
+        assert {f"W_hat/{i}", f"W_true/{i}"} <= tags
     for name in ("x0", "x1", "xd0", "xd1", "e0", "e1", "u0"):
         assert f"signals/{name}" in tags
-    assert {"excitation/lambda_min_P1", "excitation/lambda_min_P2"} <= tags
-    assert [s for s, _ in log.history["W_hat/2"]] == list(range(0, 501, 50))
-    assert log.history["C_true/2_1"] == [(0, 1.0)]
-    assert log.charts["identifier C[2,1]"] == ["C_hat/2_1", "C_true/2_1"]
+    assert {"excitation/lambda_min_P1", "excitation/log10_lambda_min_P2"} <= tags
+    steps = list(range(0, 501, 50))
+    assert [s for s, _ in log.history["W_hat/2"]] == steps
+    assert log.history["C_true/2_1"] == [(s, 1.0) for s in steps]  # a line across the run
+    assert log.history["time_s"] == [(s, pytest.approx(s * 1e-3)) for s in steps]
+    lam = log.history["excitation/lambda_min_P1"][3][1]
+    assert log.history["excitation/log10_lambda_min_P1"][3][1] == pytest.approx(math.log10(lam))
+    assert log.charts["identifier C[2,1] (C_true: the truth)"] == ["C_hat/2_1", "C_true/2_1"]
 
 
 def test_tensorboard_events_hold_the_scalars_and_hparams(tmp_path):

@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
+#: log10 of a zero lambda_min is drawn at this floor (TensorBoard has no -inf)
+LOG10_FLOOR = -30.0
+
+
+def _log10(value: float) -> float:
+    return math.log10(value) if value > 10 ** LOG10_FLOOR else LOG10_FLOOR
+
 
 def _entries(tag, values) -> dict:
     """``{tag/i: v}`` for a list, ``{tag/i_j: v}`` for a list of lists."""
@@ -20,17 +29,20 @@ def _metrics(b, prefix, x, xd, u, C_hat, W_hat, ex1, ex2):
            **_entries(f"{prefix}W_hat", W_hat[b].tolist())}
     for name, sig in (("x", x), ("xd", xd), ("e", x - xd), ("u", u)):
         out.update({f"{prefix}signals/{name}{i}": v for i, v in enumerate(sig[b].tolist())})
-    out[f"{prefix}excitation/lambda_min_P1"] = float(ex1[b])
-    out[f"{prefix}excitation/lambda_min_P2"] = float(ex2[b])
+    for name, ex in (("P1", ex1), ("P2", ex2)):
+        value = float(ex[b])
+        out[f"{prefix}excitation/lambda_min_{name}"] = value
+        out[f"{prefix}excitation/log10_lambda_min_{name}"] = _log10(value)
     return out
 
 
 def _truth_metrics(prefix, truth):
+    """The true values, logged at every logged step: a flat line beside each estimate."""
     out = {}
     if "C" in truth:
         out.update(_entries(f"{prefix}C_true", truth["C"].tolist()))
     if "W" in truth:
-        out.update(_entries(f"{prefix}W_star", truth["W"].tolist()))
+        out.update(_entries(f"{prefix}W_true", truth["W"].tolist()))
     return out
 
 
@@ -39,12 +51,12 @@ def _charts(prefix, p, n, l, truth):
     for i in range(p):
         for j in range(n):
             tags = [f"{prefix}C_hat/{i}_{j}"] + ([f"{prefix}C_true/{i}_{j}"] if "C" in truth else [])
-            charts[f"{prefix}identifier C[{i},{j}]"] = tags
+            charts[f"{prefix}identifier C[{i},{j}] (C_true: the truth)"] = tags
     for i in range(l):
-        tags = [f"{prefix}W_hat/{i}"] + ([f"{prefix}W_star/{i}"] if "W" in truth else [])
-        charts[f"{prefix}critic W[{i}]"] = tags
+        tags = [f"{prefix}W_hat/{i}"] + ([f"{prefix}W_true/{i}"] if "W" in truth else [])
+        charts[f"{prefix}critic W[{i}] (W_true: the truth)"] = tags
     for i in range(n):
         charts[f"{prefix}tracking x{i}"] = [f"{prefix}signals/x{i}", f"{prefix}signals/xd{i}"]
-    charts[f"{prefix}excitation"] = [f"{prefix}excitation/lambda_min_P1",
-                                     f"{prefix}excitation/lambda_min_P2"]
+    charts[f"{prefix}excitation, log10 lambda_min (-30: zero)"] = [
+        f"{prefix}excitation/log10_lambda_min_P1", f"{prefix}excitation/log10_lambda_min_P2"]
     return charts

@@ -556,8 +556,8 @@ class OnlineLoop:
             for b in self.log_runs:
                 metrics.update(_metrics(b, self.prefixes[b], x[r], self.ref[0][i], u[r],
                                         C_hat[r], W_hat[r], lam["P1"][r], lam["P2"][r]))
-                if i == 0:
-                    metrics.update(_truth_metrics(self.prefixes[b], self.truth))
+                metrics.update(_truth_metrics(self.prefixes[b], self.truth))
+            metrics["time_s"] = i * self.dt  # the step axis in seconds
             self.logger.log_metrics(metrics, step=i)
 
     def _book_current(self, i):
