@@ -54,6 +54,8 @@ def test_logger_receives_every_signal_of_the_figures():
     steps = list(range(0, 501, 50))
     assert [s for s, _ in log.history["W_hat/2"]] == steps
     assert log.history["C_true/2_1"] == [(s, 1.0) for s in steps]  # a line across the run
+    beside = log.besides["truth"].history  # the truth as a run of its own, the estimates' tags
+    assert beside["C_hat/2_1"] == [(s, 1.0) for s in steps] and "W_hat/2" in beside
     assert log.history["time_s"] == [(s, pytest.approx(s * 1e-3)) for s in steps]
     lam = log.history["excitation/lambda_min_P1"][3][1]
     assert log.history["excitation/log10_lambda_min_P1"][3][1] == pytest.approx(math.log10(lam))

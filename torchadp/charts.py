@@ -46,6 +46,16 @@ def _truth_metrics(prefix, truth):
     return out
 
 
+def _truth_as_estimates(prefix, truth):
+    """The true values under the estimates' own tags, for a run drawn beside the estimates."""
+    out = {}
+    if "C" in truth:
+        out.update(_entries(f"{prefix}C_hat", truth["C"].tolist()))
+    if "W" in truth:
+        out.update(_entries(f"{prefix}W_hat", truth["W"].tolist()))
+    return out
+
+
 def _charts(prefix, p, n, l, truth):
     charts = {}
     for i in range(p):

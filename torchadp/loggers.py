@@ -20,6 +20,13 @@ class Logger:
     def log_event(self, tag: str, text: str, step: int) -> None:
         """Record a notable event (a fault, a loss of excitation) as text at ``step``."""
 
+    def beside(self, name: str) -> "Logger":
+        """A logger for a second run drawn beside this one (e.g. the true values), or a no-op.
+
+        Its ``flush`` and ``finalize`` come with this logger's.
+        """
+        return NullLogger()
+
     def flush(self) -> None:
         """Write out what is buffered."""
 
@@ -39,6 +46,7 @@ class MemoryLogger(Logger):
         self.hyperparams, self.final_metrics, self.charts = {}, {}, {}
         self.events = []  # (step, tag, text)
         self.flushed, self.finalized = 0, False
+        self.besides = {}  # name -> MemoryLogger
 
     def log_metrics(self, metrics, step):
         for tag, value in metrics.items():
@@ -54,6 +62,9 @@ class MemoryLogger(Logger):
     def log_event(self, tag, text, step):
         self.events.append((step, tag, text))
 
+    def beside(self, name):
+        return self.besides.setdefault(name, MemoryLogger())
+
     def flush(self):
         self.flushed += 1
 
@@ -66,7 +77,10 @@ class TensorBoardLogger(Logger):
 
     Grouped tags appear together in the *Custom Scalars* tab (each estimate
     with its true value); hyperparameters in the *HParams* tab, in the same
-    event file as the scalars; events in the *Text* tab.
+    event file as the scalars; events in the *Text* tab. :meth:`beside`
+    writes a second run in ``log_dir/<name>``, which TensorBoard draws in its
+    own colour in the same charts (the online loop puts the true values there,
+    under the estimates' tags).
 
     Parameters
     ----------
@@ -81,6 +95,7 @@ class TensorBoardLogger(Logger):
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
+        self.log_dir, self.purge_step, self.besides = log_dir, purge_step, {}
 
     def log_metrics(self, metrics, step):
         for tag, value in metrics.items():
@@ -104,9 +119,20 @@ class TensorBoardLogger(Logger):
     def log_event(self, tag, text, step):
         self.writer.add_text(tag, text, global_step=step)
 
+    def beside(self, name):
+        if name not in self.besides:
+            from pathlib import Path
+
+            self.besides[name] = TensorBoardLogger(Path(self.log_dir) / name, self.purge_step)
+        return self.besides[name]
+
     def flush(self):
         self.writer.flush()
+        for logger in self.besides.values():
+            logger.flush()
 
     def finalize(self):
         self.writer.flush()
         self.writer.close()
+        for logger in self.besides.values():
+            logger.finalize()

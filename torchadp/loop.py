@@ -13,7 +13,7 @@ import torch
 
 from . import _threads
 from . import _validation as check
-from .charts import _charts, _metrics, _truth_metrics
+from .charts import _charts, _metrics, _truth_as_estimates, _truth_metrics
 from .checkpoint import save_atomic
 from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
@@ -201,7 +201,10 @@ class OnlineLoop:
     record_every : int, default 10
         Steps between the samples kept in the returned :class:`Trajectory`.
     truth : dict, optional
-        ``{'C': (p, n), 'W': (l,)}`` true values, logged beside the estimates.
+        ``{'C': (p, n), 'W': (l,)}`` true values, logged beside the estimates at
+        every logged step: as ``C_true``/``W_true`` tags, and under the
+        estimates' own tags to ``logger.beside('truth')`` (with TensorBoard, a
+        second run drawn in its own colour in the estimates' charts).
     compile : bool or 'auto', default False
         ``True``: run the steps in compiled chunks of ``chunk_steps`` samples,
         each one graph (:func:`torchadp.step.compiled_chunk`), with the
@@ -552,13 +555,16 @@ class OnlineLoop:
         for r, i in enumerate(steps):
             if i % self.log_every:
                 continue
-            metrics = {}
+            metrics, truths = {}, {}
             for b in self.log_runs:
                 metrics.update(_metrics(b, self.prefixes[b], x[r], self.ref[0][i], u[r],
                                         C_hat[r], W_hat[r], lam["P1"][r], lam["P2"][r]))
                 metrics.update(_truth_metrics(self.prefixes[b], self.truth))
+                truths.update(_truth_as_estimates(self.prefixes[b], self.truth))
             metrics["time_s"] = i * self.dt  # the step axis in seconds
             self.logger.log_metrics(metrics, step=i)
+            if truths:  # a second run, drawn in its own colour in the estimates' charts
+                self.logger.beside("truth").log_metrics(truths, step=i)
 
     def _book_current(self, i):
         """:meth:`_book` of the current sample ``i`` (the eager loop)."""
