@@ -174,6 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default runs/na2014, or the "
                                                "checkpoint's folder with --resume)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress bar (there is none either when stdout is not a terminal)")
     return p
 
 
@@ -532,7 +534,8 @@ def main(argv=None) -> int:
         logger = ta.TensorBoardLogger(out / "tb",
                                       purge_step=None if state is None else state["step"] + 1)
         try:
-            loop = build(settings, logger, checkpoint)
+            loop = build(settings, logger, checkpoint,
+                         progress=not args.quiet and sys.stdout.isatty())
             if state is not None:
                 loop.load_state_dict(state)
             try:

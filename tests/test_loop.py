@@ -205,3 +205,23 @@ def test_what_the_loop_leaves_is_ordinary_tensors():
     controller.critic.value(e).sum().backward()
     dV = controller.critic.basis.jacobian(e.detach())[0].T @ controller.critic.W_hat[0]
     torch.testing.assert_close(e.grad[0], dV)
+
+
+def test_progress_bar_counts_every_step(capsys, monkeypatch):
+    import tqdm
+
+    seen = []
+    real = tqdm.tqdm
+
+    class Recording(real):
+        def update(self, n=1):
+            seen.append(n)
+            return super().update(n)
+    monkeypatch.setattr(tqdm, "tqdm", Recording)
+    controller, id_law, critic_law = paper_setup()
+    ta.simulate(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 0.5, 1e-3,
+                na2014.reference, progress=True)
+    assert sum(seen) == 500 and len(seen) >= 3
+    with pytest.raises(ValueError, match="progress"):
+        ta.OnlineLoop(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 0.5, 1e-3,
+                      na2014.reference, progress="yes", carry_over=True)

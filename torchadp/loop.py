@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 import warnings
@@ -241,6 +242,9 @@ class OnlineLoop:
         ``W_hat`` away from ``C0``, ``W0``), that state carries over into this
         run; the loop warns unless ``carry_over=True`` says it is meant. For a
         fresh run call ``controller.reset()`` and ``reset()`` on each law.
+    progress : bool, default False
+        Show a progress bar (``tqdm``, on stderr) while :meth:`run` runs; it
+        appears only once a run has taken 2 s, and goes when the run ends.
     """
 
     def __init__(self, plant: Callable, controller: TrackingController,
@@ -254,7 +258,8 @@ class OnlineLoop:
                  guard: FaultGuard | None = FaultGuard(),
                  excitation_watch: ExcitationWatch | None = ExcitationWatch(),
                  checkpoint_path=None, checkpoint_every: float | None = None,
-                 metadata: dict | None = None, threads="auto", carry_over: bool = False):
+                 metadata: dict | None = None, threads="auto", carry_over: bool = False,
+                 progress: bool = False):
         if not isinstance(controller, TrackingController):
             raise ValueError(f"controller must be a TrackingController, got "
                              f"{type(controller).__name__}")
@@ -367,6 +372,9 @@ class OnlineLoop:
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
             self._chunk = compiled_chunk(self._chunk_step, device)
         self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
+        if not isinstance(progress, bool):
+            raise ValueError(f"progress must be True or False, got {progress!r}")
+        self.progress, self._bar = progress, None
 
     @property
     def plant(self) -> Callable:
@@ -690,8 +698,22 @@ class OnlineLoop:
                 ident = self.controller.identifier
                 self.logger.group(_charts(self.prefixes[b], ident.p, ident.n,
                                           self.controller.critic.l, self.truth))
-        with _threads.intra_op(self.threads):
+        with _threads.intra_op(self.threads), self._progress_bar():
             return self._run()
+
+    @contextlib.contextmanager
+    def _progress_bar(self):
+        if not self.progress:
+            yield
+            return
+        from tqdm import tqdm
+
+        with tqdm(total=self.N, initial=max(self.step, 0), unit="step", delay=2.0, leave=False,
+                  desc="torchadp", mininterval=0.5) as self._bar:
+            try:
+                yield
+            finally:
+                self._bar = None
 
     def _run(self) -> Trajectory:
         start = self._started = time.perf_counter()
@@ -815,6 +837,8 @@ class OnlineLoop:
     def _done_through(self, i):
         """Samples up to ``i`` are taken and booked: the good state, and a checkpoint if due."""
         self.step = i
+        if self._bar is not None and (i - self._bar.n >= 200 or i == self.N):
+            self._bar.update(i - self._bar.n)
         self._keep_good()
         if self.checkpoint_steps and i > 0 and i % self.checkpoint_steps == 0:
             self.save_checkpoint()
