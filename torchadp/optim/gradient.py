@@ -15,7 +15,7 @@ class NormalisedGradient(AdaptiveLaw):
     .. math::
         \hat\theta' = -a \, \frac{\phi}{(1 + \phi^T\phi)^2} \, (\phi^T \hat\theta - y)^T,
 
-    the critic tuning law of Vamvoudakis and Lewis (2010, eq. (44)) with
+    the critic tuning law of Vamvoudakis and Lewis (2010, Automatica 46(5)) with
     ``phi = sigma = Xi`` and ``y = -Theta`` (so the residual is the Bellman
     error ``Xi^T W_hat + Theta``): gradient descent on ``|residual|^2 / 2``
     normalised by ``(1 + phi^T phi)^2``. It keeps no memory of past samples,

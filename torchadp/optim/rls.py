@@ -23,7 +23,7 @@ class RecursiveLeastSquares(AdaptiveLaw):
     Automatica 49(1)), there with ``phi = omega``, ``y = -r`` (the Bellman
     error is ``phi^T theta - y``). The forgetting factor ``beta`` falls to zero
     as the covariance's trace reaches the bound ``kappa0`` (the bounded-gain
-    forgetting of Ioannou and Sun, 1996, Sec. 4.3.7), so ``Gamma`` neither
+    forgetting of Ioannou and Sun, *Robust Adaptive Control*, 1996), so ``Gamma`` neither
     winds up without excitation nor collapses with it: ``tr Gamma <= kappa0``.
     :meth:`restart` (and the online loop's gate) resets the covariance to
     ``Gamma(0)`` (covariance resetting).
