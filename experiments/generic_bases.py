@@ -35,7 +35,8 @@ of the largest: the directions the law can correct.
 
 The critic basis too (``--critic``): with the exact regressor, the critic
 learns in the probing scenario of ``experiments.na2014`` (20 s, its gains
-``Gamma1 = 3000``, ``Gamma2 = 1``, learning from ``t = 0``) in the paper's
+``Gamma1 = 3000``, ``Gamma2 = 1``, learning from ``t = 0``, and its projection
+of the quadratic weights ``W2``, ``W3``; the other weights free) in the paper's
 quadratic basis, in all monomials of degree 2
 to 4 of ``e`` (12), and in the quadratic basis plus a 5 x 5 RBF grid over
 ``[-1, 1]^2`` centred so each RBF has zero value and gradient at ``e = 0``
@@ -241,7 +242,12 @@ def critic_row(name: str, settings: dict) -> dict:
     old = loop.controller
     critic = ta.Critic(basis, torch.tensor(model.B, **F64), model.Q, model.R, W0=W0)
     controller = ta.TrackingController(old.identifier, critic)
-    critic_law = ta.ParameterEstimationError([critic.W_hat], gain=s["gamma2"], ell=s["ell"])
+    # the scenario's projection on the quadratic part; the other weights free
+    extra = [None] * (basis.n_features - 3)
+    critic_law = ta.ParameterEstimationError(
+        [critic.W_hat], gain=s["gamma2"], ell=s["ell"],
+        lower=na2014._bound(s["critic_lower"] + extra, -math.inf),
+        upper=na2014._bound(s["critic_upper"] + extra, math.inf))
     loop = ta.OnlineLoop(model.dynamics, controller, loop.identifier_law, critic_law,
                          s["x0"], s["T"], s["dt"], model.reference, probing=loop.probing,
                          critic_gate=s["critic_gate"], excitation_watch=None, record_every=10,

@@ -24,10 +24,13 @@ Settings the paper gives: ``k = 0.001``, ``ell = 1``, ``Gamma1 = 350``,
 * noise: a new uniform draw every 1 ms (each sample of a 1 kHz sampler);
 * ``--scenario probing`` (not the paper's): clean measurements, a sum of 8
   sinusoids (bound 0.5, random phases per run) on the control until 15 s,
-  and its own gains, :data:`SCENARIO_GAINS`: ``Gamma1 = 3000``,
+  and its own settings, :data:`SCENARIO_GAINS`: ``Gamma1 = 3000``,
   ``Gamma2 = 1``, the critic learning from t = 0 (no gate), the pair
   ``python -m experiments.compare_laws`` chose for the PEE law on this
-  plant (every one of 32 seeds stable, median regret 0.050);
+  plant, and ``W_hat`` projected onto ``W2`` in ``[-1, 1]``, ``W3`` in
+  ``[1.2, 3]`` (``W1`` free: it acts on no control), inside the admissible
+  weights (``python -m experiments.na2014_probes admissible``: from
+  ``W3 = 1.1`` up at every ``W2`` in ``[-1.1, 1.5]``), so no run leaves them;
 * a sampled controller: ``dt = 1e-3`` (1 kHz), the control held between
   samples, the plant integrated by RK4; the filters and laws are discretised
   so that any step is stable (see ``torchadp.Identifier`` and
@@ -58,13 +61,15 @@ from torchadp import metrics
 from ._cli import Parser as _Parser, remove_new as _remove_new
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
-                x0_box=None,
+                x0_box=None, critic_lower=None, critic_upper=None,
                 w0=[1.0, 1.0, 1.0], noise_until=4.0, noise_hold=1e-3, seed=0, batch=1,
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
                 checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
                 threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0)
 #: gains a scenario sets unless their flags are given (the paper's scenarios: DEFAULTS)
-SCENARIO_GAINS = {"probing": {"gamma1": 3000.0, "gamma2": 1.0, "critic_gate": None}}
+SCENARIO_GAINS = {"probing": {"gamma1": 3000.0, "gamma2": 1.0, "critic_gate": None,
+                              "critic_lower": [None, -1.0, 1.2],
+                              "critic_upper": [None, 1.0, 3.0]}}
 COMPILE = {"auto": "auto", "on": True, "off": False}
 
 
@@ -97,6 +102,11 @@ PAPER = {  # what the paper reports (Section V, Figs. 1-6)
 #: what the printed table says of a figure where its key alone would not
 LABELS = {"c_err_final": "c_err_final (||C_hat - C||_F)",
           "critic_regret": "critic_regret ((J(W_hat) - J(W_best)) / J(W_best))"}
+
+
+def _entry(text):
+    """A bound's entry: a number, or 'none' (no bound on that weight)."""
+    return None if text.lower() == "none" else float(text)
 
 
 def _gate(text):
@@ -146,6 +156,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d["seed"], help="noise seed (run b: its own draws)")
     p.add_argument("--batch", type=int, default=d["batch"],
                    help="independent runs (noise realisations) at once")
+    p.add_argument("--critic-lower", type=_entry, nargs=3, metavar=("W1", "W2", "W3"),
+                   default=SCENARIO_DEFAULT,
+                   help="the critic law projects W_hat onto this lower bound ('none': no bound "
+                        "on that weight); none, or none -1 1.2 with --scenario probing")
+    p.add_argument("--critic-upper", type=_entry, nargs=3, metavar=("W1", "W2", "W3"),
+                   default=SCENARIO_DEFAULT,
+                   help="and this upper bound; none, or none 1 3 with --scenario probing")
     p.add_argument("--critic-gate", type=_gate, default=SCENARIO_DEFAULT,
                    help=f"identifier error bound below which the critic learns; 'none': always "
                         f"({d['critic_gate']:g}; none with --scenario probing)")
@@ -205,6 +222,15 @@ def settings_from_args(args) -> dict:
     if s["probe_amplitude"] < 0 or not math.isfinite(s["probe_amplitude"]):
         raise ValueError(f"--probe-amplitude must be a finite amplitude >= 0, got "
                          f"{s['probe_amplitude']!r}")
+    for key in ("critic_lower", "critic_upper"):  # an infinite entry is no bound: None
+        if s[key] is not None:
+            if any(v is not None and math.isnan(v) for v in s[key]):
+                raise ValueError(f"{_flag(key)} must be numbers, got {s[key]!r}")
+            s[key] = [None if v is None or math.isinf(v) else v for v in s[key]]
+    lower, upper = (_bound(s["critic_lower"], -math.inf), _bound(s["critic_upper"], math.inf))
+    if lower is not None and upper is not None and any(a > b for a, b in zip(lower, upper)):
+        raise ValueError(f"--critic-lower must not exceed --critic-upper, got "
+                         f"{s['critic_lower']} and {s['critic_upper']}")
     if s["x0_box"] is not None and not (math.isfinite(s["x0_box"]) and s["x0_box"] > 0):
         raise ValueError(f"--x0-box must be a finite number > 0, got {s['x0_box']!r}")
     if s["noise"] < 0 or not math.isfinite(s["noise"]):
@@ -241,7 +267,9 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
                        batch_size=Bn)
     controller = ta.TrackingController(identifier, critic)
     id_law = ta.ParameterEstimationError([identifier.C_hat], gain=s["gamma1"], ell=s["ell"])
-    critic_law = ta.ParameterEstimationError([critic.W_hat], gain=s["gamma2"], ell=s["ell"])
+    critic_law = ta.ParameterEstimationError([critic.W_hat], gain=s["gamma2"], ell=s["ell"],
+                                             lower=_bound(s.get("critic_lower"), -math.inf),
+                                             upper=_bound(s.get("critic_upper"), math.inf))
     noise = None
     if s["noise"] > 0:
         noise = ta.HeldUniformNoise(s["noise"], s["noise_hold"], s["noise_until"], (Bn, 2),
@@ -266,6 +294,11 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
     return ta.OnlineLoop(model.dynamics, controller, id_law, critic_law, initial_states(s, like),
                          s["T"], s["dt"],
                          model.reference, **loop_options)
+
+
+def _bound(entries, unbounded):
+    """A bound of the settings (None entries: unbounded) as the law takes it, or None."""
+    return None if entries is None else [unbounded if v is None else v for v in entries]
 
 
 def initial_states(settings: dict, like: dict):

@@ -6,6 +6,7 @@
     python -m experiments.na2014_probes critic                 # critic law, true model frozen
     python -m experiments.na2014_probes compiled               # compiled against eager, 20 s
     python -m experiments.na2014_probes filter-start           # the literal zero filter start
+    python -m experiments.na2014_probes admissible             # where W2, W3 are admissible
 
 Each prints its figures; none writes files.
 """
@@ -108,17 +109,32 @@ def probe_critic(seeds: int = 4, T: float = 12.0) -> None:
           f"W3 at {T} s: {[round(v, 3) for v in W3[-1].tolist()]}")
 
 
+def probe_admissible(points: int = 16) -> None:
+    """Which ``(W2, W3)`` give an admissible policy (``policy_cost``), on a grid; ``W1`` acts on none."""
+    w2 = torch.linspace(-1.5, 1.5, points, dtype=torch.float64)
+    w3 = torch.linspace(0.1, 3.1, points, dtype=torch.float64)
+    G2, G3 = torch.meshgrid(w2, w3, indexing="ij")
+    W = torch.stack([torch.full_like(G2, 0.5), G2, G3], -1).reshape(-1, 3)
+    ok = model.policy_cost(W)[1].reshape(points, points)
+    print("admissible (#) over W2 (rows) and W3 (columns "
+          f"{w3[0]:.1f} .. {w3[-1]:.1f}, step {w3[1] - w3[0]:.1f}):")
+    for i in range(points):
+        print(f"  W2 = {w2[i]:+.2f}  " + "".join("#" if v else "." for v in ok[i].tolist()))
+    lowest = [float(w3[row.nonzero()[0, 0]]) if row.any() else None for row in ok]
+    print(f"lowest admissible W3 per W2 row: {lowest}")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("probe", choices=["dt", "noise-identifier", "cost", "critic",
-                                          "compiled", "filter-start"])
+                                          "compiled", "filter-start", "admissible"])
     parser.add_argument("--scenario", choices=sorted(experiment.NOISE), default="noise-free")
     args = parser.parse_args(argv)
     torch.set_default_dtype(torch.float64)
     warnings.simplefilter("ignore", ta.ExcitationWarning)
     {"dt": lambda: probe_dt(args.scenario), "noise-identifier": probe_noise_identifier,
      "cost": probe_cost, "critic": probe_critic, "compiled": probe_compiled,
-     "filter-start": probe_filter_start}[args.probe]()
+     "filter-start": probe_filter_start, "admissible": probe_admissible}[args.probe]()
 
 
 if __name__ == "__main__":

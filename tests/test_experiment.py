@@ -72,6 +72,11 @@ def test_each_scenario_has_its_gains_and_flags_override_them():
     assert [settings("--scenario", "probing")[k] for k in gains] == [3000.0, 1.0, None]
     changed = settings("--scenario", "probing", "--gamma1", "500", "--critic-gate", "0.1")
     assert [changed[k] for k in gains] == [500.0, 1.0, 0.1]
+    probing = settings("--scenario", "probing")
+    assert probing["critic_lower"] == [None, -1.0, 1.2] and probing["critic_upper"] == [None, 1.0, 3.0]
+    assert settings()["critic_lower"] is None
+    free = settings("--scenario", "probing", "--critic-lower", "none", "none", "-5")
+    assert free["critic_lower"] == [None, None, -5.0]
     assert settings("--critic-gate", "none")["critic_gate"] is None
 
 
@@ -88,6 +93,8 @@ def test_each_scenario_has_its_gains_and_flags_override_them():
     (["--scenario", "loud"], "scenario"),
     (["--x0", "1"], "x0"),
     (["--x0-box", "0"], "--x0-box"),
+    (["--critic-lower", "0", "0", "2", "--critic-upper", "1", "1", "1"], "--critic-lower"),
+    (["--critic-lower", "nan", "0", "0"], "--critic-lower"),
     (["--batch", "0"], "batch"),
     (["--device", "nosuchdevice"], "device"),
 ])

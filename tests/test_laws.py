@@ -220,3 +220,15 @@ def test_the_critic_gate_needs_the_pee_identifier_law():
     with pytest.raises(ValueError, match="critic_gate needs a ParameterEstimationError"):
         ta.OnlineLoop(problems.linear_plant(), controller, law, critic_law, [0.5, 0.0], 0.1,
                       1e-3, problems.zero_reference(), critic_gate=1e-3)
+
+
+def test_infinite_projection_bounds_are_no_bounds_and_stay_finite_constants():
+    """An infinite bound entry leaves that weight free; the law holds it as a finite constant
+    (a compiled graph's C++ code does not take infinite constants)."""
+    free, _ = _run("pee", T=1.0)
+    law = ParameterEstimationError([torch.zeros(2, 3, 2)], gain=50.0,
+                                   lower=[[-math.inf, -math.inf]] * 3, upper=math.inf)
+    bounded, _ = _run("pee", law=law, T=1.0)
+    assert torch.equal(bounded.estimate, free.estimate)
+    lower = law.interval_function(1e-2).keywords["lower"]
+    assert torch.isfinite(lower).all() and lower.max() == torch.finfo(lower.dtype).min

@@ -337,8 +337,10 @@ class ParameterEstimationError(AdaptiveLaw):
         key = (group["ell"], dt)
         if self._coefficients[0] != key:  # the same dt every step: compute once
             self._coefficients = (key, foh_coefficients(*key))
+        theta = self.estimate
         return functools.partial(_interval, coefficients=self._coefficients[1], gain=self._gain,
-                                 dt=dt, lower=group["lower"], upper=group["upper"],
+                                 dt=dt, lower=_as(group["lower"], theta),
+                                 upper=_as(group["upper"], theta),
                                  unrolled=unrolled, krylov_dim=group.get("krylov_dim"))
 
     def restart_state(self, state, runs):
@@ -434,10 +436,18 @@ def _interval(state, sample, theta, update=True, *, coefficients, gain, dt, lowe
                        krylov_dim)
     new = new.view_as(theta)
     if lower is not None or upper is not None:
-        new = new.clamp(min=_as(lower, new), max=_as(upper, new))
+        new = new.clamp(min=lower, max=upper)
     return {"PQ": PQ, "sample": sample}, where_update(update, new, theta)
 
 
 def _as(bound, like):
-    return None if bound is None else torch.as_tensor(bound, dtype=like.dtype, device=like.device)
+    """A bound as a tensor like the estimate, infinite entries as the largest finite value.
+
+    (The same clamp; a compiled graph's C++ code does not take infinite constants.)
+    """
+    if bound is None:
+        return None
+    finfo = torch.finfo(like.dtype)
+    return torch.as_tensor(bound, dtype=like.dtype, device=like.device).clamp(finfo.min,
+                                                                              finfo.max)
 
