@@ -36,23 +36,16 @@ def _metrics(b, prefix, x, xd, u, C_hat, W_hat, ex1, ex2):
     return out
 
 
-def _truth_metrics(prefix, truth):
-    """The true values, logged at every logged step: a flat line beside each estimate."""
-    out = {}
-    if "C" in truth:
-        out.update(_entries(f"{prefix}C_true", truth["C"].tolist()))
-    if "W" in truth:
-        out.update(_entries(f"{prefix}W_true", truth["W"].tolist()))
-    return out
+def _truth_metrics(prefix, truth, names=("C_true", "W_true")):
+    """The true values, logged at every logged step: a flat line beside each estimate.
 
-
-def _truth_as_estimates(prefix, truth):
-    """The true values under the estimates' own tags, for a run drawn beside the estimates."""
+    ``names``: the tags of ``C`` and ``W``; ``("C_hat", "W_hat")`` puts them under the
+    estimates' own tags, for a run drawn beside the estimates.
+    """
     out = {}
-    if "C" in truth:
-        out.update(_entries(f"{prefix}C_hat", truth["C"].tolist()))
-    if "W" in truth:
-        out.update(_entries(f"{prefix}W_hat", truth["W"].tolist()))
+    for key, name in zip(("C", "W"), names):
+        if key in truth:
+            out.update(_entries(f"{prefix}{name}", truth[key].tolist()))
     return out
 
 

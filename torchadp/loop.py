@@ -14,7 +14,7 @@ import torch
 
 from . import _threads
 from . import _validation as check
-from .charts import _charts, _metrics, _truth_as_estimates, _truth_metrics
+from .charts import _charts, _metrics, _truth_metrics
 from .checkpoint import save_atomic
 from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
@@ -568,7 +568,7 @@ class OnlineLoop:
                 metrics.update(_metrics(b, self.prefixes[b], x[r], self.ref[0][i], u[r],
                                         C_hat[r], W_hat[r], lam["P1"][r], lam["P2"][r]))
                 metrics.update(_truth_metrics(self.prefixes[b], self.truth))
-                truths.update(_truth_as_estimates(self.prefixes[b], self.truth))
+                truths.update(_truth_metrics(self.prefixes[b], self.truth, ("C_hat", "W_hat")))
             metrics["time_s"] = i * self.dt  # the step axis in seconds
             self.logger.log_metrics(metrics, step=i)
             if truths:  # a second run, drawn in its own colour in the estimates' charts
