@@ -66,7 +66,7 @@ DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
                 checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
                 threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0)
-#: gains a scenario sets unless their flags are given (the paper's scenarios: DEFAULTS)
+#: settings a scenario sets unless their flags are given (the paper's scenarios: DEFAULTS)
 SCENARIO_GAINS = {"probing": {"gamma1": 3000.0, "gamma2": 1.0, "critic_gate": None,
                               "critic_lower": [None, -1.0, 1.2],
                               "critic_upper": [None, 1.0, 3.0]}}
