@@ -69,6 +69,7 @@ import torchadp as ta
 from models import linear, na2014, vl2010
 from torchadp import metrics
 
+from . import na2014 as na2014_experiment
 from ._cli import Parser, optional_figure, remove_new, save_figure
 
 BENCHMARKS = ("vl2010", "linear", "na2014")
@@ -208,12 +209,17 @@ def build(benchmark: str, law: str, settings: dict, T: float, **options):
     return loop, truth
 
 
+def _key(values):
+    """The median of per-run figures, a None (never) counted as inf: how gains are ranked."""
+    return float(np.median([math.inf if v is None else v for v in values]))
+
+
 def _median_worst(values, worst=max):
     """``(median, worst)`` of per-run figures; a None (never) makes the worst None."""
     finite = [v for v in values if v is not None]
     if not finite:
         return None, None
-    median = float(np.median([math.inf if v is None else v for v in values]))
+    median = _key(values)
     return (None if math.isinf(median) else median), (
         None if len(finite) < len(values) else float(worst(finite)))
 
@@ -241,13 +247,8 @@ def per_run(tr: ta.Trajectory, truth: dict, benchmark: str) -> dict:
     critic = {**_times(tr.t, w_err, alive),
               "final": [e if a else None for e, a in zip(w_err[-1].tolist(), alive)]}
     if benchmark == "na2014":
-        W = tr.W_hat[-1]
-        finite = torch.isfinite(W).all(-1) & torch.tensor(alive)
-        J = torch.full((R,), math.inf, dtype=torch.float64)
-        if finite.any():
-            J[finite] = na2014.policy_cost(W[finite])[0]
-        critic["regret"] = [float((j - na2014.J_BEST) / na2014.J_BEST) if math.isfinite(j)
-                            else None for j in J.tolist()]
+        regret = na2014_experiment.critic_cost(tr.W_hat[-1])["critic_regret"]
+        critic["regret"] = [r if a else None for r, a in zip(regret, alive)]
         del critic["t_5pct_s"], critic["t_1pct_s"]  # the law's fixed point is not W_best
     figures["critic"] = critic
     e = tr.x - tr.xd
@@ -256,11 +257,6 @@ def per_run(tr: ta.Trajectory, truth: dict, benchmark: str) -> dict:
     figures["c_err_curve"] = (None if truth["C"] is None else c_err)
     figures["w_err_curve"] = w_err
     return figures
-
-
-def _key(values):
-    """Sort key of a gain's runs: median (never = inf), then its final error's median."""
-    return float(np.median([math.inf if v is None else v for v in values]))
 
 
 def choose(figures: dict, truth: dict, benchmark: str) -> dict:

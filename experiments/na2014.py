@@ -328,7 +328,7 @@ SUMMARY_KEYS = ("C_hat", "W_hat", "c_err_final", "c_settle_s", "e_rms_last_5s",
                 "critic_regret", "critic_admissible")
 
 
-def _critic_cost(W_hat: torch.Tensor) -> dict:
+def critic_cost(W_hat: torch.Tensor) -> dict:
     """``J(W_hat)``, the regret ``(J(W_hat) - J_best) / J_best`` and admissibility, per run.
 
     ``J`` is ``models.na2014.policy_cost`` (in float64); a run whose weights are
@@ -368,7 +368,7 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
             "lambda_min_P1_min_after_0_5s": _finite_or_none(
                 metrics.min_after(t, tr.excitation_identifier, 0.5).tolist()),
             "lambda_min_P2_final": tr.excitation_critic[-1].tolist(),
-            **_critic_cost(tr.W_hat[-1]),
+            **critic_cost(tr.W_hat[-1]),
         }
     if tr.C_hat.shape[1] == 1:
         per_run = {key: value[0] for key, value in per_run.items()}
@@ -434,20 +434,14 @@ def policy_cost_curve(tr: ta.Trajectory, dt: float, every_s: float = 0.5) -> dic
     """``J(W_hat(t))`` and the regret of run 0 every ``every_s`` s (None: not admissible).
 
     Returns lists ``t``, ``step`` (the loop's sample index, ``dt`` its step),
-    ``J`` and ``regret``.
+    ``J`` and ``regret`` (:func:`critic_cost` of the recorded weights).
     """
     stride = max(1, round(every_s / float(tr.t[1] - tr.t[0]))) if len(tr.t) > 1 else 1
     idx = list(range(0, len(tr.t), stride))
-    W = tr.W_hat[idx, 0].detach().to(device="cpu", dtype=torch.float64)
-    finite = torch.isfinite(W).all(-1)
-    J = torch.full((len(idx),), math.inf, dtype=torch.float64)
-    if finite.any():
-        J[finite] = model.policy_cost(W[finite])[0]
+    cost = critic_cost(tr.W_hat[idx, 0])
     t = tr.t[idx].tolist()
-    return {"t": t, "step": [round(v / dt) for v in t],
-            "J": [j if math.isfinite(j) else None for j in J.tolist()],
-            "regret": [(j - model.J_BEST) / model.J_BEST if math.isfinite(j) else None
-                       for j in J.tolist()]}
+    return {"t": t, "step": [round(v / dt) for v in t], "J": cost["J_W_hat"],
+            "regret": cost["critic_regret"]}
 
 
 def figures(tr: ta.Trajectory, out: Path, cost: dict | None = None) -> list[Path]:

@@ -33,7 +33,7 @@ def test_hjb_residual_of_the_papers_weights_is_not_zero():
 
 
 def test_summary_reports_the_critic_regret_per_run():
-    cost = experiment._critic_cost(torch.tensor([na2014.W_BEST, [1.0, 1.0, 1.0],
+    cost = experiment.critic_cost(torch.tensor([na2014.W_BEST, [1.0, 1.0, 1.0],
                                                  [float("nan")] * 3]))
     assert abs(cost["critic_regret"][0]) < 1e-6
     assert abs(cost["critic_regret"][1] - (na2014.J_W0 / na2014.J_BEST - 1)) < 1e-6

@@ -331,6 +331,13 @@ class OnlineLoop:
                         f"{getattr(out, 'dtype', '')}")
         self.log_runs = [b for b in log_runs if b < B]
         self.prefixes = {b: (f"run{b}/" if B > 1 else "") for b in self.log_runs}
+        # the truths' tags do not change: formed once, logged at every logged step (as their
+        # own tags here, and under the estimates' tags for the logger's run beside this one)
+        self._truth_tags, self._truth_beside = {}, {}
+        for b in self.log_runs:
+            self._truth_tags.update(_truth_metrics(self.prefixes[b], self.truth))
+            self._truth_beside.update(_truth_metrics(self.prefixes[b], self.truth,
+                                                     ("C_hat", "W_hat")))
         K = N // record_every + 1
         p, l = ident.p, critic.l
         new = self.x.new_empty
@@ -563,16 +570,14 @@ class OnlineLoop:
         for r, i in enumerate(steps):
             if i % self.log_every:
                 continue
-            metrics, truths = {}, {}
+            metrics = dict(self._truth_tags)
             for b in self.log_runs:
                 metrics.update(_metrics(b, self.prefixes[b], x[r], self.ref[0][i], u[r],
                                         C_hat[r], W_hat[r], lam["P1"][r], lam["P2"][r]))
-                metrics.update(_truth_metrics(self.prefixes[b], self.truth))
-                truths.update(_truth_metrics(self.prefixes[b], self.truth, ("C_hat", "W_hat")))
             metrics["time_s"] = i * self.dt  # the step axis in seconds
             self.logger.log_metrics(metrics, step=i)
-            if truths:  # a second run, drawn in its own colour in the estimates' charts
-                self.logger.beside("truth").log_metrics(truths, step=i)
+            if self._truth_beside:  # drawn in its own colour in the estimates' charts
+                self.logger.beside("truth").log_metrics(self._truth_beside, step=i)
 
     def _book_current(self, i):
         """:meth:`_book` of the current sample ``i`` (the eager loop)."""
