@@ -136,3 +136,38 @@ def test_compiled_probing_matches_eager():
     torch.testing.assert_close(compiled.u, eager.u, rtol=0, atol=1e-10)
     plain = experiment.build(settings, compile=False).run()
     assert (eager.u - plain.u).abs().max() > 0.1  # the probing reached the plant
+
+
+def test_packing_round_trips_every_tensor_exactly():
+    from torchadp.step import Packing
+
+    g = torch.Generator().manual_seed(0)
+    B = 3
+    state = {"x": torch.randn(B, 2, generator=g, dtype=torch.float64),
+             "C_hat": torch.randn(B, 3, 2, generator=g, dtype=torch.float64),
+             "learning": torch.tensor([True, False, True])}
+    packing = Packing(state, lead=1)
+    flat = packing.pack(state, torch.float64)
+    assert flat.shape == (2 + 6 + 1, B) and packing.width == 9
+    assert torch.equal(flat[:2], state["x"].T)  # batch last: each entry contiguous over runs
+    back = packing.unpack(flat)
+    for key, value in state.items():
+        assert back[key].dtype == value.dtype and torch.equal(back[key], value), key
+    # a time table: (K, B, .) packs to (K, width, B) and unpacks sample by sample
+    table = {"ref": torch.randn(5, B, 2, generator=g, dtype=torch.float64),
+             "noise": torch.randn(5, B, 1, generator=g, dtype=torch.float64)}
+    inputs = Packing(table, lead=2)
+    flat = inputs.pack(table, torch.float64)
+    assert flat.shape == (5, 3, B)
+    assert torch.equal(inputs.unpack(flat[4])["ref"], table["ref"][4])
+
+
+def test_whole_chunks_are_chosen_where_they_fit_the_run():
+    from torchadp.loop import _chunk_steps
+
+    loop = experiment.build(_settings(T=20.0, batch=256), compile=True)
+    assert loop._chunk_steps == 400  # at most 480 by memory; 20000 = 50 x 400
+    ident, critic = loop.controller.identifier, loop.controller.critic
+    # no divisor of the run in [steps / 2, steps]: the largest chunk, the last part-filled
+    assert _chunk_steps(None, 256, ident, critic, 10, 0, 20030) == 480
+    assert _chunk_steps(None, 256, ident, critic, 10, 300, 20000) == 300  # checkpoints first

@@ -110,7 +110,7 @@ def _wants_compile(compile, steps, p, l, input_gain=None) -> bool:
     return compile is True or (compile == "auto" and small and steps >= COMPILE_MIN_STEPS)
 
 
-def _chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps) -> int:
+def _chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps, N) -> int:
     if chunk_steps is not None:
         if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
             raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
@@ -122,8 +122,12 @@ def _chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps) 
     if checkpoint_steps:  # whole chunks between checkpoints: the faster, unmasked graph
         fits = [k for k in range(steps, 0, -1)
                 if checkpoint_steps % k == 0 and k % record_every == 0]
-        steps = fits[0] if fits else steps
-    return steps
+        if fits:
+            return fits[0]
+    # and over the run, where a chunk not much shorter does it: one that ends early
+    # needs a second graph, so a second compile
+    fits = [k for k in range(steps, steps // 2, -1) if N % k == 0 and k % record_every == 0]
+    return fits[0] if fits else steps
 
 
 def _rows(table, idx):
@@ -374,7 +378,7 @@ class OnlineLoop:
         self._chunk_steps = self._chunk = self._part_chunk = self._chunk_step = None
         if _wants_compile(compile, N, ident.p, critic.l, ident.input_gain):
             self._chunk_steps = _chunk_steps(chunk_steps, B, ident, critic, record_every,
-                                             self.checkpoint_steps)
+                                             self.checkpoint_steps, N)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
             self._chunk = compiled_chunk(self._chunk_step, device)

@@ -20,10 +20,12 @@ eager step stays the reference, and the tests hold the two together.
 from __future__ import annotations
 
 import functools
+import math
 import types
 
 import torch
 
+from ._inductor import stack_allocation_options
 from .optim.base import regression_sample
 
 
@@ -149,32 +151,66 @@ class OnlineStep:
 #: scan's body is a subgraph of the cached graph, so its key covers the body).
 #: Raising the ``realize_*`` thresholds (fewer, larger kernels) gained 5% at one
 #: run and cost 1.8x at 256 runs (values recomputed inside the fused kernels).
-INDUCTOR_OPTIONS = {"cpp_wrapper": True,
+#: Vectorising runs along a tensor's last dimension, here 1 to 5 numbers (a
+#: state's or a matrix's), so SIMD code is mostly masked tails: scalar code
+#: ran 1.2 to 1.5 times faster at 1 to 1024 runs.
+INDUCTOR_OPTIONS = {"cpp_wrapper": True, "cpp.vec_isa_ok": False,
                     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan":
-                                                          "torchadp-3"}}
+                                                          "torchadp-5"}}
 
 
-def _chunk(step: OnlineStep, masked: bool, state: dict, inputs: dict):
-    from torch._higher_order_ops.scan import scan
+class Packing:
+    """Where each tensor of a dict lies in one flat ``(..., width, B)`` tensor.
 
-    def body(carry, xs):
-        new, out = step(carry, xs["ref"], xs["feedforward"], xs["noise"], xs["probe"])
-        if masked:  # samples past the end of the run leave the state as it is
-            new = {k: torch.where(xs["active"], v, carry[k]) for k, v in new.items()}
+    A compiled loop body pays for each tensor it takes in and hands on (a
+    tensor handle per sample): the chunk carries the online state, reads the
+    inputs and writes the records as one flat tensor each. The batch
+    dimension comes last, so a piece is contiguous along it (at 1024 runs
+    a state batch-first ran about 20% slower). ``tensors`` gives each key's
+    shape after ``lead`` leading dimensions (the batch dimension the last of
+    them); a key's entries take the flat tensor's dtype and come back in their
+    own (a mask as 0 and 1).
+    """
+
+    def __init__(self, tensors: dict, lead: int):
+        self.lead, self.slices, start = lead, {}, 0
+        for key, value in tensors.items():
+            shape = tuple(value.shape[lead:])
+            width = math.prod(shape)
+            self.slices[key] = (start, width, shape, value.dtype)
+            start += width
+        self.width = start
+
+    def pack(self, tensors: dict, dtype: torch.dtype) -> torch.Tensor:
+        """``(*lead[:-1], width, B)``: the tensors flattened, one above the other."""
+        return torch.cat([tensors[k].reshape(*tensors[k].shape[:self.lead], -1).movedim(-1, -2)
+                          .to(dtype) for k in self.slices], dim=-2)
+
+    def unpack(self, flat: torch.Tensor) -> dict:
+        """The tensors of ``flat (..., width, B)``, views where the dtype is the flat one's."""
+        lead = (*flat.shape[:-2], flat.shape[-1])
+        return {k: flat.narrow(-2, start, width).movedim(-2, -1).reshape(*lead, *shape).to(dtype)
+                for k, (start, width, shape, dtype) in self.slices.items()}
+
+
+def _flat_inputs(inputs: dict) -> dict:
+    """The chunk's inputs as one ``(K, B or 1, width)`` tensor per name."""
+    flat = {}
+    for name, value in inputs.items():
+        if isinstance(value, tuple):
+            flat.update({f"{name}.{i}": v for i, v in enumerate(value)})
         else:
-            new = {k: v.clone() for k, v in new.items()}
-        record = {"x": new["x"], "u": new["u"], "C_hat": new["C_hat"], "W_hat": new["W_hat"],
-                  **step.excitation_matrices(new)}
-        for key in ("learning", "bad"):
-            if out[key] is not None:
-                record[key] = out[key]
-        # a graph's outputs may not alias one another or the inputs: all are copies
-        return new, {k: v.clone() for k, v in record.items()}
-
-    return scan(body, state, inputs)
+            flat[name] = value.reshape(value.shape[0], 1, 1) if value.dim() == 1 else value
+    return flat
 
 
-def compiled_chunk(step: OnlineStep, device: torch.device, masked: bool = False):
+def _body_inputs(flat: dict) -> tuple:
+    """``(ref, feedforward, noise, probe, active)`` of one sample from :func:`_flat_inputs`'s form."""
+    tables = tuple(tuple(flat[f"{name}.{i}"] for i in range(3)) for name in ("ref", "feedforward"))
+    return (*tables, flat["noise"], flat["probe"], flat.get("active"))
+
+
+class CompiledChunk:
     """``chunk(state, inputs) -> (state, records)`` over the leading dimension of ``inputs``.
 
     ``inputs`` holds ``ref``, ``feedforward`` (tuples of ``(K, B, .)``),
@@ -184,17 +220,80 @@ def compiled_chunk(step: OnlineStep, device: torch.device, masked: bool = False)
     used for whole chunks, saves that selection). ``records`` holds, per sample,
     ``x``, ``u``, ``C_hat``, ``W_hat``, ``P1``/``P2``
     (for the laws there are), ``learning`` (gated critic) and ``bad``.
-    Compiled once per loop; inductor's on-disk cache makes a later process
-    with the same shapes and settings skip the C++ build.
+
+    The ``K`` samples run inside one graph (``torch._higher_order_ops.scan``),
+    compiled at the first call; the state, the inputs (per width of the batch
+    dimension: shared by all runs or not) and the records each travel as one
+    flat tensor (:class:`Packing`), and on CPU the body's small temporaries
+    live on the C++ stack (:mod:`torchadp._inductor`): at one run that took
+    a sample of the paper's example from 35 to 5 us. Inductor's on-disk cache
+    makes a later process with the same shapes and settings skip the C++ build.
     """
-    options = INDUCTOR_OPTIONS if device.type == "cpu" else {}
 
-    def chunk(state, inputs):
-        return _chunk(step, masked, state, inputs)
+    def __init__(self, step: OnlineStep, device: torch.device, masked: bool = False):
+        self.step, self.masked = step, masked
+        self.options = INDUCTOR_OPTIONS if device.type == "cpu" else {}
+        if device.type == "cpu":
+            self.options = {**self.options, **stack_allocation_options()}
+        self._compiled = self._layouts = None
 
-    # dynamo keeps compiled graphs per code object: a fresh copy of the code per loop
-    # keeps many loops in one process under its recompile limit, and lets a loop's
-    # graph go with the loop
-    fresh = types.FunctionType(chunk.__code__.replace(), chunk.__globals__, "chunk", None,
-                               chunk.__closure__)
-    return torch.compile(fresh, fullgraph=True, dynamic=False, options=options)
+    def __call__(self, state: dict, inputs: dict):
+        flat_inputs = _flat_inputs(inputs)
+        groups = {}  # one flat tensor per width of the batch dimension
+        for key, value in flat_inputs.items():
+            groups.setdefault(value.shape[1], {})[key] = value
+        layouts = (Packing(state, 1), tuple(Packing(g, 2) for g in groups.values()),
+                   self._record_packing(state))
+        shapes = (layouts[0].slices, tuple(p.slices for p in layouts[1]), layouts[2].slices)
+        if self._compiled is None or shapes != self._layouts:
+            self._compiled, self._layouts = self._compile(*layouts), shapes
+        dtype = state["x"].dtype
+        flat_state, records = self._compiled(
+            layouts[0].pack(state, dtype),
+            tuple(p.pack(g, dtype) for p, g in zip(layouts[1], groups.values())))
+        return layouts[0].unpack(flat_state), layouts[2].unpack(records)
+
+    def _record_packing(self, state: dict) -> Packing:
+        step, B = self.step, state["x"].shape[0]
+        record = {k: state[k] for k in ("x", "u", "C_hat", "W_hat")}
+        record.update(step.excitation_matrices(state))
+        flag = torch.zeros(B, dtype=torch.bool, device=state["x"].device)
+        if step.critic_law is not None and step.critic_gate is not None:
+            record["learning"] = flag
+        if step.bounds is not None:
+            record["bad"] = flag
+        return Packing(record, 1)
+
+    def _compile(self, state_packing, input_packings, record_packing):
+        step, masked = self.step, self.masked
+
+        def chunk(flat_state, flat_inputs):
+            from torch._higher_order_ops.scan import scan
+
+            def body(carry, xs):
+                sample = {}
+                for packing, x in zip(input_packings, xs):
+                    sample.update(packing.unpack(x))
+                ref, feedforward, noise, probe, active = _body_inputs(sample)
+                new, out = step(state_packing.unpack(carry), ref, feedforward, noise, probe)
+                flat = state_packing.pack(new, carry.dtype)
+                if masked:  # samples past the end of the run leave the state as it is
+                    flat = torch.where(active.reshape(1, 1), flat, carry)
+                record = {k: new[k] for k in ("x", "u", "C_hat", "W_hat")}
+                record.update(step.excitation_matrices(new))
+                record.update({k: out[k] for k in ("learning", "bad") if out[k] is not None})
+                return flat, record_packing.pack(record, carry.dtype)
+
+            return scan(body, flat_state, flat_inputs)
+
+        # dynamo keeps compiled graphs per code object: a fresh copy of the code per chunk
+        # keeps many loops in one process under its recompile limit, and lets a loop's
+        # graph go with the loop
+        fresh = types.FunctionType(chunk.__code__.replace(), chunk.__globals__, "chunk", None,
+                                   chunk.__closure__)
+        return torch.compile(fresh, fullgraph=True, dynamic=False, options=self.options)
+
+
+def compiled_chunk(step: OnlineStep, device: torch.device, masked: bool = False):
+    """The :class:`CompiledChunk` of ``step`` (compiled at its first call)."""
+    return CompiledChunk(step, device, masked)

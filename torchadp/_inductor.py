@@ -1,0 +1,101 @@
+"""A compiled chunk's small temporaries on the C++ stack.
+
+In a chunk compiled by inductor with its C++ wrapper, every intermediate
+tensor of the loop body is a heap tensor made and freed at each sample. At one
+run that is most of the cost: in the paper's example 30 of 35 us a sample went
+to ``malloc`` and ``free`` (measured with ``perf``), 1 us to the arithmetic.
+Inductor can allocate small temporaries as arrays on the stack
+(``aot_inductor.allow_stack_allocation``, the "array-ref" C++ wrapper), a path
+built for AOTInductor. Two things keep it from a ``scan`` compiled
+just in time: the CPU C++ wrapper is chosen once per process, when inductor
+registers its backends, and the loop's code hands a stack array on as the next
+carry, which does not compile. :func:`stack_allocation_options` registers a CPU
+C++ wrapper that takes the array-ref path when that option is set and copies a
+stack-allocated carry to the heap, and returns the option; every other compile
+keeps torch's own wrapper. Where this torch lacks the pieces it returns ``{}``
+and the chunk compiles as before.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+OPTION = "aot_inductor.allow_stack_allocation"
+
+
+@functools.cache
+def stack_allocation_options() -> dict:
+    """Inductor options for a chunk with stack-allocated temporaries, or ``{}`` if unsupported."""
+    try:
+        from torch._inductor import config, ir
+        from torch._inductor.codegen import common
+        from torch._inductor.codegen import cpp_wrapper_cpu_array_ref as array_ref
+        from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
+        from torch._inductor.codegen.wrapper import AllocateLine, PythonWrapperCodegen
+    except ImportError:
+        return {}
+    if not (hasattr(config.aot_inductor, "allow_stack_allocation")
+            and hasattr(common, "device_codegens")
+            and hasattr(array_ref, "MAX_STACK_ALLOCATION_SIZE")
+            and all(hasattr(CppWrapperCpuArrayRef, name) for name in (
+                "codegen_subgraph_suffix", "memory_plan_reuse",
+                "static_shape_for_buffer_or_none"))):
+        return {}
+
+    class StackCarryWrapper(CppWrapperCpuArrayRef):
+        """The array-ref wrapper, with a loop's stack-allocated carry copied to the heap."""
+
+        @staticmethod
+        def create(*args, **kwargs):
+            return StackCarryWrapper()
+
+        def memory_plan_reuse(self):
+            # the array-ref wrapper's own planning keeps one peak estimate across the loop's
+            # subgraphs and fails on some bodies (an index out of range at two threads):
+            # plan as torch's other wrappers do, then size the stack as it does
+            PythonWrapperCodegen.memory_plan_reuse(self)
+            total = 0
+            for line in self.lines:
+                if isinstance(line, AllocateLine) and line.node.get_device().type == "cpu":
+                    shape = self.static_shape_for_buffer_or_none(line.node)
+                    total += math.prod(shape) if shape is not None else 0
+            self.allow_stack_allocation = (self.allow_stack_allocation is not False
+                                           and config.aot_inductor.allow_stack_allocation
+                                           and total <= array_ref.MAX_STACK_ALLOCATION_SIZE)
+
+        def codegen_subgraph_suffix(self, subgraph, outer_inputs, outer_outputs):
+            # which buffers go on the stack is settled after this line is written,
+            # so the C++ picks the copy or the move by the buffer's type
+            for inner, outer in zip(subgraph.graph.graph_outputs, outer_outputs):
+                src = inner.codegen_reference()
+                if isinstance(inner, ir.ShapeAsConstantBuffer):
+                    self.writeline(f"{outer} = {src};")
+                    continue
+                self.writeline(f"{outer}.reset();")
+                self.writeline(
+                    "[&](auto&& t) { if constexpr (::torch::aot_inductor::is_arrayref_tensor_type_v"
+                    f"<std::decay_t<decltype(t)>>) {{ {outer} = t.expensiveCopyToTensor(); }} "
+                    f"else {{ {outer} = std::move(t); }} }}({src});")
+
+    class CpuWrapper:
+        """Torch's CPU C++ wrapper, or the one above when the option is set."""
+
+        def __init__(self, default):
+            self.default = default
+
+        def create(self, *args, **kwargs):
+            cls = StackCarryWrapper if config.aot_inductor.allow_stack_allocation else self.default
+            return cls.create(*args, **kwargs)
+
+        def __getattr__(self, name):  # class attributes inductor reads (supports_caching)
+            return getattr(self.default, name)
+
+    common.init_backend_registration()
+    entry = common.device_codegens.get("cpu")
+    if entry is None or entry.cpp_wrapper_codegen is None:
+        return {}
+    common.device_codegens["cpu"] = dataclasses.replace(
+        entry, cpp_wrapper_codegen=CpuWrapper(entry.cpp_wrapper_codegen))
+    return {OPTION: True}
