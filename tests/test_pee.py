@@ -9,7 +9,7 @@ import scipy.linalg
 import torch
 
 from torchadp.discretize import foh_coefficients
-from torchadp.optim import ParameterEstimationError, law_step
+from torchadp.optim import ParameterEstimationError, RecursiveLeastSquares, law_step
 
 THETA = torch.tensor([[[2.0, -1.0], [0.5, 3.0], [-1.5, 0.25]]], dtype=torch.float64)  # (1, 3, 2)
 
@@ -309,9 +309,51 @@ def test_krylov_law_step_is_stable_for_stiff_gains():
         assert (new - truth).norm() < (theta - truth).norm()
 
 
+@pytest.mark.parametrize("krylov_dim", [2, 10])
+def test_krylov_law_step_leaves_the_least_squares_estimate_where_it_is(krylov_dim):
+    """The step acts on the residual b - S z: at P theta = Q it is zero at any Krylov size,
+    so a small space changes the way to the estimate, never the estimate."""
+    P, _, _ = _large_problem(q=1)
+    truth = torch.randn(3, 40, 1, generator=torch.Generator().manual_seed(5))
+    new = law_step(truth, P, P @ truth, 1000.0, 1e-3, krylov_dim=krylov_dim)
+    torch.testing.assert_close(new, truth, rtol=0, atol=1e-12)
+
+
 def test_krylov_dim_is_chosen_by_size_and_checked():
-    small, large = torch.zeros(1, 64), torch.zeros(1, 65)
+    from torchadp.optim.pee import KRYLOV_ABOVE, KRYLOV_DIM
+
+    small, large = torch.zeros(1, KRYLOV_ABOVE), torch.zeros(1, KRYLOV_ABOVE + 1)
     assert ParameterEstimationError([small], gain=1.0).param_groups[0]["krylov_dim"] is None
-    assert ParameterEstimationError([large], gain=1.0).param_groups[0]["krylov_dim"] == 16
+    assert (ParameterEstimationError([large], gain=1.0).param_groups[0]["krylov_dim"]
+            == KRYLOV_DIM)
     with pytest.raises(ValueError, match="krylov_dim"):
         ParameterEstimationError([large], gain=1.0, krylov_dim=0)
+
+
+@pytest.mark.parametrize("krylov_dim", [None, 12])
+def test_prediction_is_the_steps_estimate_without_the_filters(krylov_dim):
+    """Dense: the interval function's estimate exactly; Krylov (a space of at most
+    ``PREDICTOR_KRYLOV_DIM``, the filters not formed): its move within 1e-4 of the step's
+    on a fully excited p = 40 (measured 2.6e-5)."""
+    from torchadp.optim.pee import PREDICTOR_KRYLOV_DIM
+
+    g = torch.Generator().manual_seed(3)
+    W = torch.randn(3, 40, generator=g)
+    law = ParameterEstimationError([W], gain=1000.0, krylov_dim=krylov_dim)
+    P, _, _ = _large_problem(q=1)
+    state = {"PQ": torch.cat([P, torch.randn(3, 40, 1, generator=g)], -1),
+             "sample": torch.randn(3, 41, generator=g)}
+    sample = torch.randn(3, 41, generator=g)
+    stepped = law.interval_function(1e-3)(state, sample, W)[1]
+    predicted = law.prediction_function(1e-3)(state, sample, W)
+    if krylov_dim is None:
+        assert torch.equal(predicted, stepped)
+    else:
+        assert PREDICTOR_KRYLOV_DIM < krylov_dim
+        assert 0 < (predicted - stepped).norm() < 1e-4 * (stepped - W).norm()
+    assert (stepped - W).abs().max() > 1e-3
+    # a law without its own prediction predicts its step's estimate
+    base = RecursiveLeastSquares([W.clone()], gain=10.0)
+    rstate = base.initial_state(state["sample"])
+    assert torch.equal(base.prediction_function(1e-3)(rstate, sample, W),
+                       base.interval_function(1e-3)(rstate, sample, W)[1])

@@ -19,7 +19,6 @@ eager step stays the reference, and the tests hold the two together.
 
 from __future__ import annotations
 
-import functools
 import math
 import types
 
@@ -71,6 +70,8 @@ class OnlineStep:
         self._laws = {name: None if law is None else law.interval_function(dt, unrolled)
                       for name, law in (("identifier_law", identifier_law),
                                         ("critic_law", critic_law))}
+        self._predict = None if critic_law is None else critic_law.prediction_function(dt,
+                                                                                      unrolled)
 
     def __call__(self, state: dict, ref, feedforward, noise=None, probe=None):
         """``(state, out)`` one sample later.
@@ -107,14 +108,15 @@ class OnlineStep:
                 PQ1 = new["identifier_law.PQ"]
                 learning = update = self.identifier_law.error_bound_below_of(
                     self.critic_gate, PQ1[..., :p], PQ1[..., p:], C_hat, unrolled=self.unrolled)
-            law = functools.partial(self._laws["critic_law"], self.law_state(state, "critic_law"))
+            law_state = self.law_state(state, "critic_law")
             # Xi, Theta depend on W_hat through ue: a sample taken with the previous weights
             # lags the law by a step, an O(dt Gamma2) error. Predict W at t_i, then take the
             # sample at t_i with it and step again (the corrector).
-            W_next = law(regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)[1]
+            W_next = self._predict(law_state, regression_sample(cs.xi, cs.target.unsqueeze(-1)),
+                                   W_hat, update)
             cs = ctrl.with_weights(cs, W_next, hold=dt)
-            law_state, W_hat = law(regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat,
-                                   update)
+            law_state, W_hat = self._laws["critic_law"](
+                law_state, regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)
             if learning is not None:  # data seen through a wrong model must not stay in the law
                 law_state = self.critic_law.restart_state(law_state, ~learning)
             new.update({f"critic_law.{k}": v for k, v in law_state.items()})

@@ -109,6 +109,18 @@ class AdaptiveLaw(Optimizer):
         """
         return self._interval(float(dt), unrolled)
 
+    def prediction_function(self, dt: float, unrolled: bool = False):
+        """``g(state, sample, theta, update=True) -> theta``: the estimate alone one interval on.
+
+        The online loop's predictor: the critic's sample at the new time is
+        taken with the weights there, predicted by ``g``, before the step
+        proper (:class:`~torchadp.step.OnlineStep`). By default the estimate of
+        :meth:`interval_function`; a law may predict more cheaply, leaving out
+        state the prediction does not need.
+        """
+        f = self.interval_function(dt, unrolled)
+        return lambda state, sample, theta, update=True: f(state, sample, theta, update)[1]
+
     def _state(self):
         return self.state[self.estimate]
 

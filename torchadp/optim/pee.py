@@ -36,7 +36,9 @@ def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False):
     U, V = _rank_two(sample0, sample1, c0, c1, PQ.shape[1])
     if unrolled:
         return PQ * decay + (U.unsqueeze(-1) * V.unsqueeze(-3)).sum(-2)
-    return torch.baddbmm(PQ, U, V, beta=decay)
+    # into a new tensor (the state stays pure): baddbmm's own copy of PQ ran at a third
+    # of this speed at l = 528
+    return (PQ * decay).baddbmm_(U, V)
 
 
 def solve_unrolled(D, r):
@@ -89,24 +91,35 @@ def krylov_step(matvec, r, h, dim):
     exhausted) it is the dense step up to rounding.
     """
     tiny = torch.finfo(r.dtype).tiny
+    B, p, q = r.shape
+
+    def columns(x):  # (B, p, q) -> (B q, p, 1): one Krylov space per column of r
+        return x.mT.reshape(B * q, p, 1)
+
     beta0 = r.norm(dim=1, keepdim=True)  # (B, 1, q)
-    V = [r / beta0.clamp_min(tiny)]
+    v = r / beta0.clamp_min(tiny)
+    basis = columns(v).mT  # the basis as rows, (B q, j + 1, p)
     alphas, betas = [], []
     scale = None
     for j in range(dim):
-        w = matvec(V[j])
-        a = (w * V[j]).sum(1, keepdim=True)
-        alphas.append(a)
+        w = matvec(v)
         if j == dim - 1:
+            alphas.append((w * v).sum(1, keepdim=True))
             break
-        basis = torch.stack(V)  # (j + 1, B, p, q): full reorthogonalisation, twice
-        for _ in range(2):
-            w = w - (basis * (basis * w).sum(2, keepdim=True)).sum(0)
+        # full reorthogonalisation, twice; the first pass's last coefficient is v_j^T w
+        w_c = columns(w)
+        coefficients = torch.bmm(basis, w_c)
+        a = coefficients[:, -1].reshape(B, 1, q)
+        alphas.append(a)
+        w_c = torch.baddbmm(w_c, basis.mT, coefficients, alpha=-1)
+        w_c = torch.baddbmm(w_c, basis.mT, torch.bmm(basis, w_c), alpha=-1)
+        w = w_c.reshape(B, q, p).mT
         b = w.norm(dim=1, keepdim=True)
         scale = a.abs() if scale is None else torch.maximum(scale, a.abs())
-        ok = b > 1e-10 * scale  # the space is exhausted: no more directions
-        betas.append(torch.where(ok, b, torch.zeros_like(b)))
-        V.append(torch.where(ok, w / b.clamp_min(tiny), torch.zeros_like(w)))
+        ok = (b > 1e-10 * scale).to(b.dtype)  # 0: the space is exhausted, no more directions
+        betas.append(b * ok)
+        v = w * (ok / b.clamp_min(tiny))
+        basis = torch.cat([basis, columns(v).mT], dim=1)
     k = len(alphas)
     T = torch.diag_embed(torch.cat(alphas, 1).mT)  # (B, q, k, k)
     if k > 1:
@@ -116,9 +129,9 @@ def krylov_step(matvec, r, h, dim):
     eye = torch.eye(k, dtype=r.dtype, device=r.device)
     D = eye + hT * (2 / 3) + hT @ hT * (1 / 6)
     e1 = eye[:, :1]
-    y = torch.linalg.solve_ex(D, e1 + hT[..., :1] * (1 / 6))[0][..., 0]  # (B, q, k)
-    y = y * beta0.mT  # (B, q, k)
-    return h * torch.einsum("kbpq,bqk->bpq", torch.stack(V), y)
+    y = torch.linalg.solve_ex(D, e1 + hT[..., :1] * (1 / 6))[0]  # (B, q, k, 1)
+    y = (y * beta0.mT.unsqueeze(-1)).reshape(B * q, k, 1)
+    return h * torch.bmm(basis[:, :k].mT, y).reshape(B, q, p).mT  # (B, p, q)
 
 
 def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None):
@@ -343,6 +356,15 @@ class ParameterEstimationError(AdaptiveLaw):
                                  upper=_as(group["upper"], theta),
                                  unrolled=unrolled, krylov_dim=group.get("krylov_dim"))
 
+    def prediction_function(self, dt, unrolled=False):
+        """The estimate one interval on, from the step's own equations.
+
+        With the Krylov step it skips the filters (the step never forms them)
+        and works in a space of at most :data:`PREDICTOR_KRYLOV_DIM`.
+        """
+        f = self._interval(float(dt), unrolled)
+        return functools.partial(f.func, *f.args, **{**f.keywords, "predict": True})
+
     def restart_state(self, state, runs):
         """``P``, ``Q`` of the runs in ``runs`` back to zero: (5)/(34) start afresh."""
         # a new tensor: a reference to the old state stays valid
@@ -402,23 +424,34 @@ class ParameterEstimationError(AdaptiveLaw):
 
 
 #: with krylov_dim='auto', estimates with more rows than this take the Krylov step
-KRYLOV_ABOVE = 64
-#: and its Krylov space has this size
-KRYLOV_DIM = 16
+#: (measured on this project's CPU, one run: the dense step was faster at 136 rows,
+#: 660 against 520 samples a second, the Krylov step at 210, 480 against 380)
+KRYLOV_ABOVE = 160
+#: and its Krylov space has this size (at 528 rows, 10 and 16 both agree with the
+#: dense law to 4e-10 over 1.5 s of learning)
+KRYLOV_DIM = 10
+#: the Krylov space of the critic's predictor (at most): 8 agreed as 16 did, 4 to 4e-5
+PREDICTOR_KRYLOV_DIM = 8
 
 
 def _interval(state, sample, theta, update=True, *, coefficients, gain, dt, lower, upper,
-              unrolled, krylov_dim=None):
-    """See :meth:`ParameterEstimationError.interval_function`."""
+              unrolled, krylov_dim=None, predict=False):
+    """See :meth:`ParameterEstimationError.interval_function`; ``predict``: the estimate alone
+    (:meth:`ParameterEstimationError.prediction_function`)."""
     decay, c0, c1 = coefficients
     start, sample_before = state["PQ"], state["sample"]
-    PQ = regressor_filter_step(start, sample_before, sample, decay, c0, c1, unrolled)
+    p = start.shape[1]
+    krylov = krylov_dim is not None and krylov_dim < p and not unrolled
+    # the Krylov step never forms the interval's P, Q: a prediction needs no filter step
+    PQ = (None if predict and krylov
+          else regressor_filter_step(start, sample_before, sample, decay, c0, c1, unrolled))
     if not isinstance(update, torch.Tensor) and not update:
-        return {"PQ": PQ, "sample": sample}, theta
-    p = PQ.shape[1]
+        return theta if predict else ({"PQ": PQ, "sample": sample}, theta)
     # P, Q at the middle of the interval (their trapezoidal mean): the law's step is then
     # second order in dt for P, Q that change over it (the end values would give first)
-    if krylov_dim is not None and krylov_dim < p and not unrolled:
+    if krylov:
+        if predict:
+            krylov_dim = min(krylov_dim, PREDICTOR_KRYLOV_DIM)
         # the mean, (1 + decay)/2 P_start + U V / 2, applied without forming it: one
         # pass over P per product, where forming it would be two more
         U, V = _rank_two(sample_before, sample, c0, c1, p)
@@ -437,7 +470,8 @@ def _interval(state, sample, theta, update=True, *, coefficients, gain, dt, lowe
     new = new.view_as(theta)
     if lower is not None or upper is not None:
         new = new.clamp(min=lower, max=upper)
-    return {"PQ": PQ, "sample": sample}, where_update(update, new, theta)
+    new = where_update(update, new, theta)
+    return new if predict else ({"PQ": PQ, "sample": sample}, new)
 
 
 def _as(bound, like):
