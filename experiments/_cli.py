@@ -13,6 +13,11 @@ class Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+def number_or_none(text: str):
+    """A number, or ``None`` for 'none' (no bound, no gate)."""
+    return None if text.lower() == "none" else float(text)
+
+
 def remove_new(out, before) -> None:
     """Remove what this run created under ``out`` (all of it if ``out`` was new)."""
     if out is None or not out.exists():

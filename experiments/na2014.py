@@ -58,7 +58,7 @@ import torchadp as ta
 from models import na2014 as model
 from torchadp import metrics
 
-from ._cli import Parser as _Parser, remove_new as _remove_new
+from ._cli import Parser as _Parser, number_or_none, remove_new as _remove_new
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
                 x0_box=None, critic_lower=None, critic_upper=None,
@@ -104,15 +104,6 @@ LABELS = {"c_err_final": "c_err_final (||C_hat - C||_F)",
           "critic_regret": "critic_regret ((J(W_hat) - J(W_best)) / J(W_best))"}
 
 
-def _entry(text):
-    """A bound's entry: a number, or 'none' (no bound on that weight)."""
-    return None if text.lower() == "none" else float(text)
-
-
-def _gate(text):
-    return None if text.lower() == "none" else float(text)
-
-
 def _threads(text):
     return text if text == "auto" else int(text)
 
@@ -156,14 +147,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d["seed"], help="noise seed (run b: its own draws)")
     p.add_argument("--batch", type=int, default=d["batch"],
                    help="independent runs (noise realisations) at once")
-    p.add_argument("--critic-lower", type=_entry, nargs=3, metavar=("W1", "W2", "W3"),
+    p.add_argument("--critic-lower", type=number_or_none, nargs=3, metavar=("W1", "W2", "W3"),
                    default=SCENARIO_DEFAULT,
                    help="the critic law projects W_hat onto this lower bound ('none': no bound "
                         "on that weight); none, or none -1 1.2 with --scenario probing")
-    p.add_argument("--critic-upper", type=_entry, nargs=3, metavar=("W1", "W2", "W3"),
+    p.add_argument("--critic-upper", type=number_or_none, nargs=3, metavar=("W1", "W2", "W3"),
                    default=SCENARIO_DEFAULT,
                    help="and this upper bound; none, or none 1 3 with --scenario probing")
-    p.add_argument("--critic-gate", type=_gate, default=SCENARIO_DEFAULT,
+    p.add_argument("--critic-gate", type=number_or_none, default=SCENARIO_DEFAULT,
                    help=f"identifier error bound below which the critic learns; 'none': always "
                         f"({d['critic_gate']:g}; none with --scenario probing)")
     p.add_argument("--device", default=d["device"], help="torch device, e.g. cpu or cuda")

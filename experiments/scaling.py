@@ -44,7 +44,7 @@ import torchadp as ta
 from models import converse_hjb, linear
 from torchadp import metrics
 
-from ._cli import Parser, optional_figure, remove_new, save_figure
+from ._cli import Parser, number_or_none, optional_figure, remove_new, save_figure
 
 DEFAULTS = dict(T=60.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=500.0, gamma2=1e3, seed=0, batch=1,
                 probe=1.0, probe_until=0.75, w0_scale=1.0, record_dt=0.1, krylov_dim="auto",
@@ -71,8 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gamma1", type=float, default=d["gamma1"], help="identifier gain (7)")
     p.add_argument("--gamma2", type=float, default=d["gamma2"], help="critic gain (38)")
     p.add_argument("--ell", type=float, default=d["ell"], help="forgetting rate of (5), (34)")
-    p.add_argument("--critic-gate", type=float, default=d["critic_gate"],
-                   help="identifier error bound below which the critic learns")
+    p.add_argument("--critic-gate", type=number_or_none, default=d["critic_gate"],
+                   help="identifier error bound below which the critic learns; 'none': "
+                        "always")
     p.add_argument("--probe", type=float, default=d["probe"],
                    help="probing amplitude of each sinusoid (max(4, n) per input)")
     p.add_argument("--seed", type=int, default=d["seed"], help="plant and probing seed")
@@ -253,7 +254,8 @@ def main(argv=None) -> int:
     rows = []
     try:
         for key in ("T", "dt", "gamma1", "gamma2", "ell", "critic_gate"):
-            ta.positive_float("--" + key.replace("_", "-"), settings[key])
+            if settings[key] is not None:
+                ta.positive_float("--" + key.replace("_", "-"), settings[key])
         for kind, n in rows_to_run:
             if n < (1 if kind == "linear" else 2):
                 raise ValueError(f"--{'n' if kind == 'linear' else 'converse-n'} must be "

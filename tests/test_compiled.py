@@ -171,3 +171,26 @@ def test_whole_chunks_are_chosen_where_they_fit_the_run():
     # no divisor of the run in [steps / 2, steps]: the largest chunk, the last part-filled
     assert _chunk_steps(None, 256, ident, critic, 10, 0, 20030) == 480
     assert _chunk_steps(None, 256, ident, critic, 10, 300, 20000) == 300  # checkpoints first
+
+
+def test_a_chunk_whose_stack_allocation_fails_compiles_without_it(monkeypatch):
+    from torchadp._inductor import OPTION
+    from torchadp.step import CompiledChunk
+
+    compile_ = CompiledChunk._compile
+
+    def failing_with_the_stack(self, *layouts):
+        if OPTION in self.options:
+            def fails(*args):
+                raise RuntimeError("C++ compile error")
+            return fails
+        return compile_(self, *layouts)
+
+    monkeypatch.setattr(CompiledChunk, "_compile", failing_with_the_stack)
+    settings = _settings(T=0.8)
+    compiled = experiment.build(settings, compile=True, chunk_steps=CHUNK)
+    assert OPTION in compiled._chunk.options  # this torch has what the stack needs
+    run = compiled.run()
+    assert OPTION not in compiled._chunk.options
+    eager = experiment.build(settings, compile=False).run()
+    torch.testing.assert_close(run.W_hat, eager.W_hat, rtol=0, atol=1e-10)

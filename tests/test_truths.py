@@ -145,3 +145,6 @@ def test_scaling_experiment_writes_its_rows(tmp_path):
     assert rows[0]["t_w_1e_2_s"] is None and rows[0]["diverged"] is None
     assert scaling.main(["--n", "0", "--out", str(tmp_path / "bad")]) == 2
     assert not (tmp_path / "bad").exists()
+    args = scaling.build_parser().parse_args(["--critic-gate", "none"])
+    assert args.critic_gate is None  # the critic learning from t = 0
+    assert scaling.main(["--critic-gate", "-1", "--out", str(tmp_path / "bad")]) == 2

@@ -20,7 +20,7 @@ from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
 from .optim import AdaptiveLaw, ParameterEstimationError
 from .optim.base import EIGENVALUE_KEYS, eigenvalue_range
-from .step import OnlineStep, compiled_chunk
+from .step import CompiledChunk, OnlineStep
 from .tracking import TrackingController
 
 
@@ -212,18 +212,21 @@ class OnlineLoop:
         second run drawn in its own colour in the estimates' charts).
     compile : bool or 'auto', default False
         ``True``: run the steps in compiled chunks of ``chunk_steps`` samples,
-        each one graph (:func:`torchadp.step.compiled_chunk`), with the
+        each one graph (:class:`torchadp.step.CompiledChunk`), with the
         recording, logging, excitation watch and checkpoints between chunks.
         The fault guard's flags are computed inside the chunk; on a fault the
         chunk is replayed eagerly from its start, so the fault is reported at
-        its exact step (once a run is masked, the loop goes on eagerly). The first chunk compiles (about 15 s on a small CPU the
-        first time; inductor's disk cache serves later processes). Needs
+        its exact step (once a run is masked, the loop goes on eagerly). The
+        first chunk compiles (about 7 s on a small CPU the first time;
+        inductor's disk cache serves later processes). Needs
         ``p``, ``l`` at most :data:`COMPILE_MAX_FEATURES` (the chunk's solves
         are written out) and a constant input matrix ``B``. ``'auto'``: compiled for runs of at least
         :data:`COMPILE_MIN_STEPS` steps where that is possible, else eager.
     chunk_steps : int, optional
         Samples per compiled chunk; default: up to 1000, fewer for large
-        batches, so a chunk's records stay under about 32 MB.
+        batches, so a chunk's records stay under about 32 MB, and where it can
+        (not below half that) a length that divides the checkpoint period or
+        the run, so that no chunk ends early (that takes a second graph).
     guard : FaultGuard or None, default FaultGuard()
         Fault checks every step; None turns them off.
     excitation_watch : ExcitationWatch or None, default ExcitationWatch()
@@ -381,7 +384,7 @@ class OnlineLoop:
                                              self.checkpoint_steps, N)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
-            self._chunk = compiled_chunk(self._chunk_step, device)
+            self._chunk = CompiledChunk(self._chunk_step, device)
         self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
         if not isinstance(progress, bool):
             raise ValueError(f"progress must be True or False, got {progress!r}")
@@ -788,7 +791,7 @@ class OnlineLoop:
             chunk = self._chunk
         else:
             if self._part_chunk is None:
-                self._part_chunk = compiled_chunk(self._chunk_step, self.x.device, masked=True)
+                self._part_chunk = CompiledChunk(self._chunk_step, self.x.device, masked=True)
             chunk = self._part_chunk
         try:
             new, ys = chunk(state, inputs)

@@ -10,10 +10,11 @@ probing), to the state one sample later; the modules (identifier, critic,
 controller, laws) supply the pure functions and the constants, so the eager
 loop and the compiled chunk run the same code.
 
-:func:`compiled_chunk` runs ``K`` samples inside one graph
+:class:`CompiledChunk` runs ``K`` samples inside one graph
 (``torch._higher_order_ops.scan``; inductor's C++ wrapper turns it into a C++
 loop), returning the state after them and, for every sample, what the loop
-records and the fault flags. ``scan`` is a prototype feature of torch: the
+records and the fault flags; the state, inputs and records cross the graph's
+boundary packed into one flat tensor each (:class:`Packing`). ``scan`` is a prototype feature of torch: the
 eager step stays the reference, and the tests hold the two together.
 """
 
@@ -24,7 +25,7 @@ import types
 
 import torch
 
-from ._inductor import stack_allocation_options
+from ._inductor import OPTION, stack_allocation_options
 from .optim.base import regression_sample
 
 
@@ -59,7 +60,10 @@ class OnlineStep:
         run; None: no fault flags.
     unrolled : bool
         Small solves and the gate's definiteness test written out elementwise
-        (for a compiled graph) instead of ``torch.linalg`` calls.
+        (for a compiled graph) instead of ``torch.linalg`` calls. Without it the
+        step may branch on a tensor's value: with the gate closed in every run,
+        the critic law is told not to move ``W_hat`` at all (``update=False``),
+        which skips its step.
     """
 
     def __init__(self, plant, controller, identifier_law, critic_law, dt, critic_gate=None,
@@ -108,6 +112,8 @@ class OnlineStep:
                 PQ1 = new["identifier_law.PQ"]
                 learning = update = self.identifier_law.error_bound_below_of(
                     self.critic_gate, PQ1[..., :p], PQ1[..., p:], C_hat, unrolled=self.unrolled)
+                if not self.unrolled and not bool(learning.any()):
+                    update = False  # eagerly, with no run learning, the law skips moving W
             law_state = self.law_state(state, "critic_law")
             # Xi, Theta depend on W_hat through ue: a sample taken with the previous weights
             # lags the law by a step, an O(dt Gamma2) error. Predict W at t_i, then take the
@@ -228,7 +234,7 @@ class CompiledChunk:
     dimension: shared by all runs or not) and the records each travel as one
     flat tensor (:class:`Packing`), and on CPU the body's small temporaries
     live on the C++ stack (:mod:`torchadp._inductor`): at one run that took
-    a sample of the paper's example from 35 to 5 us. Inductor's on-disk cache
+    a sample of the paper's example from 35 to 3.5 us. Inductor's on-disk cache
     makes a later process with the same shapes and settings skip the C++ build.
     """
 
@@ -250,9 +256,17 @@ class CompiledChunk:
         if self._compiled is None or shapes != self._layouts:
             self._compiled, self._layouts = self._compile(*layouts), shapes
         dtype = state["x"].dtype
-        flat_state, records = self._compiled(
-            layouts[0].pack(state, dtype),
-            tuple(p.pack(g, dtype) for p, g in zip(layouts[1], groups.values())))
+        args = (layouts[0].pack(state, dtype),
+                tuple(p.pack(g, dtype) for p, g in zip(layouts[1], groups.values())))
+        try:
+            flat_state, records = self._compiled(*args)
+        except Exception:  # noqa: BLE001  (anything torch.compile may raise)
+            if OPTION not in self.options:
+                raise
+            # the stack allocation leans on inductor's internals: without it, once more
+            self.options = {k: v for k, v in self.options.items() if k != OPTION}
+            self._compiled = self._compile(*layouts)
+            flat_state, records = self._compiled(*args)
         return layouts[0].unpack(flat_state), layouts[2].unpack(records)
 
     def _record_packing(self, state: dict) -> Packing:
@@ -294,8 +308,3 @@ class CompiledChunk:
         fresh = types.FunctionType(chunk.__code__.replace(), chunk.__globals__, "chunk", None,
                                    chunk.__closure__)
         return torch.compile(fresh, fullgraph=True, dynamic=False, options=self.options)
-
-
-def compiled_chunk(step: OnlineStep, device: torch.device, masked: bool = False):
-    """The :class:`CompiledChunk` of ``step`` (compiled at its first call)."""
-    return CompiledChunk(step, device, masked)
