@@ -37,7 +37,7 @@ def stack_allocation_options() -> dict:
     except ImportError:
         return {}
     if not (hasattr(config.aot_inductor, "allow_stack_allocation")
-            and hasattr(common, "device_codegens")
+            and hasattr(common, "device_codegens") and hasattr(ir, "ShapeAsConstantBuffer")
             and hasattr(array_ref, "MAX_STACK_ALLOCATION_SIZE")
             and all(hasattr(CppWrapperCpuArrayRef, name) for name in (
                 "codegen_subgraph_suffix", "memory_plan_reuse",

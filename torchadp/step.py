@@ -14,8 +14,9 @@ loop and the compiled chunk run the same code.
 (``torch._higher_order_ops.scan``; inductor's C++ wrapper turns it into a C++
 loop), returning the state after them and, for every sample, what the loop
 records and the fault flags; the state, inputs and records cross the graph's
-boundary packed into one flat tensor each (:class:`Packing`). ``scan`` is a prototype feature of torch: the
-eager step stays the reference, and the tests hold the two together.
+boundary packed into one flat tensor each (:class:`Packing`). ``scan`` is a
+prototype feature of torch: the eager step stays the reference, and the tests
+hold the two together.
 """
 
 from __future__ import annotations
@@ -173,8 +174,9 @@ class Packing:
     A compiled loop body pays for each tensor it takes in and hands on (a
     tensor handle per sample): the chunk carries the online state, reads the
     inputs and writes the records as one flat tensor each. The batch
-    dimension comes last, so a piece is contiguous along it (at 1024 runs
-    a state batch-first ran about 20% slower). ``tensors`` gives each key's
+    dimension comes last, so a piece is contiguous along it (at 1024 runs the
+    chunk's sample took 640 us so, 720 us batch-first; the same at one run).
+    ``tensors`` gives each key's
     shape after ``lead`` leading dimensions (the batch dimension the last of
     them); a key's entries take the flat tensor's dtype and come back in their
     own (a mask as 0 and 1).
