@@ -36,9 +36,7 @@ def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False):
     U, V = _rank_two(sample0, sample1, c0, c1, PQ.shape[1])
     if unrolled:
         return PQ * decay + (U.unsqueeze(-1) * V.unsqueeze(-3)).sum(-2)
-    # into a new tensor (the state stays pure): baddbmm's own copy of PQ ran at a third
-    # of this speed at l = 528
-    return (PQ * decay).baddbmm_(U, V)
+    return torch.baddbmm(PQ, U, V, beta=decay)
 
 
 def solve_unrolled(D, r):
