@@ -782,9 +782,7 @@ class OnlineLoop:
     def _run_chunk(self, first, last) -> bool:
         """Samples ``first .. last`` in one compiled graph; False (nothing changed) on a fault."""
         count = last - first + 1
-        # the in-place tensors share storage with the modules' own, which the graph
-        # may also read: a graph's inputs must not alias one another
-        state = {k: v.clone() if k in self._inplace else v for k, v in self._live().items()}
+        state = self._live()  # packed into one new tensor: no graph input aliases the modules'
         inputs = self._chunk_inputs(first, count)
         if count == self._chunk_steps:
             del inputs["active"]

@@ -220,6 +220,14 @@ def _body_inputs(flat: dict) -> tuple:
     return (*tables, flat["noise"], flat["probe"], flat.get("active"))
 
 
+def _record(step: OnlineStep, state: dict, out: dict) -> dict:
+    """What a chunk records of a sample: the state's signals, the laws' excitation, the flags."""
+    record = {k: state[k] for k in ("x", "u", "C_hat", "W_hat")}
+    record.update(step.excitation_matrices(state))
+    record.update({k: out[k] for k in ("learning", "bad") if out[k] is not None})
+    return record
+
+
 class CompiledChunk:
     """``chunk(state, inputs) -> (state, records)`` over the leading dimension of ``inputs``.
 
@@ -272,15 +280,12 @@ class CompiledChunk:
         return layouts[0].unpack(flat_state), layouts[2].unpack(records)
 
     def _record_packing(self, state: dict) -> Packing:
-        step, B = self.step, state["x"].shape[0]
-        record = {k: state[k] for k in ("x", "u", "C_hat", "W_hat")}
-        record.update(step.excitation_matrices(state))
-        flag = torch.zeros(B, dtype=torch.bool, device=state["x"].device)
-        if step.critic_law is not None and step.critic_gate is not None:
-            record["learning"] = flag
-        if step.bounds is not None:
-            record["bad"] = flag
-        return Packing(record, 1)
+        step = self.step
+        flag = torch.zeros(state["x"].shape[0], dtype=torch.bool, device=state["x"].device)
+        gated = step.critic_law is not None and step.critic_gate is not None
+        out = {"learning": flag if gated else None,
+               "bad": flag if step.bounds is not None else None}
+        return Packing(_record(step, state, out), 1)
 
     def _compile(self, state_packing, input_packings, record_packing):
         step, masked = self.step, self.masked
@@ -297,10 +302,7 @@ class CompiledChunk:
                 flat = state_packing.pack(new, carry.dtype)
                 if masked:  # samples past the end of the run leave the state as it is
                     flat = torch.where(active.reshape(1, 1), flat, carry)
-                record = {k: new[k] for k in ("x", "u", "C_hat", "W_hat")}
-                record.update(step.excitation_matrices(new))
-                record.update({k: out[k] for k in ("learning", "bad") if out[k] is not None})
-                return flat, record_packing.pack(record, carry.dtype)
+                return flat, record_packing.pack(_record(step, new, out), carry.dtype)
 
             return scan(body, flat_state, flat_inputs)
 
