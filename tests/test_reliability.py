@@ -250,3 +250,15 @@ def test_cli_interrupt_saves_and_resume_finishes_the_run(tmp_path):
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert '"steps": 20000' in (out / "summary.json").read_text()
+
+
+def test_a_resumed_tensorboard_file_sorts_after_the_interrupted_one(tmp_path):
+    """TensorBoard reads event files in name order: second made, then the process's counter
+    (10 sorts before 9), so a resumed file is made in a later second than those before it."""
+    pytest.importorskip("tensorboard")
+    ta.TensorBoardLogger(tmp_path).finalize()
+    ta.TensorBoardLogger(tmp_path, purge_step=5).finalize()
+    # fields: events.out.tfevents.<second>.<host>.<pid>.<counter>; in the order made
+    first, resumed = sorted((f.name.split(".") for f in tmp_path.glob("events.out.tfevents.*")),
+                            key=lambda fields: int(fields[-1]))
+    assert int(resumed[3]) > int(first[3])

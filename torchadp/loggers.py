@@ -72,6 +72,24 @@ class MemoryLogger(Logger):
         self.finalized = True
 
 
+def _wait_for_a_later_second(log_dir) -> None:
+    """Wait (under 1 s) until an event file made now sorts after those in ``log_dir``.
+
+    TensorBoard reads a run's event files in the order of their names, which
+    start with the second they were made and end with a counter of the
+    process: a resumed run's file made in the same second as the interrupted
+    one's may sort before it (counter 10 before 9), and then its purge comes
+    first and hides nothing.
+    """
+    import time
+    from pathlib import Path
+
+    seconds = [int(f.name.split(".")[3]) for f in Path(log_dir).glob("events.out.tfevents.*")
+               if f.name.split(".")[3].isdigit()]
+    if seconds:
+        time.sleep(max(0.0, max(seconds) + 1 - time.time()))
+
+
 class TensorBoardLogger(Logger):
     """Writes TensorBoard event files under ``log_dir`` (needs the ``tensorboard`` package).
 
@@ -94,6 +112,8 @@ class TensorBoardLogger(Logger):
     def __init__(self, log_dir: str, purge_step: int | None = None):
         from torch.utils.tensorboard import SummaryWriter
 
+        if purge_step is not None:
+            _wait_for_a_later_second(log_dir)
         self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
         self.log_dir, self.purge_step, self.besides = log_dir, purge_step, {}
 
