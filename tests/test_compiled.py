@@ -166,11 +166,15 @@ def test_whole_chunks_are_chosen_where_they_fit_the_run():
     from torchadp.loop import _chunk_steps
 
     loop = experiment.build(_settings(T=20.0, batch=256), compile=True)
-    assert loop._chunk_steps == 400  # at most 480 by memory; 20000 = 50 x 400
+    # records every 10th sample (the ones booked): 1000 samples of 256 runs fit
+    assert (loop._chunk_steps, loop._chunk.stride) == (1000, 10)
     ident, critic = loop.controller.identifier, loop.controller.critic
+    # 2048 runs: at most 610 by memory; 20000 = 40 x 500
+    assert _chunk_steps(None, 2048, ident, critic, 10, 0, 20000, 10) == 500
     # no divisor of the run in [steps / 2, steps]: the largest chunk, the last part-filled
-    assert _chunk_steps(None, 256, ident, critic, 10, 0, 20030) == 480
-    assert _chunk_steps(None, 256, ident, critic, 10, 300, 20000) == 300  # checkpoints first
+    assert _chunk_steps(None, 2048, ident, critic, 10, 0, 20030, 10) == 610
+    assert _chunk_steps(None, 2048, ident, critic, 10, 300, 20000, 10) == 300  # checkpoints
+    assert _chunk_steps(None, 2048, ident, critic, 10, 0, 20000) == 50  # every sample: 61 at most
 
 
 def test_a_chunk_whose_stack_allocation_fails_compiles_without_it(monkeypatch):
@@ -194,3 +198,23 @@ def test_a_chunk_whose_stack_allocation_fails_compiles_without_it(monkeypatch):
     assert OPTION not in compiled._chunk.options
     eager = experiment.build(settings, compile=False).run()
     torch.testing.assert_close(run.W_hat, eager.W_hat, rtol=0, atol=1e-10)
+
+
+def test_the_chunk_records_the_booked_samples_only():
+    from torchadp.step import CompiledChunk
+
+    quiet = experiment.build(_settings(T=2.0), compile=True, chunk_steps=CHUNK)
+    assert quiet._chunk.stride == 10  # the records' samples
+    # logged every 25th sample too: every 5th is booked
+    logged = experiment.build(_settings(T=2.0, log_every=25), logger=ta.MemoryLogger(),
+                              compile=True, chunk_steps=CHUNK)
+    assert logged._chunk.stride == 5
+    step = quiet._chunk_step
+    with pytest.raises(ValueError, match="stride"):
+        CompiledChunk(step, torch.device("cpu"), masked=True, stride=10)
+    with pytest.raises(ValueError, match="stride"):
+        CompiledChunk(step, torch.device("cpu"), stride=0)
+    inputs = {k: tuple(t[:15] for t in v) if isinstance(v, tuple) else v[:15]
+              for k, v in quiet._chunk_inputs(1, CHUNK).items() if k != "active"}
+    with pytest.raises(ValueError, match="multiple"):
+        quiet._chunk(quiet._live(), inputs)

@@ -357,3 +357,44 @@ def test_prediction_is_the_steps_estimate_without_the_filters(krylov_dim):
     rstate = base.initial_state(state["sample"])
     assert torch.equal(base.prediction_function(1e-3)(rstate, sample, W),
                        base.interval_function(1e-3)(rstate, sample, W)[1])
+
+
+def _spectra(N, p, seed=0):
+    """Symmetric PSD ``(N, p, p)`` with the spectra that trouble a closed form.
+
+    Eigenvalues over 16 decades, with two of them close (relative gaps down to
+    1e-12) at the bottom or at the top, beside zero, rank-one and scalar ``P``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    Q, _ = torch.linalg.qr(torch.randn(N, p, p, generator=g, dtype=torch.float64))
+    lam = 10 ** (-16 * torch.rand(N, p, generator=g, dtype=torch.float64))
+    lam[:, 0] = 10 ** (4 * torch.rand(N, generator=g, dtype=torch.float64) - 2)
+    if p > 2:
+        gap = 10 ** (-12 * torch.rand(N, generator=g, dtype=torch.float64))
+        half = N // 2
+        lam[:half, 2] = lam[:half, 1] * (1 + gap[:half])
+        lam[half:, 1] = lam[half:, 0] * (1 - gap[half:])
+    lam[:10], lam[10:20, 1:], lam[20:30] = 0, 0, 0.3
+    P = Q @ torch.diag_embed(lam) @ Q.mT
+    return 0.5 * (P + P.mT)
+
+
+@pytest.mark.parametrize("p", [1, 2, 3, 4])
+def test_eigenvalue_range_agrees_with_eigvalsh(p):
+    from torchadp.optim.base import closed_form_range, eigenvalue_range
+
+    P = _spectra(20000, p)
+    ev = torch.linalg.eigvalsh(P).clamp(min=0)
+    low, high = eigenvalue_range(P)
+    scale = ev[:, -1].clamp(min=1e-300)
+    assert ((low - ev[:, 0]).abs() / scale).max() < 1e-12
+    assert ((high - ev[:, -1]).abs() / scale).max() < 1e-12
+    assert torch.equal(low[:10], torch.zeros(10)) and torch.equal(high[10:20], ev[10:20, -1])
+    if p <= 3:  # where the closed form is inexact eigvalsh answers, and only there
+        exact = closed_form_range(P)[2]
+        assert p == 1 or 0.01 < (~exact).double().mean() < 0.95
+        assert torch.equal(low[~exact], ev[~exact, 0]) and torch.equal(high[~exact], ev[~exact, -1])
+        assert ((low - ev[:, 0]).abs() / ev[:, 0].clamp(min=1e-300))[exact].max() < 1e-6
+    if p > 3:
+        with pytest.raises(ValueError, match="p <= 3"):
+            closed_form_range(P)

@@ -91,7 +91,7 @@ COMPILE_MAX_FEATURES = 16
 #: with compile='auto', runs shorter than this stay eager (a compile, even from
 #: the disk cache, costs seconds; an eager step 0.5 to 0.7 ms)
 COMPILE_MIN_STEPS = 10_000
-#: a chunk's records (every sample of it) are kept under this many numbers
+#: a chunk's records are kept under this many numbers
 _CHUNK_RECORD_NUMBERS = 4_000_000
 
 
@@ -110,14 +110,15 @@ def _wants_compile(compile, steps, p, l, input_gain=None) -> bool:
     return compile is True or (compile == "auto" and small and steps >= COMPILE_MIN_STEPS)
 
 
-def _chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps, N) -> int:
+def _chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps, N,
+                 record_stride=1) -> int:
     if chunk_steps is not None:
         if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
             raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
         return chunk_steps
     n, m, p, l = ident.n, ident.m, ident.p, critic.l
-    per_sample = B * (n + m + p * n + l + p * p + l * l + 2)  # what a sample records
-    steps = max(1, min(1000, _CHUNK_RECORD_NUMBERS // per_sample))
+    per_record = B * (n + m + p * n + l + p * p + l * l + 2)  # every record_stride-th sample
+    steps = max(1, min(1000, _CHUNK_RECORD_NUMBERS * record_stride // per_record))
     steps = max(record_every, steps // record_every * record_every)
     if checkpoint_steps:  # whole chunks between checkpoints: the faster, unmasked graph
         fits = [k for k in range(steps, 0, -1)
@@ -379,13 +380,16 @@ class OnlineLoop:
         self._compile = compile
         # the compiled chunk, and the one for chunks that end early (compiled when first needed)
         self._chunk_steps = self._chunk = self._part_chunk = self._chunk_step = None
+        self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
         if _wants_compile(compile, N, ident.p, critic.l, ident.input_gain):
+            # the samples the loop books are multiples of this: the chunk records only those
+            booked = math.gcd(record_every, log_every if self._logging else 0)
             self._chunk_steps = _chunk_steps(chunk_steps, B, ident, critic, record_every,
-                                             self.checkpoint_steps, N)
+                                             self.checkpoint_steps, N, booked)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
-            self._chunk = CompiledChunk(self._chunk_step, device)
-        self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
+            self._chunk = CompiledChunk(self._chunk_step, device,
+                                        stride=math.gcd(self._chunk_steps, booked))
         if not isinstance(progress, bool):
             raise ValueError(f"progress must be True or False, got {progress!r}")
         self.progress, self._bar = progress, None
@@ -443,9 +447,9 @@ class OnlineLoop:
         for name, source, width, offset in (
                 ("noise", self.measurement_noise, self.controller.identifier.n, 0.0),
                 ("probe", self.probing, self.controller.identifier.m, 0.5 * self.dt)):
-            if source is None:
-                inputs[name] = self.x.new_zeros(K, self.x.shape[0], width)
-            elif hasattr(source, "on_grid"):
+            if source is None:  # none: the step adds nothing
+                continue
+            if hasattr(source, "on_grid"):
                 inputs[name] = source.on_grid(ts + offset)
             else:
                 inputs[name] = torch.stack([source(float(t) + offset) for t in ts.tolist()])
@@ -801,15 +805,17 @@ class OnlineLoop:
                           stacklevel=5)
             self._chunk = None
             return False
-        if "bad" in ys and bool(ys["bad"][:count].any()):
+        if "bad" in ys and bool(ys["bad"].any()):  # any fault up to each recorded sample
             return False
         self._put(new)
         steps = [i for i in range(first, last + 1) if i % self.record_every == 0
                  or (self._logging and i % self.log_every == 0)]
+        stride = chunk.stride  # record r is of sample first + (r + 1) stride - 1
         if "learning" in ys:
-            self._learning = ys["learning"][count - 1]
+            self._learning = ys["learning"][count // stride - 1]
         if steps:
-            idx = torch.tensor([i - first for i in steps], device=self.x.device)
+            idx = torch.tensor([(i - first + 1) // stride - 1 for i in steps],
+                               device=self.x.device)
             ranges = {name: eigenvalue_range(ys[name][idx]) if name in ys else None
                       for name in ("P1", "P2")}
             self._book(steps, ys["x"][idx], ys["u"][idx], ys["C_hat"][idx], ys["W_hat"][idx],

@@ -215,41 +215,61 @@ def _flat_inputs(inputs: dict) -> dict:
 
 
 def _body_inputs(flat: dict) -> tuple:
-    """``(ref, feedforward, noise, probe, active)`` of one sample from :func:`_flat_inputs`'s form."""
+    """``(ref, feedforward, noise, probe, active)`` of one sample from :func:`_flat_inputs`'s form.
+
+    ``noise``, ``probe``, ``active``: None where the chunk has none.
+    """
     tables = tuple(tuple(flat[f"{name}.{i}"] for i in range(3)) for name in ("ref", "feedforward"))
-    return (*tables, flat["noise"], flat["probe"], flat.get("active"))
+    return (*tables, flat.get("noise"), flat.get("probe"), flat.get("active"))
 
 
-def _record(step: OnlineStep, state: dict, out: dict) -> dict:
+#: the flags a chunk carries beside the online state: the gate's mask at the
+#: latest sample, and whether any sample of the chunk so far had a fault
+FLAGS = ("learning", "bad")
+
+
+def _record(step: OnlineStep, state: dict) -> dict:
     """What a chunk records of a sample: the state's signals, the laws' excitation, the flags."""
     record = {k: state[k] for k in ("x", "u", "C_hat", "W_hat")}
     record.update(step.excitation_matrices(state))
-    record.update({k: out[k] for k in ("learning", "bad") if out[k] is not None})
+    record.update({k: state[k] for k in FLAGS if k in state})
     return record
 
 
 class CompiledChunk:
     """``chunk(state, inputs) -> (state, records)`` over the leading dimension of ``inputs``.
 
-    ``inputs`` holds ``ref``, ``feedforward`` (tuples of ``(K, B, .)``),
-    ``noise (K, B, n)``, ``probe (K, B, m)`` and, with ``masked=True``,
-    ``active (K,)``: False for padding samples past the end of the run, which
-    leave the state as it is (a chunk that ends early; the unmasked graph,
-    used for whole chunks, saves that selection). ``records`` holds, per sample,
-    ``x``, ``u``, ``C_hat``, ``W_hat``, ``P1``/``P2``
-    (for the laws there are), ``learning`` (gated critic) and ``bad``.
+    ``inputs`` holds ``ref``, ``feedforward`` (tuples of ``(K, B, .)``) and,
+    where the loop has them, ``noise (K, B, n)`` and ``probe (K, B, m)``; with
+    ``masked=True``, ``active (K,)`` too: False for padding samples past the
+    end of the run, which leave the state as it is (a chunk that ends early;
+    the unmasked graph, used for whole chunks, saves that selection).
+    ``records`` holds, for every ``stride``-th sample (the last of each
+    ``stride`` samples; ``K`` a multiple of ``stride``), ``x``, ``u``,
+    ``C_hat``, ``W_hat``, ``P1``/``P2`` (for the laws there are), ``learning``
+    (gated critic: the gate's mask) and ``bad`` (fault flags: whether any
+    sample of the chunk up to that one had a fault).
 
-    The ``K`` samples run inside one graph (``torch._higher_order_ops.scan``),
+    The ``K`` samples run inside one graph (``torch._higher_order_ops.scan``;
+    with ``stride > 1`` a scan over groups of ``stride`` samples, each a scan),
     compiled at the first call; the state, the inputs (per width of the batch
     dimension: shared by all runs or not) and the records each travel as one
     flat tensor (:class:`Packing`), and on CPU the body's small temporaries
     live on the C++ stack (:mod:`torchadp._inductor`): at one run that took
-    a sample of the paper's example from 35 to 3.5 us. Inductor's on-disk cache
-    makes a later process with the same shapes and settings skip the C++ build.
+    a sample of the paper's example from 35 to 3.5 us. Writing records for
+    only the samples the loop books saves their stores: at 1024 runs a
+    record of every sample cost a fifth of the chunk. Inductor's on-disk
+    cache makes a later process with the same shapes and settings skip the
+    C++ build.
     """
 
-    def __init__(self, step: OnlineStep, device: torch.device, masked: bool = False):
-        self.step, self.masked = step, masked
+    def __init__(self, step: OnlineStep, device: torch.device, masked: bool = False,
+                 stride: int = 1):
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride must be a positive integer, got {stride!r}")
+        if masked and stride != 1:
+            raise ValueError("a masked chunk records every sample (stride=1)")
+        self.step, self.masked, self.stride = step, masked, stride
         self.options = INDUCTOR_OPTIONS if device.type == "cpu" else {}
         if device.type == "cpu":
             self.options = {**self.options, **stack_allocation_options()}
@@ -257,17 +277,24 @@ class CompiledChunk:
 
     def __call__(self, state: dict, inputs: dict):
         flat_inputs = _flat_inputs(inputs)
+        K = next(iter(flat_inputs.values())).shape[0]
+        if K % self.stride:
+            raise ValueError(f"a chunk of stride {self.stride} needs a multiple of it samples, "
+                             f"got {K}")
         groups = {}  # one flat tensor per width of the batch dimension
         for key, value in flat_inputs.items():
             groups.setdefault(value.shape[1], {})[key] = value
-        layouts = (Packing(state, 1), tuple(Packing(g, 2) for g in groups.values()),
-                   self._record_packing(state))
+        carried = {**state, **self._flags(state)}
+        layouts = (Packing(carried, 1), tuple(Packing(g, 2) for g in groups.values()),
+                   Packing(_record(self.step, carried), 1))
         shapes = (layouts[0].slices, tuple(p.slices for p in layouts[1]), layouts[2].slices)
         if self._compiled is None or shapes != self._layouts:
             self._compiled, self._layouts = self._compile(*layouts), shapes
         dtype = state["x"].dtype
-        args = (layouts[0].pack(state, dtype),
-                tuple(p.pack(g, dtype) for p, g in zip(layouts[1], groups.values())))
+        args = (layouts[0].pack(carried, dtype),
+                tuple(p.pack(g, dtype).unflatten(0, (K // self.stride, self.stride))
+                      if self.stride > 1 else p.pack(g, dtype)
+                      for p, g in zip(layouts[1], groups.values())))
         try:
             flat_state, records = self._compiled(*args)
         except Exception:  # noqa: BLE001  (anything torch.compile may raise)
@@ -277,32 +304,52 @@ class CompiledChunk:
             self.options = {k: v for k, v in self.options.items() if k != OPTION}
             self._compiled = self._compile(*layouts)
             flat_state, records = self._compiled(*args)
-        return layouts[0].unpack(flat_state), layouts[2].unpack(records)
+        new = layouts[0].unpack(flat_state)
+        return {k: v for k, v in new.items() if k not in FLAGS}, layouts[2].unpack(records)
 
-    def _record_packing(self, state: dict) -> Packing:
-        step = self.step
-        flag = torch.zeros(state["x"].shape[0], dtype=torch.bool, device=state["x"].device)
+    def _flags(self, state: dict) -> dict:
+        """The carried flags, all False: the gate's mask (gated critic), the faults (bounds)."""
+        step, x = self.step, state["x"]
         gated = step.critic_law is not None and step.critic_gate is not None
-        out = {"learning": flag if gated else None,
-               "bad": flag if step.bounds is not None else None}
-        return Packing(_record(step, state, out), 1)
+        present = {"learning": gated, "bad": step.bounds is not None}
+        return {k: torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
+                for k in FLAGS if present[k]}
 
     def _compile(self, state_packing, input_packings, record_packing):
-        step, masked = self.step, self.masked
+        step, masked, stride = self.step, self.masked, self.stride
 
         def chunk(flat_state, flat_inputs):
             from torch._higher_order_ops.scan import scan
 
-            def body(carry, xs):
-                sample = {}
+            def sample(carry, xs):
+                """One sample: the packed state and flags one sample on."""
+                inputs = {}
                 for packing, x in zip(input_packings, xs):
-                    sample.update(packing.unpack(x))
-                ref, feedforward, noise, probe, active = _body_inputs(sample)
-                new, out = step(state_packing.unpack(carry), ref, feedforward, noise, probe)
+                    inputs.update(packing.unpack(x))
+                ref, feedforward, noise, probe, active = _body_inputs(inputs)
+                state = state_packing.unpack(carry)
+                new, out = step(state, ref, feedforward, noise, probe)
+                if "bad" in state:
+                    new["bad"] = state["bad"] | out["bad"]
+                if "learning" in state:
+                    new["learning"] = out["learning"]
                 flat = state_packing.pack(new, carry.dtype)
                 if masked:  # samples past the end of the run leave the state as it is
                     flat = torch.where(active.reshape(1, 1), flat, carry)
-                return flat, record_packing.pack(_record(step, new, out), carry.dtype)
+                return flat
+
+            def record(flat):
+                return record_packing.pack(_record(step, state_packing.unpack(flat)), flat.dtype)
+
+            if stride == 1:
+                def body(carry, xs):
+                    flat = sample(carry, xs)
+                    return flat, record(flat)
+            else:
+                def body(carry, xs):  # xs: ``stride`` samples' inputs
+                    # the inner scan's per-sample outputs: none (an empty tensor)
+                    flat, _ = scan(lambda c, x: (sample(c, x), c.new_zeros(0)), carry, xs)
+                    return flat.clone(), record(flat)
 
             return scan(body, flat_state, flat_inputs)
 

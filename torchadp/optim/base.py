@@ -228,10 +228,75 @@ class AdaptiveLaw(Optimizer):
         return None if r is None else r[0]
 
 
+#: a 3 x 3 matrix takes ``eigvalsh`` where the cubic's ``|r|`` (below) is above
+#: this: two eigenvalues close against the spread, where the closed form loses
+#: accuracy (``d phi / d r`` grows as ``1 / sqrt(1 - r^2)``: an error in ``r``
+#: of a few ``1e-16`` moves the roots by up to about ``1e-13`` of the spread
+#: here). In the paper's example 0.1% of the excitation matrices lie above it.
+_CUBIC_R_MAX = 1 - 1e-6
+#: below this ``lambda_min / lambda_max`` too: the closed forms find ``lambda_min``
+#: to about ``1e-13 lambda_max``, so to 1e-7 of itself above it
+_CLOSED_FORM_RATIO_MIN = 1e-6
+
+
 def eigenvalue_range(P):
-    """``(lambda_min, lambda_max)`` of each symmetric PSD ``P (..., p, p)``, clamped at 0."""
-    ev = torch.linalg.eigvalsh(P).clamp(min=0)
-    return ev[..., 0], ev[..., -1]
+    """``(lambda_min, lambda_max)`` of each symmetric PSD ``P (..., p, p)``, clamped at 0.
+
+    For ``p <= 3`` by :func:`closed_form_range`, with ``eigvalsh`` for the
+    matrices it leaves out; larger ``P`` by ``eigvalsh``. (``eigvalsh`` of a
+    batch of 3 x 3 matrices costs about 0.55 us each, the closed form 0.15 us:
+    at 1024 runs of the paper's example, recording both laws' excitation every
+    10 samples, 117 against 31 us a sample.)
+    """
+    if P.shape[-1] > 3:
+        ev = torch.linalg.eigvalsh(P).clamp(min=0)
+        return ev[..., 0], ev[..., -1]
+    low, high, exact = closed_form_range(P)
+    missing = ~exact
+    if bool(missing.any()):
+        ev = torch.linalg.eigvalsh(P[missing])
+        low, high = low.index_put((missing,), ev[..., 0]), high.index_put((missing,), ev[..., -1])
+    return low.clamp(min=0), high.clamp(min=0)
+
+
+def closed_form_range(P):
+    """``(lambda_min, lambda_max, exact)`` of symmetric ``P (..., p, p)``, ``p <= 3``, in closed form.
+
+    ``p = 2`` by the quadratic; ``p = 3`` by the trigonometric roots of the
+    characteristic cubic, ``q + 2 s cos(phi + 2 pi k / 3)`` with ``q = tr P / 3``,
+    ``s^2 = |P - q I|_F^2 / 6`` and ``cos 3 phi = r = det((P - q I) / s) / 2``.
+    ``exact`` (bool) is False where the cubic's roots are ill-conditioned
+    (``|r| >`` :data:`_CUBIC_R_MAX`) or ``lambda_min`` is below
+    :data:`_CLOSED_FORM_RATIO_MIN` of ``lambda_max``; elsewhere both are within
+    about ``1e-13`` of ``lambda_max`` and ``lambda_min`` within 1e-7 of itself
+    (``eigvalsh``: about ``1e-16`` of ``lambda_max``).
+    """
+    p = P.shape[-1]
+    if p == 1:
+        return P[..., 0, 0], P[..., 0, 0], torch.ones_like(P[..., 0, 0], dtype=torch.bool)
+    if p == 2:
+        mean = 0.5 * (P[..., 0, 0] + P[..., 1, 1])
+        radius = torch.hypot(0.5 * (P[..., 0, 0] - P[..., 1, 1]), P[..., 0, 1])
+        low, high = mean - radius, mean + radius
+        return low, high, ~(radius > 0) | (low >= _CLOSED_FORM_RATIO_MIN * high)
+    if p != 3:
+        raise ValueError(f"closed_form_range needs p <= 3, got P of shape {tuple(P.shape)}")
+    a = [[P[..., i, j] for j in range(3)] for i in range(3)]
+    q = (a[0][0] + a[1][1] + a[2][2]) / 3
+    d = [a[i][i] - q for i in range(3)]
+    s = torch.sqrt((d[0] ** 2 + d[1] ** 2 + d[2] ** 2
+                    + 2 * (a[0][1] ** 2 + a[0][2] ** 2 + a[1][2] ** 2)) / 6)
+    scattered = s > 0  # else P = q I
+    inv = 1 / torch.where(scattered, s, 1)
+    b = [[(d[i] if i == j else a[i][j]) * inv for j in range(3)] for i in range(3)]
+    r = 0.5 * (b[0][0] * (b[1][1] * b[2][2] - b[1][2] * b[2][1])
+               - b[0][1] * (b[1][0] * b[2][2] - b[1][2] * b[2][0])
+               + b[0][2] * (b[1][0] * b[2][1] - b[1][1] * b[2][0]))
+    phi = torch.acos(r.clamp(-1, 1)) / 3
+    low = torch.where(scattered, q + 2 * s * torch.cos(phi + 2 * math.pi / 3), q)
+    high = torch.where(scattered, q + 2 * s * torch.cos(phi), q)
+    return low, high, ~scattered | ((r.abs() <= _CUBIC_R_MAX)
+                                    & (low >= _CLOSED_FORM_RATIO_MIN * high))
 
 
 #: keys of a law's state that cache eigenvalues (not part of the online state)
