@@ -32,8 +32,9 @@ from models import na2014 as model
 def time_run(batch, T, compile, **changes):
     """Build and run the experiment's noise-free loop.
 
-    Returns ``(wall_s, first_s, steady_s)``: the whole run, its first chunk
-    (where a compile happens) and the rest's cost scaled to the whole run.
+    Returns ``(wall_s, first_s, steady_s, threads)``: the whole run, its first
+    chunk (where a compile happens), the rest's cost scaled to the whole run,
+    and the threads the compiled chunks ran the batch in.
     """
     settings = {**na2014.DEFAULTS, "scenario": "noise-free", "noise": 0.0, "batch": batch,
                 "T": T, **changes}
@@ -43,7 +44,8 @@ def time_run(batch, T, compile, **changes):
     wall = time.perf_counter() - start
     first = tr.extra["first_step_s"]
     done = loop._chunk_steps or 1
-    return wall, first, (wall - first) * tr.steps / (tr.steps - done)
+    return (wall, first, (wall - first) * tr.steps / (tr.steps - done),
+            tr.extra.get("chunk_threads", 1))
 
 
 def lsoda(T, settings=na2014.DEFAULTS):
@@ -116,7 +118,9 @@ def main(argv=None):
     args = parser.parse_args(argv)
     steps = round(args.T / na2014.DEFAULTS["dt"])
     print(f"torch {torch.__version__}, float64, CPU, noise-free, T = {args.T} s, "
-          f"dt = 1e-3 ({steps} steps); threads: one below 2048 runs")
+          f"dt = 1e-3 ({steps} steps); one intra-op thread (eager: below 2048 runs); "
+          f"'threads': those the compiled chunks run the batch in (one per core, at most one "
+          f"per 512 runs)")
     ref_wall = None
     if 1 in args.batches:
         ref_wall, W, C = lsoda(args.T)
@@ -124,15 +128,16 @@ def main(argv=None):
               f"W(T) = {np.round(W, 4).tolist()}")
     print(f"{'B':>5}  {'eager s':>8}  {'compiled, 1st run s':>19}  {'2nd run s':>9}  "
           f"{'without compile s':>17}  {'us/step':>7}  {'eager/compiled':>14}  "
-          f"{'LSODA/compiled':>14}")
+          f"{'LSODA/compiled':>14}  threads")
     for batch in args.batches:
         eager = None if args.no_eager else time_run(batch, args.T, False)[0]
         first = time_run(batch, args.T, True)[0]
-        second, _, steady = time_run(batch, args.T, True)
+        second, _, steady, threads = time_run(batch, args.T, True)
         cols = [f"{batch:>5}", f"{eager:8.2f}" if eager else f"{'-':>8}", f"{first:19.2f}",
                 f"{second:9.2f}", f"{steady:17.3f}", f"{steady / steps * 1e6:7.1f}",
                 f"{eager / steady:14.1f}" if eager else f"{'-':>14}",
-                f"{ref_wall / steady:14.1f}" if ref_wall and batch == 1 else f"{'-':>14}"]
+                f"{ref_wall / steady:14.1f}" if ref_wall and batch == 1 else f"{'-':>14}",
+                f"{threads:>7}"]
         print("  ".join(cols))
         if batch == 1:
             gate_off = time_run(1, args.T, True, critic_gate=None)[2]

@@ -171,8 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-bound", type=float, default=d["weight_bound"],
                    help="a C_hat or W_hat entry beyond this is a fault")
     p.add_argument("--threads", type=_threads, default=d["threads"],
-                   help="intra-op threads: 'auto' (one below 2048 runs, torch's default from there) "
-                        "or a number")
+                   help="eager: intra-op threads, 'auto' (one below 2048 runs, torch's default "
+                        "from there) or a number; compiled: the threads the chunks run the batch "
+                        "in, 'auto' (one per core, at most one per 512 runs) or a number")
     p.add_argument("--compile", choices=sorted(COMPILE), default=d["compile"],
                    help="run the loop in compiled chunks: 'auto' for runs of 10,000 steps or "
                         "more (a compile takes seconds from the disk cache, about 15 s the first "
@@ -368,6 +369,7 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
                **per_run, "masked_runs": sorted(tr.extra.get("masked", {})),
                "wall_s": tr.wall_s, "steps": tr.steps,
                "threads": threads or torch.get_num_threads(),
+               "chunk_threads": tr.extra.get("chunk_threads", 1),
                "simulated_s": float(t[-1]) if len(t) else 0.0}
     if divergence is not None:
         summary["divergence"] = {"time": divergence.time, "step": divergence.step,

@@ -51,6 +51,20 @@ def test_thread_count_is_restored_after_a_divergence(two_threads):
     assert torch.get_num_threads() == 2
 
 
+@pytest.mark.parametrize("threads,batch,cores,tiles", [
+    ("auto", 1024, 2, 2), ("auto", 4096, 16, 8), ("auto", 1023, 2, 1), ("auto", 200, 2, 1),
+    ("auto", 3000, 3, 3), ("auto", 2050, 4, 2),
+    (3, 1024, 2, 2), (4, 2, 2, 2), (None, 1024, 2, 1), (1, 1024, 2, 1)])
+def test_compiled_chunk_tiles_are_chosen_by_batch_and_cores(monkeypatch, threads, batch, cores,
+                                                            tiles):
+    from torchadp import _threads
+
+    monkeypatch.setattr(_threads.os, "sched_getaffinity", lambda pid: set(range(cores)),
+                        raising=False)
+    assert _threads.tiles(threads, batch) == tiles
+    assert batch % tiles == 0
+
+
 def test_bad_thread_count_is_refused():
     with pytest.raises(ValueError, match="threads must be 'auto', None or a positive integer"):
         loop_for(na2014.dynamics, T=0.01, threads=0)

@@ -1,7 +1,8 @@
-"""How many intra-op threads the online loop uses, and setting them for one run."""
+"""How many threads the online loop uses, and setting torch's intra-op threads for one run."""
 
 from __future__ import annotations
 
+import os
 from contextlib import contextmanager
 
 import torch
@@ -26,6 +27,32 @@ def choose(threads, batch_size: int) -> int | None:
     if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be 'auto', None or a positive integer, got {threads!r}")
     return threads
+
+
+#: the fewest runs a compiled chunk's thread takes (its tile of the batch). On the
+#: 2-core machine two tiles ran a sample in 0.56 of one thread's time at 1024 runs
+#: and 0.72 at 256; beside a process keeping a core busy, 0.83 at 1024 but 1.16
+#: at 256 and 1.5 at 64 or 128 (``python -m benchmarks.threads --compiled``)
+TILE_RUNS = 512
+
+
+def tiles(threads, batch_size: int) -> int:
+    """How many threads a compiled chunk runs its batch in (equal tiles of the runs).
+
+    ``'auto'``: one per core the process may use, at most one per
+    :data:`TILE_RUNS` runs; an integer: that many, at most one per run; None:
+    one (torch's intra-op threads inside the chunk's kernels instead). Then
+    the largest count at most that which divides ``batch_size``.
+    """
+    if threads is None:
+        return 1
+    if threads == "auto":
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+        want = min(cores, batch_size // TILE_RUNS)
+    else:
+        want = min(choose(threads, batch_size), batch_size)
+    return next(t for t in range(max(want, 1), 0, -1) if batch_size % t == 0)
 
 
 @contextmanager

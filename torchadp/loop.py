@@ -239,11 +239,16 @@ class OnlineLoop:
         Saved with every checkpoint as ``'metadata'`` (e.g. the settings that
         rebuild the loop).
     threads : 'auto', int or None, default 'auto'
-        Intra-op threads while :meth:`run` runs (the previous count is put
-        back after). ``'auto'``: one thread below 2048 runs, where a step is a
-        few hundred small operations and a second thread gains nothing (on a
-        loaded machine it costs many times over); torch's own setting from
-        2048 runs on. An integer: that many. None: torch's setting, untouched.
+        Eagerly: intra-op threads while :meth:`run` runs (the previous count
+        is put back after). ``'auto'``: one thread below 2048 runs, where a
+        step is a few hundred small operations and a second thread gains
+        nothing (on a loaded machine it costs many times over); torch's own
+        setting from 2048 runs on. An integer: that many. None: torch's
+        setting, untouched. Compiled: one intra-op thread, and the chunks run
+        the batch in :attr:`tiles` threads, each on an equal slice of the runs
+        (``'auto'``: one per core, at most one per 512 runs; an integer: that
+        many; both lowered to a divisor of the batch); None: one tile, with
+        torch's threads inside the chunk's kernels.
     carry_over : bool, default False
         The loop starts from the modules' and laws' current state. When they
         come from an earlier run (a law holding ``P``, ``Q``, or ``C_hat``,
@@ -304,7 +309,7 @@ class OnlineLoop:
                 raise ValueError(f"{name} must be a {want.__name__} or None, got {value!r}")
         dtype, device = ident.A.dtype, ident.A.device
         B, n, m = ident.batch_size, ident.n, ident.m
-        self.threads = _threads.choose(threads, B)
+        self.threads, self.tiles = _threads.choose(threads, B), 1
         if not carry_over:
             _warn_on_carry_over(ident, critic, identifier_law, critic_law)
         if isinstance(x0, torch.Tensor) and (x0.dtype, x0.device) != (dtype, device):
@@ -388,7 +393,11 @@ class OnlineLoop:
                                              self.checkpoint_steps, N, booked)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
-            self._chunk = CompiledChunk(self._chunk_step, device,
+            if device.type == "cpu":
+                self.tiles = _threads.tiles(threads, B)
+                if threads is not None:  # the tiles' threads, not OpenMP's inside the kernels
+                    self.threads = 1
+            self._chunk = CompiledChunk(self._chunk_step, device, tiles=self.tiles,
                                         stride=math.gcd(self._chunk_steps, booked))
         if not isinstance(progress, bool):
             raise ValueError(f"progress must be True or False, got {progress!r}")
@@ -763,7 +772,7 @@ class OnlineLoop:
             self._started = None
             self._leave_inference()
         self.rec.steps, self.rec.wall_s = self.N, self.wall_s
-        self.rec.extra["masked"] = dict(self.masked)
+        self.rec.extra.update(masked=dict(self.masked), chunk_threads=self.tiles)
         return self.rec
 
     def _eager_step(self, i):
@@ -793,7 +802,8 @@ class OnlineLoop:
             chunk = self._chunk
         else:
             if self._part_chunk is None:
-                self._part_chunk = CompiledChunk(self._chunk_step, self.x.device, masked=True)
+                self._part_chunk = CompiledChunk(self._chunk_step, self.x.device, masked=True,
+                                                 tiles=self.tiles)
             chunk = self._part_chunk
         try:
             new, ys = chunk(state, inputs)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import types
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
@@ -203,6 +204,15 @@ class Packing:
                 for k, (start, width, shape, dtype) in self.slices.items()}
 
 
+def _rows_of(tensors: dict, rows: slice, B: int, dim: int = 0) -> dict:
+    """``rows`` of the runs along ``dim`` of each tensor (in tuples too) with ``B`` there."""
+    def cut(t):
+        return t.narrow(dim, rows.start, rows.stop - rows.start) if t.dim() > dim and \
+            t.shape[dim] == B else t
+    return {k: tuple(cut(t) for t in v) if isinstance(v, tuple) else cut(v)
+            for k, v in tensors.items()}
+
+
 def _flat_inputs(inputs: dict) -> dict:
     """The chunk's inputs as one ``(K, B or 1, width)`` tensor per name."""
     flat = {}
@@ -212,6 +222,14 @@ def _flat_inputs(inputs: dict) -> dict:
         else:
             flat[name] = value.reshape(value.shape[0], 1, 1) if value.dim() == 1 else value
     return flat
+
+
+def _input_groups(inputs: dict) -> dict:
+    """:func:`_flat_inputs`, grouped by the width of the batch dimension (all runs' or one)."""
+    groups = {}
+    for key, value in _flat_inputs(inputs).items():
+        groups.setdefault(value.shape[1], {})[key] = value
+    return groups
 
 
 def _body_inputs(flat: dict) -> tuple:
@@ -261,51 +279,96 @@ class CompiledChunk:
     record of every sample cost a fifth of the chunk. Inductor's on-disk
     cache makes a later process with the same shapes and settings skip the
     C++ build.
+
+    ``tiles > 1`` (a divisor of the batch) runs the batch as that many equal
+    slices of the runs, each through the same single-threaded graph in its
+    own thread (the graph's C++ releases the GIL). The runs are independent,
+    so the numbers are the same; unlike OpenMP threads inside the kernels,
+    which meet at a barrier after each of its ~80 loops, a tile whose thread
+    loses its core delays only itself (at 1024 runs on 2 cores with another
+    process busy: 2 OpenMP threads 4x slower than one, 2 tiles still 1.4x
+    faster).
     """
 
     def __init__(self, step: OnlineStep, device: torch.device, masked: bool = False,
-                 stride: int = 1):
-        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-            raise ValueError(f"stride must be a positive integer, got {stride!r}")
+                 stride: int = 1, tiles: int = 1):
+        for name, value in (("stride", stride), ("tiles", tiles)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if masked and stride != 1:
             raise ValueError("a masked chunk records every sample (stride=1)")
-        self.step, self.masked, self.stride = step, masked, stride
+        self.step, self.masked, self.stride, self.tiles = step, masked, stride, tiles
         self.options = INDUCTOR_OPTIONS if device.type == "cpu" else {}
         if device.type == "cpu":
             self.options = {**self.options, **stack_allocation_options()}
         self._compiled = self._layouts = None
 
     def __call__(self, state: dict, inputs: dict):
-        flat_inputs = _flat_inputs(inputs)
-        K = next(iter(flat_inputs.values())).shape[0]
+        B = state["x"].shape[0]
+        if B % self.tiles:
+            raise ValueError(f"{self.tiles} tiles need a batch they divide, got {B} runs")
+        size = B // self.tiles
+        parts = [(state, inputs)] if self.tiles == 1 else [
+            (_rows_of(state, slice(t * size, (t + 1) * size), B),
+             _rows_of(inputs, slice(t * size, (t + 1) * size), B, dim=1))
+            for t in range(self.tiles)]
+        layouts, ready = self._layouts_of(*parts[0])
+        # a graph's first call compiles it: alone, before the other tiles use it
+        first = None if ready else self._run(layouts, *parts[0])
+        if len(parts) == 1:
+            done = [first or self._run(layouts, *parts[0])]
+        else:
+            grad, threads = torch.is_grad_enabled(), torch.get_num_threads()
+
+            def run(part):
+                torch.set_num_threads(threads)  # a new thread has OpenMP's default count
+                with torch.set_grad_enabled(grad):  # thread-local, and a guard of the graph
+                    return self._run(layouts, *part)
+
+            # the graph's C++ releases the GIL: the other tiles run in threads beside this one
+            with ThreadPoolExecutor(self.tiles - 1) as pool:
+                rest = pool.map(run, parts[1:])
+                done = [first or self._run(layouts, *parts[0]), *rest]
+        flat_state, records = (torch.cat([d[i] for d in done], dim=-1) for i in (0, 1))
+        new = layouts[0].unpack(flat_state)
+        return {k: v for k, v in new.items() if k not in FLAGS}, layouts[2].unpack(records)
+
+    def _layouts_of(self, state: dict, inputs: dict):
+        """``(layouts, ready)``: the packings of one tile, and whether its graph has run.
+
+        A new graph is made where the shapes differ from the last call's.
+        """
+        K = next(iter(_flat_inputs(inputs).values())).shape[0]
         if K % self.stride:
             raise ValueError(f"a chunk of stride {self.stride} needs a multiple of it samples, "
                              f"got {K}")
-        groups = {}  # one flat tensor per width of the batch dimension
-        for key, value in flat_inputs.items():
-            groups.setdefault(value.shape[1], {})[key] = value
         carried = {**state, **self._flags(state)}
-        layouts = (Packing(carried, 1), tuple(Packing(g, 2) for g in groups.values()),
+        layouts = (Packing(carried, 1),
+                   tuple(Packing(g, 2) for g in _input_groups(inputs).values()),
                    Packing(_record(self.step, carried), 1))
         shapes = (layouts[0].slices, tuple(p.slices for p in layouts[1]), layouts[2].slices)
-        if self._compiled is None or shapes != self._layouts:
+        ready = self._compiled is not None and shapes == self._layouts
+        if not ready:
             self._compiled, self._layouts = self._compile(*layouts), shapes
+        return layouts, ready
+
+    def _run(self, layouts, state: dict, inputs: dict):
+        """``(flat_state, flat_records)`` of the chunk over ``state``'s runs."""
         dtype = state["x"].dtype
+        carried = {**state, **self._flags(state)}
         args = (layouts[0].pack(carried, dtype),
-                tuple(p.pack(g, dtype).unflatten(0, (K // self.stride, self.stride))
-                      if self.stride > 1 else p.pack(g, dtype)
-                      for p, g in zip(layouts[1], groups.values())))
+                tuple(p.pack(g, dtype).unflatten(0, (-1, self.stride)) if self.stride > 1
+                      else p.pack(g, dtype)
+                      for p, g in zip(layouts[1], _input_groups(inputs).values())))
         try:
-            flat_state, records = self._compiled(*args)
+            return self._compiled(*args)
         except Exception:  # noqa: BLE001  (anything torch.compile may raise)
             if OPTION not in self.options:
                 raise
             # the stack allocation leans on inductor's internals: without it, once more
             self.options = {k: v for k, v in self.options.items() if k != OPTION}
             self._compiled = self._compile(*layouts)
-            flat_state, records = self._compiled(*args)
-        new = layouts[0].unpack(flat_state)
-        return {k: v for k, v in new.items() if k not in FLAGS}, layouts[2].unpack(records)
+            return self._compiled(*args)
 
     def _flags(self, state: dict) -> dict:
         """The carried flags, all False: the gate's mask (gated critic), the faults (bounds)."""

@@ -234,6 +234,9 @@ class AdaptiveLaw(Optimizer):
 #: of a few ``1e-16`` moves the roots by up to about ``1e-13`` of the spread
 #: here). In the paper's example 0.1% of the excitation matrices lie above it.
 _CUBIC_R_MAX = 1 - 1e-6
+#: fewer matrices than this take ``eigvalsh`` (measured: 100 of them 67 us, the
+#: closed form 168 us; 1000: 601 against 262 us)
+_CLOSED_FORM_BATCH = 512
 #: below this ``lambda_min / lambda_max`` too: the closed forms find ``lambda_min``
 #: to about ``1e-13 lambda_max``, so to 1e-7 of itself above it
 _CLOSED_FORM_RATIO_MIN = 1e-6
@@ -242,13 +245,14 @@ _CLOSED_FORM_RATIO_MIN = 1e-6
 def eigenvalue_range(P):
     """``(lambda_min, lambda_max)`` of each symmetric PSD ``P (..., p, p)``, clamped at 0.
 
-    For ``p <= 3`` by :func:`closed_form_range`, with ``eigvalsh`` for the
-    matrices it leaves out; larger ``P`` by ``eigvalsh``. (``eigvalsh`` of a
-    batch of 3 x 3 matrices costs about 0.55 us each, the closed form 0.15 us:
-    at 1024 runs of the paper's example, recording both laws' excitation every
-    10 samples, 117 against 31 us a sample.)
+    For ``p <= 3`` and at least :data:`_CLOSED_FORM_BATCH` matrices by
+    :func:`closed_form_range`, with ``eigvalsh`` for the matrices it leaves
+    out; otherwise by ``eigvalsh``. (``eigvalsh`` of a batch of 3 x 3 matrices
+    costs about 0.55 us each, the closed form's ~40 batched operations 0.09 us
+    each from 10,000 matrices on, but more than ``eigvalsh`` below a few
+    hundred.)
     """
-    if P.shape[-1] > 3:
+    if P.shape[-1] > 3 or P[..., 0, 0].numel() < _CLOSED_FORM_BATCH:
         ev = torch.linalg.eigvalsh(P).clamp(min=0)
         return ev[..., 0], ev[..., -1]
     low, high, exact = closed_form_range(P)
