@@ -285,9 +285,9 @@ class CompiledChunk:
     own thread (the graph's C++ releases the GIL). The runs are independent,
     so the numbers are the same; unlike OpenMP threads inside the kernels,
     which meet at a barrier after each of its ~80 loops, a tile whose thread
-    loses its core delays only itself (at 1024 runs on 2 cores with another
-    process busy: 2 OpenMP threads 4x slower than one, 2 tiles still 1.4x
-    faster).
+    loses its core delays only itself (at 1024 runs on 2 cores, one of them
+    kept busy by another process: 2 OpenMP threads took 4x one thread's time,
+    2 tiles 0.83 of it).
     """
 
     def __init__(self, step: OnlineStep, device: torch.device, masked: bool = False,
