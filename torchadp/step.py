@@ -412,7 +412,7 @@ class CompiledChunk:
                 def body(carry, xs):  # xs: ``stride`` samples' inputs
                     # the inner scan's per-sample outputs: none (an empty tensor)
                     flat, _ = scan(lambda c, x: (sample(c, x), c.new_zeros(0)), carry, xs)
-                    return flat.clone(), record(flat)
+                    return flat, record(flat)
 
             return scan(body, flat_state, flat_inputs)
 
