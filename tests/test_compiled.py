@@ -223,8 +223,9 @@ def test_the_chunk_records_the_booked_samples_only():
 def test_tiles_of_the_batch_run_in_threads_as_one_batch():
     from torchadp.step import CompiledChunk
 
-    # four runs with their own noise: two tiles of two, each in its own thread
-    settings = _settings(scenario="noise", noise=0.1, critic_gate=0.05, T=0.8, batch=4)
+    # four runs with their own noise: two tiles of two, each in its own thread (900 samples:
+    # two whole chunks and a part-filled one, the masked graph)
+    settings = _settings(scenario="noise", noise=0.1, critic_gate=0.05, T=0.9, batch=4)
     eager = experiment.build(settings, compile=False).run()
     loop = experiment.build(settings, compile=True, chunk_steps=CHUNK, threads=2)
     assert (loop.tiles, loop.threads) == (2, 1)
@@ -233,7 +234,7 @@ def test_tiles_of_the_batch_run_in_threads_as_one_batch():
     for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
         torch.testing.assert_close(getattr(compiled, name), getattr(eager, name),
                                    rtol=0, atol=1e-10, msg=name)
-    assert compiled.extra["chunk_threads"] == 2
+    assert compiled.extra["chunk_threads"] == 2 and loop._part_chunk.tiles == 2
     with pytest.raises(ValueError, match="tiles"):
         CompiledChunk(loop._chunk_step, torch.device("cpu"), tiles=0)
     with pytest.raises(ValueError, match="divide"):
