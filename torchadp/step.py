@@ -308,9 +308,9 @@ class CompiledChunk:
         if B % self.tiles:
             raise ValueError(f"{self.tiles} tiles need a batch they divide, got {B} runs")
         size = B // self.tiles
-        parts = [(state, inputs)] if self.tiles == 1 else [
-            (_rows_of(state, slice(t * size, (t + 1) * size), B),
-             _rows_of(inputs, slice(t * size, (t + 1) * size), B, dim=1))
+        parts = [self._prepare(state, inputs)] if self.tiles == 1 else [
+            self._prepare(_rows_of(state, slice(t * size, (t + 1) * size), B),
+                          _rows_of(inputs, slice(t * size, (t + 1) * size), B, dim=1))
             for t in range(self.tiles)]
         layouts, ready = self._layouts_of(*parts[0])
         # a graph's first call compiles it: alone, before the other tiles use it
@@ -333,18 +333,21 @@ class CompiledChunk:
         new = layouts[0].unpack(flat_state)
         return {k: v for k, v in new.items() if k not in FLAGS}, layouts[2].unpack(records)
 
-    def _layouts_of(self, state: dict, inputs: dict):
+    def _prepare(self, state: dict, inputs: dict):
+        """``(carried, groups)`` of one tile: the state with its flags, the inputs grouped."""
+        groups = _input_groups(inputs)
+        K = next(iter(next(iter(groups.values())).values())).shape[0]
+        if K % self.stride:
+            raise ValueError(f"a chunk of stride {self.stride} needs a multiple of it samples, "
+                             f"got {K}")
+        return {**state, **self._flags(state)}, groups
+
+    def _layouts_of(self, carried: dict, groups: dict):
         """``(layouts, ready)``: the packings of one tile, and whether its graph has run.
 
         A new graph is made where the shapes differ from the last call's.
         """
-        K = next(iter(_flat_inputs(inputs).values())).shape[0]
-        if K % self.stride:
-            raise ValueError(f"a chunk of stride {self.stride} needs a multiple of it samples, "
-                             f"got {K}")
-        carried = {**state, **self._flags(state)}
-        layouts = (Packing(carried, 1),
-                   tuple(Packing(g, 2) for g in _input_groups(inputs).values()),
+        layouts = (Packing(carried, 1), tuple(Packing(g, 2) for g in groups.values()),
                    Packing(_record(self.step, carried), 1))
         shapes = (layouts[0].slices, tuple(p.slices for p in layouts[1]), layouts[2].slices)
         ready = self._compiled is not None and shapes == self._layouts
@@ -352,14 +355,12 @@ class CompiledChunk:
             self._compiled, self._layouts = self._compile(*layouts), shapes
         return layouts, ready
 
-    def _run(self, layouts, state: dict, inputs: dict):
-        """``(flat_state, flat_records)`` of the chunk over ``state``'s runs."""
-        dtype = state["x"].dtype
-        carried = {**state, **self._flags(state)}
+    def _run(self, layouts, carried: dict, groups: dict):
+        """``(flat_state, flat_records)`` of the chunk over one tile's runs."""
+        dtype = carried["x"].dtype
         args = (layouts[0].pack(carried, dtype),
                 tuple(p.pack(g, dtype).unflatten(0, (-1, self.stride)) if self.stride > 1
-                      else p.pack(g, dtype)
-                      for p, g in zip(layouts[1], _input_groups(inputs).values())))
+                      else p.pack(g, dtype) for p, g in zip(layouts[1], groups.values())))
         try:
             return self._compiled(*args)
         except Exception:  # noqa: BLE001  (anything torch.compile may raise)
