@@ -57,6 +57,7 @@ import torch
 import torchadp as ta
 from models import na2014 as model
 from torchadp import metrics
+from torchadp.improvement import ModelPolicyImprovement
 
 from ._cli import Parser as _Parser, number_or_none, remove_new as _remove_new
 
@@ -65,12 +66,15 @@ DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[
                 w0=[1.0, 1.0, 1.0], noise_until=4.0, noise_hold=1e-3, seed=0, batch=1,
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
                 checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
-                threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0)
+                threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0,
+                critic="improvement", improve_every=1.0, improve_gate=1e-3)
 #: settings a scenario sets unless their flags are given (the paper's scenarios: DEFAULTS)
-SCENARIO_GAINS = {"probing": {"gamma1": 3000.0, "gamma2": 1.0, "critic_gate": None,
+SCENARIO_GAINS = {"probing": {"critic": "law", "gamma1": 3000.0, "gamma2": 1.0,
+                              "critic_gate": None,
                               "critic_lower": [None, -1.0, 1.2],
                               "critic_upper": [None, 1.0, 3.0]}}
 COMPILE = {"auto": "auto", "on": True, "off": False}
+CRITICS = ("improvement", "law")
 
 
 class _ScenarioDefault:
@@ -147,6 +151,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d["seed"], help="noise seed (run b: its own draws)")
     p.add_argument("--batch", type=int, default=d["batch"],
                    help="independent runs (noise realisations) at once")
+    p.add_argument("--critic", choices=CRITICS, default=SCENARIO_DEFAULT,
+                   help="how the critic learns: 'improvement', policy improvement through the "
+                        "identified model (torchadp.improvement; no critic law), or 'law', the "
+                        "paper's critic law (38) with --gamma2, --critic-gate and the bounds "
+                        f"({d['critic']}; law with --scenario probing)")
+    p.add_argument("--improve-every", type=float, default=d["improve_every"],
+                   help="simulated seconds between policy improvements (--critic improvement)")
+    p.add_argument("--improve-gate", type=number_or_none, default=d["improve_gate"],
+                   help="relative online error bound of the identifier below which the policy "
+                        "is improved; 'none': from the first improvement (--critic improvement)")
     p.add_argument("--critic-lower", type=number_or_none, nargs=3, metavar=("W1", "W2", "W3"),
                    default=SCENARIO_DEFAULT,
                    help="the critic law projects W_hat onto this lower bound ('none': no bound "
@@ -190,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: flags that must be finite and > 0 (the library checks them too, but by its own names)
 POSITIVE = ("T", "dt", "k", "ell", "gamma1", "gamma2", "noise_until", "noise_hold",
-            "state_bound", "weight_bound", "probe_until")
+            "state_bound", "weight_bound", "probe_until", "improve_every")
 
 
 def _flag(key):
@@ -207,10 +221,10 @@ def settings_from_args(args) -> dict:
     for key in POSITIVE:
         if not (math.isfinite(s[key]) and s[key] > 0):
             raise ValueError(f"{_flag(key)} must be a finite number > 0, got {s[key]!r}")
-    if s["critic_gate"] is not None and not (math.isfinite(s["critic_gate"])
-                                             and s["critic_gate"] > 0):
-        raise ValueError(f"--critic-gate must be a finite number > 0 or 'none', got "
-                         f"{s['critic_gate']!r}")
+    for key in ("critic_gate", "improve_gate"):
+        if s[key] is not None and not (math.isfinite(s[key]) and s[key] > 0):
+            raise ValueError(f"{_flag(key)} must be a finite number > 0 or 'none', got "
+                             f"{s[key]!r}")
     if s["probe_amplitude"] < 0 or not math.isfinite(s["probe_amplitude"]):
         raise ValueError(f"--probe-amplitude must be a finite amplitude >= 0, got "
                          f"{s['probe_amplitude']!r}")
@@ -259,9 +273,14 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
                        batch_size=Bn)
     controller = ta.TrackingController(identifier, critic)
     id_law = ta.ParameterEstimationError([identifier.C_hat], gain=s["gamma1"], ell=s["ell"])
-    critic_law = ta.ParameterEstimationError([critic.W_hat], gain=s["gamma2"], ell=s["ell"],
-                                             lower=_bound(s.get("critic_lower"), -math.inf),
-                                             upper=_bound(s.get("critic_upper"), math.inf))
+    critic_law = improvement = None
+    if s.get("critic", "law") == "law":  # checkpoints from before the option: the law
+        critic_law = ta.ParameterEstimationError(
+            [critic.W_hat], gain=s["gamma2"], ell=s["ell"],
+            lower=_bound(s.get("critic_lower"), -math.inf),
+            upper=_bound(s.get("critic_upper"), math.inf))
+    else:
+        improvement = ModelPolicyImprovement(every=s["improve_every"], gate=s["improve_gate"])
     noise = None
     if s["noise"] > 0:
         noise = ta.HeldUniformNoise(s["noise"], s["noise_hold"], s["noise_until"], (Bn, 2),
@@ -276,7 +295,9 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
     truth = {"C": torch.tensor(model.C_TRUE), "W": torch.tensor(model.W_BEST)}
     guard = ta.FaultGuard(s["state_bound"], s["weight_bound"], s["on_fault"])
     every = s["checkpoint_every"] if checkpoint_path is not None and s["checkpoint_every"] else None
-    loop_options = dict(measurement_noise=noise, probing=probe, critic_gate=s["critic_gate"],
+    loop_options = dict(measurement_noise=noise, probing=probe,
+                        critic_gate=s["critic_gate"] if critic_law is not None else None,
+                        policy_improvement=improvement,
                         logger=logger,
                         log_every=s["log_every"], record_every=record_every, truth=truth,
                         guard=guard, checkpoint_path=checkpoint_path, checkpoint_every=every,

@@ -14,8 +14,9 @@ from experiments import na2014 as experiment
 CHUNK = 400
 
 
-def _settings(**changes):
-    return {**experiment.DEFAULTS, "scenario": "noise-free", "noise": 0.0, **changes}
+def _settings(**changes):  # the critic law (38): its graph holds the most
+    return {**experiment.DEFAULTS, "scenario": "noise-free", "noise": 0.0, "critic": "law",
+            **changes}
 
 
 def _pair(settings, **options):
@@ -84,6 +85,32 @@ def test_compiled_run_interrupted_and_resumed_equals_the_whole_run_bit_for_bit(t
     resumed = second.run()
     for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
         assert torch.equal(getattr(resumed, name), getattr(whole, name)), name
+
+
+def test_compiled_policy_improvement_matches_eager_and_resumes_bit_for_bit(tmp_path):
+    # the main command's critic: no critic law, W_hat improved between chunks at 3 and 4 s
+    settings = _settings(critic="improvement", T=4.0)
+    eager, whole = _pair(settings)
+    # the bound is above the gate at 1 s, C_hat still moving at 2 s
+    assert [h["t"] for h in whole.extra["improvements"]] == [3.0, 4.0]
+    assert whole.extra["improvements"][0]["taken"] == [True]
+    for name in ("x", "u", "C_hat", "W_hat"):
+        torch.testing.assert_close(getattr(whole, name), getattr(eager, name), rtol=0,
+                                   atol=1e-10, msg=name)
+    path = tmp_path / "ck.pt"
+    first = experiment.build(settings, logger=_StopAtLog(3100), checkpoint_path=path,
+                             compile=True, chunk_steps=CHUNK)
+    with pytest.raises(KeyboardInterrupt):
+        first.run()
+    state = torch.load(path, weights_only=True)
+    assert state["step"] == 3000 and len(state["improvement"]["history"]) == 1
+    second = experiment.build(state["metadata"]["settings"], checkpoint_path=path,
+                              compile=True, chunk_steps=CHUNK)
+    second.load_state_dict(state)
+    resumed = second.run()
+    for name in ("x", "u", "C_hat", "W_hat"):
+        assert torch.equal(getattr(resumed, name), getattr(whole, name)), name
+    assert resumed.extra["improvements"] == whole.extra["improvements"]
 
 
 def test_compile_settings_are_checked_and_auto_stays_eager_for_short_runs():

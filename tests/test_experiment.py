@@ -141,7 +141,7 @@ def test_a_refused_run_leaves_no_file_behind(tmp_path, existing):
 def test_loss_of_excitation_is_a_finding_in_the_printed_summary(tmp_path):
     # the critic learning from t = 0 with a fast forgetting rate: P2 empties by 5 s
     proc = subprocess.run([sys.executable, "-m", "experiments.na2014", "--T", "6", "--ell", "10",
-                           "--critic-gate", "none", "--out", str(tmp_path), "--no-figures",
+                           "--critic", "law", "--critic-gate", "none", "--out", str(tmp_path), "--no-figures",
                            "--compile", "off"], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert "finding: loss of excitation: lambda_min(P2)" in proc.stdout

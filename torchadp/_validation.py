@@ -81,10 +81,15 @@ def batch_shape(name: str, shape, what: str) -> tuple:
     return tuple(shape)
 
 
-def batch_size(value) -> int:
+def positive_int(name: str, value) -> int:
+    """``value`` as an int that is >= 1."""
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"batch_size must be a positive integer, got {value!r}")
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
     return value
+
+
+def batch_size(value) -> int:
+    return positive_int("batch_size", value)
 
 
 def basis_follows(name: str, basis, like: torch.Tensor) -> None:

@@ -17,6 +17,7 @@ from . import _validation as check
 from .charts import _charts, _metrics, _truth_metrics
 from .checkpoint import save_atomic
 from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
+from .improvement import PolicyImprovement
 from .loggers import Logger, NullLogger
 from .optim import AdaptiveLaw, ParameterEstimationError
 from .optim.base import EIGENVALUE_KEYS, eigenvalue_range
@@ -258,6 +259,16 @@ class OnlineLoop:
     progress : bool, default False
         Show a progress bar (``tqdm``, on stderr) while :meth:`run` runs; it
         appears only once a run has taken 2 s, and goes when the run ends.
+    policy_improvement : PolicyImprovement, optional
+        Improves ``W_hat`` every ``policy_improvement.every`` simulated seconds
+        (:meth:`~torchadp.improvement.PolicyImprovement.improve`, between
+        samples; compiled chunks end there), from the reference's coming
+        windows and the largest tracking error ``|e|`` each run has had so far
+        (its recorded samples, :attr:`error_scale`). Its record of what it did
+        goes to ``Trajectory.extra['improvements']``; ``critic/J_hat`` (the
+        cost of the policy in use, through the model) and ``critic/improved``
+        to the logger. It may go with a critic law or alone
+        (``critic_law=None``).
     """
 
     def __init__(self, plant: Callable, controller: TrackingController,
@@ -272,7 +283,7 @@ class OnlineLoop:
                  excitation_watch: ExcitationWatch | None = ExcitationWatch(),
                  checkpoint_path=None, checkpoint_every: float | None = None,
                  metadata: dict | None = None, threads="auto", carry_over: bool = False,
-                 progress: bool = False):
+                 progress: bool = False, policy_improvement: PolicyImprovement | None = None):
         if not isinstance(controller, TrackingController):
             raise ValueError(f"controller must be a TrackingController, got "
                              f"{type(controller).__name__}")
@@ -290,6 +301,16 @@ class OnlineLoop:
             if law is not None and law.estimate is not param:
                 raise ValueError(f"{name} must be a law on the controller's own estimate "
                                  f"({'identifier.C_hat' if param is ident.C_hat else 'critic.W_hat'})")
+        if policy_improvement is not None and not isinstance(policy_improvement,
+                                                             PolicyImprovement):
+            raise ValueError(f"policy_improvement must be a PolicyImprovement "
+                             f"(torchadp.improvement) or None, got "
+                             f"{type(policy_improvement).__name__}")
+        if policy_improvement is not None and policy_improvement.gate is not None and not \
+                isinstance(identifier_law, ParameterEstimationError):
+            raise ValueError("a policy_improvement with a gate needs a ParameterEstimationError "
+                             "identifier_law (it gates on that law's online error bound); give "
+                             "it gate=None to improve without one")
         if critic_gate is not None:
             critic_gate = check.positive_float("critic_gate", critic_gate)
             if not isinstance(identifier_law, ParameterEstimationError):
@@ -327,6 +348,11 @@ class OnlineLoop:
         self.checkpoint_path = None if checkpoint_path is None else Path(checkpoint_path)
         self.checkpoint_steps = (None if checkpoint_every is None
                                  else max(1, round(checkpoint_every / dt)))
+        self.improvement, self.reference = policy_improvement, reference
+        self.improve_steps = (None if policy_improvement is None
+                              else max(1, round(policy_improvement.every / dt)))
+        # compiled chunks end at checkpoints and improvements
+        self._periods = [k for k in (self.checkpoint_steps, self.improve_steps) if k]
         self.N = N = max(1, round(self.T / dt))
         ts = torch.arange(N + 1, dtype=torch.float64) * dt
         self.ref = _reference_on(reference, ident.regressor, ts, B, n, dtype, device)
@@ -367,6 +393,7 @@ class OnlineLoop:
         self.low_since = {"P1": [None] * B, "P2": [None] * B}
         self.reported = {"P1": [False] * B, "P2": [False] * B}
         self.excitation_peak = {"P1": self.x.new_zeros(B), "P2": self.x.new_zeros(B)}
+        self.error_scale = self.x.new_zeros(B)  # the largest recorded |e| of each run
         # tensors the step changes in place (views of the module's own), and the
         # buffers that keep their last good values
         self._inplace = {"C_hat": ident.C_hat.detach(), "W_hat": critic.W_hat.detach(),
@@ -390,7 +417,8 @@ class OnlineLoop:
             # the samples the loop books are multiples of this: the chunk records only those
             booked = math.gcd(record_every, log_every if self._logging else 0)
             self._chunk_steps = _chunk_steps(chunk_steps, B, ident, critic, record_every,
-                                             self.checkpoint_steps, N, booked)
+                                             math.gcd(*self._periods) if self._periods
+                                             else None, N, booked)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._step.bounds, unrolled=True)
             if device.type == "cpu":
@@ -525,7 +553,8 @@ class OnlineLoop:
                            if isinstance(v, torch.Tensor)},
             "masked": dict(self.masked), "alive": self.alive,
             "low_since": self.low_since, "reported": self.reported,
-            "excitation_peak": self.excitation_peak,
+            "excitation_peak": self.excitation_peak, "error_scale": self.error_scale,
+            "improvement": None if self.improvement is None else self.improvement.state_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -548,6 +577,9 @@ class OnlineLoop:
         self._all_alive = bool(self.alive.all())
         self.low_since, self.reported = state["low_since"], state["reported"]
         self.excitation_peak = dict(state["excitation_peak"])
+        self.error_scale = state["error_scale"]
+        if self.improvement is not None:
+            self.improvement.load_state_dict(state["improvement"])
         self._keep_good()
 
     def _wall(self) -> float:
@@ -581,6 +613,8 @@ class OnlineLoop:
             rec.C_hat[ks], rec.W_hat[ks] = C_hat[idx], W_hat[idx]
             rec.excitation_identifier[ks] = lam["P1"][idx]
             rec.excitation_critic[ks] = lam["P2"][idx]
+            e = x[idx] - self.ref[0][ref_idx]
+            self.error_scale = torch.maximum(self.error_scale, e.norm(dim=-1).amax(0))
             if self.watch is not None:
                 self._watch_excitation([steps[r] for r in rows], {
                     name: None if r is None else (r[0][idx], r[1][idx])
@@ -773,6 +807,8 @@ class OnlineLoop:
             self._leave_inference()
         self.rec.steps, self.rec.wall_s = self.N, self.wall_s
         self.rec.extra.update(masked=dict(self.masked), chunk_threads=self.tiles)
+        if self.improvement is not None:
+            self.rec.extra["improvements"] = self.improvement.history
         return self.rec
 
     def _eager_step(self, i):
@@ -788,8 +824,8 @@ class OnlineLoop:
             return None
         K = self._chunk_steps
         last = min(self.N, (i - 1) // K * K + K)  # chunks aligned to the run, so resuming
-        if self.checkpoint_steps:                 # mid-chunk gives the same arithmetic
-            last = min(last, -(-i // self.checkpoint_steps) * self.checkpoint_steps)
+        for period in self._periods:              # mid-chunk gives the same arithmetic
+            last = min(last, -(-i // period) * period)
         return last
 
     def _run_chunk(self, first, last) -> bool:
@@ -865,9 +901,32 @@ class OnlineLoop:
         self.step = i
         if self._bar is not None and (i - self._bar.n >= 200 or i == self.N):
             self._bar.update(i - self._bar.n)
+        if self.improve_steps and i > 0 and i % self.improve_steps == 0:
+            self._improve(i)
         self._keep_good()
         if self.checkpoint_steps and i > 0 and i % self.checkpoint_steps == 0:
             self.save_checkpoint()
+
+    def _improve(self, i):
+        """The policy improvement after sample ``i``; logs the policy's cost through the model."""
+        started = time.perf_counter()
+        with torch.inference_mode(False):  # its rollouts need autograd
+            improvement = self.improvement
+            calls = len(improvement.history)
+            taken = improvement.improve(self.controller, self.identifier_law, i * self.dt,
+                                        self.reference, self.error_scale.clone())
+            self.rec.extra["improvement_s"] = (self.rec.extra.get("improvement_s", 0.0)
+                                               + time.perf_counter() - started)
+            if not self._logging or len(improvement.history) == calls:
+                return
+            last = improvement.history[-1]
+            metrics = {}
+            for b in self.log_runs:
+                J = last["J_new"][b] if last["taken"][b] else last["J_old"][b]
+                if last["ready"][b] and math.isfinite(J):
+                    metrics[f"{self.prefixes[b]}critic/J_hat"] = J
+                metrics[f"{self.prefixes[b]}critic/improved"] = float(taken[b])
+            self.logger.log_metrics(metrics, step=i)
 
 
 def simulate(plant: Callable, controller: TrackingController,

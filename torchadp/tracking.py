@@ -84,10 +84,13 @@ class TrackingController(nn.Module):
         With a state-dependent input gain, ``g(xd)^+ = (g^T g)^-1 g^T`` in place
         of ``B^+`` (``g(xd)`` of full column rank ``m``, as an input gain is).
         """
-        v = xd_dot - self.identifier.drift(xd, f_xd, C_hat)
+        return self.input_inverse(xd_dot - self.identifier.drift(xd, f_xd, C_hat), xd)
+
+    def input_inverse(self, v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """``B^+ v``, or ``g(x)^+ v`` for a state-dependent input gain, shape ``(B, m)``."""
         if self.B_pinv is not None:
             return small.linear(v, self.B_pinv)
-        g = self.identifier.input_gain(xd)
+        g = self.identifier.input_gain(x)
         return torch.linalg.solve(g.mT @ g, g.mT @ v.unsqueeze(-1)).squeeze(-1)
 
     def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None, C_hat=None,

@@ -72,6 +72,16 @@ class Basis(nn.Module):
         """Jacobian ``d features / d x`` of shape ``(B, F, n)`` (``grad Phi``, eq. (26))."""
         return self._jacobian(self._check(x))
 
+    def quadratic_form(self) -> torch.Tensor | None:
+        """``T (F, n, n)`` with ``features(x)_f = x^T T_f x`` for every ``x``, or None.
+
+        A basis of quadratic forms (``V(e) = e^T M e``, as in LQR) says so here;
+        then ``W^T grad Phi(e) = e^T (M + M^T)`` with ``M = sum_f W_f T_f``, one
+        product where the Jacobian takes several (the policy improvement's
+        rollouts use it). None by default: not known to be one.
+        """
+        return None
+
     def _jacobian(self, x: torch.Tensor) -> torch.Tensor:
         def single(xi):
             return self._features(xi.unsqueeze(0)).squeeze(0)

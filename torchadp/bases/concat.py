@@ -36,3 +36,7 @@ class Concatenated(Basis):
 
     def feature_names(self, input_names=None):
         return [name for p in self.parts for name in p.feature_names(input_names)]
+
+    def quadratic_form(self):
+        forms = [p.quadratic_form() for p in self.parts]
+        return None if any(T is None for T in forms) else torch.cat(forms)

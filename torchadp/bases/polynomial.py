@@ -84,6 +84,15 @@ class Polynomial(Basis):
                               others.unsqueeze(-1))
         return J[..., :self.n_inputs]
 
+    def quadratic_form(self):
+        """``T (F, n, n)``, ``x^T T_f x`` = monomial ``f``, when every monomial has degree 2."""
+        if self.min_degree != 2 or self.degree != 2:
+            return None
+        F, n = self.factors.shape[0], self.n_inputs
+        T = self.exponents.new_zeros(F, n, n)
+        T[torch.arange(F), self.factors[:, 0], self.factors[:, 1]] = 1.0
+        return T
+
     def feature_names(self, input_names=None):
         names = self._input_names(input_names)
         out = []

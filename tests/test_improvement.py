@@ -1,0 +1,211 @@
+"""Policy improvement through the identified model: the rollout cost, BFGS, the acceptance rule."""
+
+import math
+
+import pytest
+import torch
+
+import torchadp as ta
+from models import na2014
+from problems import paper_setup, riccati
+from torchadp.bases import Custom, GaussianRBF, Polynomial
+from torchadp.improvement import (ModelPolicyImprovement, PolicyImprovement, bfgs,
+                                  closed_loop_cost, start_directions)
+
+
+def paper_controller(C=na2014.C_TRUE, batch_size=1):
+    ident = ta.Identifier(na2014.A, na2014.B, na2014.regressor(), k=1e-3, C0=C,
+                          batch_size=batch_size)
+    critic = ta.Critic(na2014.critic_basis(), na2014.B, na2014.Q, na2014.R, W0=[1.0, 1.0, 1.0],
+                       batch_size=batch_size)
+    return ta.TrackingController(ident, critic)
+
+
+def test_rollout_cost_is_the_policy_cost_of_the_true_plant():
+    """With C_hat = C and policy_cost's starts, horizon and step: its J, to rounding."""
+    controller = paper_controller(batch_size=2)
+    W = torch.tensor([na2014.W_BEST, [1.0, 1.0, 1.0]])
+    e0, t0 = na2014.starts()
+    J, stable = closed_loop_cost(na2014.dynamics, controller, W, controller.identifier.C_hat,
+                                 e0, t0, na2014.reference, na2014.COST_HORIZON, na2014.COST_DT,
+                                 decay=1e-3)
+    torch.testing.assert_close(J, na2014.policy_cost(W)[0], rtol=1e-12, atol=0)
+    assert stable.all()
+
+
+@pytest.mark.parametrize("basis", [na2014.critic_basis(),
+                                   Custom(lambda e: torch.stack([e[:, 0] ** 2, e[:, 0] * e[:, 1],
+                                                                 e[:, 1] ** 2], -1), 2,
+                                          ["e1^2", "e1 e2", "e2^2"])],
+                         ids=["quadratic-form", "jacobian"])
+def test_cost_gradient_matches_finite_differences(basis):
+    """Autograd through the RK4 rollout against central differences, both value-gradient paths."""
+    controller = paper_controller()
+    controller.critic.basis = basis
+    improvement = ModelPolicyImprovement(horizon=2.0, dt=0.1, count=8)
+    runs, scale = torch.arange(1), torch.ones(1)
+
+    def J(W):
+        return improvement.objective(controller, W, 0.5, na2014.reference, scale, runs)
+
+    W = torch.tensor([[0.7, 0.3, 1.4]], requires_grad=True)
+    (grad,) = torch.autograd.grad(J(W).sum(), W)
+    h = 1e-6
+    fd = torch.stack([(J(W.detach() + h * e) - J(W.detach() - h * e)) / (2 * h)
+                      for e in torch.eye(3)], -1)
+    torch.testing.assert_close(grad, fd, rtol=1e-6, atol=1e-9)
+    assert grad[0, 0] == 0  # W1 (e1^2) acts on no control: B = [0; 2]
+    assert grad[0, 1:].abs().min() > 1e-3
+
+
+def test_true_linear_model_gives_the_lqr_gain():
+    """x' = A x + u, Q = R = I: the best stationary policy is the Riccati one, from any starts."""
+    A = [[-2.0, 2.0], [0.0, -3.0]]  # closed-loop poles below -2: the 4 s horizon's tail < 1e-13
+    B = torch.eye(2).tolist()
+    zero = Custom(lambda x: x[:, :1] * 0, 2, ["0"])  # no unknown part: C^T f(x) = 0
+    ident = ta.Identifier(A, B, zero, k=1e-3)
+    critic = ta.Critic(Polynomial(2, degree=2, min_degree=2), B, torch.eye(2), torch.eye(2),
+                       W0=[1.0, 0.0, 1.0])
+    controller = ta.TrackingController(ident, critic)
+    P, W_lqr = riccati(A, B)
+
+    def regulate(t):  # xd = 0
+        return torch.zeros(len(t), 2), torch.zeros(len(t), 2)
+
+    improvement = ModelPolicyImprovement(horizon=4.0, dt=0.02, count=4, iterations=40, tol=1e-9)
+    W, J, J0, converged = improvement.propose(controller, critic.W_hat.detach().clone(), 0.0,
+                                              regulate, torch.ones(1), torch.arange(1))
+    assert converged.all() and J < J0
+    # the gain R^-1 B^T P of the policy, ue = -1/2 grad V = -P e with V = e^T P e
+    P_W = torch.tensor([[W[0, 0], W[0, 1] / 2], [W[0, 1] / 2, W[0, 2]]])
+    torch.testing.assert_close(P_W, P, rtol=0, atol=1e-6)  # 3e-7 (RK4 at 0.02 s)
+
+
+def test_bfgs_minimises_each_run_on_its_own():
+    """Two runs of different quadratics in one batch: each reaches its own minimum."""
+    centre = torch.tensor([[1.0, -2.0], [3.0, 0.5]])
+    scale = torch.tensor([[1.0, 10.0], [0.1, 1.0]])
+
+    def fun(x):
+        return (scale * (x - centre) ** 2).sum(-1)
+
+    x, f, f0, converged = bfgs(fun, torch.zeros(2, 2), iterations=50, tol=1e-12)
+    torch.testing.assert_close(x, centre, rtol=0, atol=1e-8)
+    assert converged.all() and (f < f0).all()
+
+
+class _Scripted(PolicyImprovement):
+    """Proposes fixed weights with fixed costs: the acceptance rule alone."""
+
+    def __init__(self, W_new, J_new, J_old, **when):
+        super().__init__(**when)
+        self.out = W_new, J_new, J_old
+
+    def propose(self, controller, W, t, reference, scale, runs):
+        W_new, J_new, J_old = (v[runs] for v in self.out)
+        return W_new, J_new, J_old, torch.ones(len(runs), dtype=torch.bool)
+
+
+def test_never_takes_weights_with_a_larger_or_non_finite_cost():
+    controller = paper_controller(batch_size=4)
+    W_new = torch.full((4, 3), 2.0)
+    J_old = torch.tensor([1.0, 1.0, 1.0, 1.0])
+    J_new = torch.tensor([0.5, 1.5, math.inf, 1.0])  # lower, higher, not finite, equal
+    improvement = _Scripted(W_new, J_new, J_old, gate=None)
+    taken = improvement.improve(controller, None, 1.0, na2014.reference, torch.ones(4))
+    assert taken.tolist() == [True, False, False, False]
+    W = controller.critic.W_hat
+    assert W[0].tolist() == [2.0] * 3 and all(W[b].tolist() == [1.0] * 3 for b in (1, 2, 3))
+    # converged with an unchanged model: no run is due again
+    again = improvement.improve(controller, None, 2.0, na2014.reference, torch.ones(4))
+    assert not again.any() and len(improvement.history) == 1
+
+
+def test_improvement_lowers_the_model_cost_and_waits_for_the_gate():
+    controller, id_law, _ = paper_setup()
+    improvement = ModelPolicyImprovement(count=16, iterations=3)
+    # no data yet: the identifier's bound is infinite, nothing is improved
+    id_law.step(torch.ones(1, 3), torch.zeros(1, 2), 1e-3)
+    assert not improvement.improve(controller, id_law, 0.0, na2014.reference, torch.ones(1)).any()
+    with torch.no_grad():
+        controller.identifier.C_hat.copy_(torch.tensor(na2014.C_TRUE))
+    free = ModelPolicyImprovement(count=16, iterations=3, gate=None)
+    W0 = controller.critic.W_hat.detach().clone()
+    runs = torch.arange(1)
+    before = free.objective(controller, W0, 0.0, na2014.reference, torch.ones(1), runs)
+    assert free.improve(controller, id_law, 0.0, na2014.reference, torch.ones(1)).all()
+    after = free.objective(controller, controller.critic.W_hat.detach(), 0.0, na2014.reference,
+                           torch.ones(1), runs)
+    assert after < before - 0.1  # J_W0 2.28 here
+
+
+def test_loop_improves_the_critic_without_a_critic_law():
+    """The paper's plant, eager, 4 s: the gate opens, W_hat moves and the cost falls."""
+    controller, id_law, _ = paper_setup()
+    improvement = ModelPolicyImprovement(count=32, iterations=6)
+    logger = ta.MemoryLogger()
+    loop = ta.OnlineLoop(na2014.dynamics, controller, id_law, None, [0.0, 0.0], 4.0, 1e-3,
+                         na2014.reference, policy_improvement=improvement, logger=logger)
+    tr = loop.run()
+    history = tr.extra["improvements"]
+    # the bound is above 1e-3 at 1 s; at 2 s C_hat has moved since 1 s: not settled
+    assert [h["t"] for h in history] == [3.0, 4.0]
+    assert history[0]["taken"] == [True] and history[0]["J_new"][0] < history[0]["J_old"][0]
+    assert (tr.W_hat[-1, 0] != tr.W_hat[0, 0]).any() and tr.extra["improvement_s"] > 0
+    assert loop.error_scale[0] == pytest.approx(1.0, abs=1e-9)  # e(0) = [0, -1]
+    regret = (na2014.policy_cost(tr.W_hat[-1, 0])[0] - na2014.J_BEST) / na2014.J_BEST
+    assert regret < 0.05  # W_hat(0) has 0.235
+    assert [step for step, _ in logger.history["critic/J_hat"]] == [3000, 4000]
+    state = loop.state_dict()["improvement"]
+    assert state["history"] == history and state["converged"] is not None
+
+
+def test_quadratic_form_of_bases():
+    x = torch.randn(5, 3, dtype=torch.float64)
+    for basis in (Polynomial(3, degree=2, min_degree=2),
+                  Polynomial(3, degree=2, min_degree=2) + Polynomial(3, degree=2, min_degree=2)):
+        T = basis.quadratic_form()
+        torch.testing.assert_close(torch.einsum("bi,fij,bj->bf", x, T, x), basis(x))
+    assert Polynomial(3, degree=2).quadratic_form() is None  # has linear terms
+    assert GaussianRBF.grid([-1, -1], [1, 1], 2).quadratic_form() is None
+    assert (Polynomial(2, degree=2, min_degree=2) + GaussianRBF.grid([-1, -1], [1, 1], 2)
+            ).quadratic_form() is None
+
+
+def test_start_directions_are_unit_and_spread():
+    for n, count in ((2, 8), (3, 6), (3, 10)):
+        d = start_directions(n, count, dtype=torch.float64)
+        torch.testing.assert_close(d.norm(dim=-1), torch.ones(count, dtype=torch.float64))
+        assert torch.linalg.matrix_rank(d) == n
+    improvement = ModelPolicyImprovement(count=16, directions=8, radii=(0.1, 0.5), window=10.0)
+    e0, t0 = improvement.starts(2, 3.0, torch.tensor([2.0], dtype=torch.float64))
+    assert e0.shape == (1, 16, 2) and len(set(t0.tolist())) == 16
+    assert sorted(set(e0[0].norm(dim=-1).round(decimals=12).tolist())) == [0.2, 1.0]
+    assert float(t0.min()) == 3.0 and float(t0.max()) < 13.0
+
+
+@pytest.mark.parametrize("make, name", [
+    (lambda: ModelPolicyImprovement(horizon=0.0), "horizon"),
+    (lambda: ModelPolicyImprovement(dt=-1.0), "dt"),
+    (lambda: ModelPolicyImprovement(horizon=1.0, dt=2.0), "dt"),
+    (lambda: ModelPolicyImprovement(count=0), "count"),
+    (lambda: ModelPolicyImprovement(radii=()), "radii"),
+    (lambda: ModelPolicyImprovement(iterations=2.5), "iterations"),
+    (lambda: ModelPolicyImprovement(every=math.nan), "every"),
+    (lambda: ModelPolicyImprovement(gate=-1.0), "gate"),
+    (lambda: ModelPolicyImprovement(model_change=0.0), "model_change"),
+])
+def test_bad_settings_name_the_argument(make, name):
+    with pytest.raises(ValueError, match=name):
+        make()
+
+
+def test_loop_checks_the_improvement():
+    controller, id_law, critic_law = paper_setup()
+    with pytest.raises(ValueError, match="policy_improvement"):
+        ta.OnlineLoop(na2014.dynamics, controller, id_law, None, [0.0, 0.0], 1.0, 1e-3,
+                      na2014.reference, policy_improvement="yes")
+    gradient = ta.NormalisedGradient([controller.identifier.C_hat], gain=1.0)
+    with pytest.raises(ValueError, match="gate"):
+        ta.OnlineLoop(na2014.dynamics, controller, gradient, None, [0.0, 0.0], 1.0, 1e-3,
+                      na2014.reference, policy_improvement=ModelPolicyImprovement())

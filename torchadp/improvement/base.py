@@ -1,0 +1,152 @@
+"""The extension point for policy improvement: :class:`PolicyImprovement`."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .. import _validation as check
+
+
+class PolicyImprovement:
+    r"""Improves the critic's weights ``W_hat`` between samples of the online loop.
+
+    The critic law (38) fits the HJB relation (33) along the trajectory; where
+    the basis cannot hold ``V*`` (the paper's plant) its root need not be a
+    good, or even a stabilising, policy, and once the tracking error is small
+    its data vanish. A policy improvement instead lowers an objective
+    :math:`\hat J(W)` that measures the policy itself through the identified
+    model. The online loop (``OnlineLoop(policy_improvement=...)``) calls
+    :meth:`improve` every ``every`` simulated seconds.
+
+    The contract (what the loop and the tests rely on): a subclass implements
+
+    * :meth:`objective` ``(controller, W (R, l), t, reference, scale (R,), runs
+      (R,)) -> J_hat (R,)``: the cost of the policy of ``W`` for each of the
+      runs ``runs`` (indices into the batch), through the controller's
+      identified model (``C_hat[runs]``), at time ``t``; ``inf`` where it
+      cannot be computed (the model's closed loop blows up);
+    * :meth:`propose` ``(controller, W, t, reference, scale, runs) -> (W_new,
+      J_new, J_old, converged)``: candidate weights, ``J_hat`` of the
+      candidates and of ``W``, and whether each run's search has converged.
+
+    Only the ready runs are passed (a batch whose runs are all done costs nothing).
+
+    Built on them, :meth:`improve` decides when and what is taken:
+
+    * a run is *ready* when the identifier has converged by its own online
+      tests, no truth needed: the relative error bound
+      ``||M1||_F / (lambda_min(P1) ||C_hat||_F)`` of Remark 3 below ``gate``,
+      and ``C_hat`` settled (moved by at most ``model_change``, relative, since
+      the previous call); and when its model has moved since its last
+      improvement by more than ``model_change``, or that improvement had not
+      converged. The bound alone is not enough: it measures ``C_hat`` against
+      the least-squares fit of the filtered data ``P1``, ``Q1``, which noise
+      biases (on the paper's noise scenario it fell below 1e-2 at 4.5 s while
+      ``C_hat`` was 15% off, and stayed below 1e-3 from 6.5 s while the error
+      fell from 8% to 0.2% by 9.5 s);
+    * a ready run takes ``W_new`` only where ``J_new`` is finite and lower than
+      ``J_old``: the controller never switches to a policy the model calls
+      worse.
+
+    Parameters
+    ----------
+    every : float, default 1.0
+        Simulated seconds between calls.
+    gate : float or None, default 1e-3
+        Relative error bound of the identifier below which a run is improved
+        (with ``C_hat`` settled); None: no convergence test, every run is
+        improved from the first call (the identifier law need not then be a
+        :class:`~torchadp.optim.ParameterEstimationError`). On the paper's
+        noise-free run the bound is 1.7e-2 at 1.25 s, 4.4e-4 at 1.5 s and below
+        1e-5 from 1.75 s on (``C_hat`` within 2e-5 of ``C``).
+    model_change : float, default 1e-2
+        Relative change of ``C_hat`` since a run's last improvement that makes
+        it ready again.
+    """
+
+    def __init__(self, every: float = 1.0, gate: float | None = 1e-3,
+                 model_change: float = 1e-2):
+        self.every = check.positive_float("every", every)
+        self.gate = None if gate is None else check.positive_float("gate", gate)
+        self.model_change = check.positive_float("model_change", model_change)
+        self.C_last = None     # (B, p, n): C_hat at each run's last improvement (nan: none)
+        self.C_prev = None     # (B, p, n): C_hat at the previous call
+        self.converged = None  # (B,): did that improvement converge
+        self.history = []      # one dict per call that improved a run
+
+    # -- what a subclass supplies ------------------------------------------------
+    def objective(self, controller, W, t, reference, scale, runs) -> torch.Tensor:
+        """``J_hat (R,)`` of the weights ``W (R, l)`` of ``runs`` at time ``t`` (see the class docstring)."""
+        raise NotImplementedError
+
+    def propose(self, controller, W, t, reference, scale, runs):
+        """``(W_new, J_new, J_old, converged)``, each per run (see the class docstring)."""
+        raise NotImplementedError
+
+    # -- built on the above --------------------------------------------------------
+    def reset(self) -> None:
+        """Forget every earlier improvement, for a fresh run."""
+        self.C_last = self.C_prev = self.converged = None
+        self.history = []
+
+    def state_dict(self) -> dict:
+        return {"C_last": self.C_last, "C_prev": self.C_prev, "converged": self.converged,
+                "history": list(self.history)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.C_last, self.C_prev = state["C_last"], state["C_prev"]
+        self.converged = state["converged"]
+        self.history = list(state["history"])
+
+    def ready(self, controller, identifier_law) -> torch.Tensor:
+        """Which runs are due for an improvement, ``(B,)`` of bool (see the class docstring)."""
+        C_hat = controller.identifier.C_hat.detach()
+        Bn = C_hat.shape[0]
+        if self.C_last is None or self.C_last.shape != C_hat.shape:
+            self.C_last = torch.full_like(C_hat, math.nan)
+            self.C_prev = torch.full_like(C_hat, math.nan)
+            self.converged = torch.zeros(Bn, dtype=torch.bool, device=C_hat.device)
+        size = C_hat.flatten(1).norm(dim=1).clamp(min=torch.finfo(C_hat.dtype).tiny)
+
+        def moved(since):  # nan where there is no earlier C_hat
+            return (C_hat - since).flatten(1).norm(dim=1) / size
+
+        due = ~(moved(self.C_last) <= self.model_change) | ~self.converged
+        if self.gate is not None:
+            if not hasattr(identifier_law, "error_bound"):
+                raise ValueError("a policy improvement with a gate needs a "
+                                 "ParameterEstimationError identifier law (its online error "
+                                 "bound); pass gate=None to improve without one")
+            due = due & (identifier_law.error_bound() / size < self.gate) & (
+                moved(self.C_prev) <= self.model_change)
+        self.C_prev = C_hat.clone()
+        return due
+
+    @torch.no_grad()
+    def improve(self, controller, identifier_law, t: float, reference, scale) -> torch.Tensor:
+        """Improve the ready runs' ``W_hat`` in place; returns which runs took new weights.
+
+        ``scale (B,)``: the size of the tracking errors each run has seen (the
+        starts of :meth:`objective` scale with it); ``reference``: the loop's
+        ``t (K,) -> (xd, xd')``.
+        """
+        W_hat = controller.critic.W_hat
+        ready = self.ready(controller, identifier_law)
+        if not bool(ready.any()):
+            return torch.zeros_like(ready)
+        runs = ready.nonzero().flatten()
+        W_new, J_new, J_old, converged = self.propose(controller, W_hat.detach()[runs].clone(),
+                                                      t, reference, scale[runs], runs)
+        take = torch.isfinite(J_new) & (J_new < J_old)
+        W_hat[runs] = torch.where(take[:, None], W_new, W_hat[runs])
+        self.C_last[runs] = controller.identifier.C_hat.detach()[runs]
+        self.converged[runs] = converged
+        taken = torch.zeros_like(ready)
+        taken[runs] = take
+        J = {key: torch.full(ready.shape, math.nan, dtype=J_old.dtype).index_put_(
+            (runs.cpu(),), value.cpu()).tolist() for key, value in (("J_old", J_old),
+                                                                   ("J_new", J_new))}
+        self.history.append({"t": t, "ready": ready.tolist(), "taken": taken.tolist(), **J})
+        return taken

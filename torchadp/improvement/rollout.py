@@ -1,0 +1,340 @@
+"""Policy improvement through the identified model: the cost of a critic's policy by rollout."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .. import _small as small
+from .. import _validation as check
+from .base import PolicyImprovement
+
+
+#: the fractional parts of k GOLDEN, k = 0, 1, ..., are the most evenly spread sequence in [0, 1)
+GOLDEN = (math.sqrt(5) - 1) / 2
+
+
+def start_directions(n: int, count: int, dtype=torch.float64, device=None) -> torch.Tensor:
+    """``count`` unit vectors of ``R^n`` spread over every direction, ``(count, n)``.
+
+    ``n = 2``: equally spaced angles. Otherwise the ``2 n`` signed axes first,
+    then (where ``count > 2 n``) seeded Gaussian directions; fewer than
+    ``2 n`` takes the first ``count`` of ``e_1, -e_1, e_2, -e_2, ...``.
+    """
+    if n == 2:
+        angles = torch.arange(count, dtype=dtype, device=device) * (2 * math.pi / count)
+        return torch.stack([torch.cos(angles), torch.sin(angles)], -1)
+    eye = torch.eye(n, dtype=dtype, device=device)
+    axes = torch.stack([eye, -eye], 1).reshape(2 * n, n)
+    if count <= 2 * n:
+        return axes[:count]
+    g = torch.Generator().manual_seed(0)
+    more = torch.randn(count - 2 * n, n, generator=g, dtype=torch.float64).to(dtype=dtype,
+                                                                            device=device)
+    return torch.cat([axes, more / more.norm(dim=-1, keepdim=True)])
+
+
+def closed_loop_cost(dynamics, controller, W, C_hat, e0, t0, reference, horizon: float,
+                     dt: float, decay: float = 0.1, runs=None):
+    r"""The cost of the critic's policy from given starts, by a differentiable RK4 rollout.
+
+    From each start ``(e0_s, t0_s)`` the plant ``x' = dynamics(x, u)`` starts
+    at ``x = xd(t0_s) + e0_s`` under the control (29) of weights ``W`` and
+    model ``C_hat``, ``u = us + ue`` with the steady-state control (18)
+    ``us = B^+ (xd' - A xd - C_hat^T f(xd))`` and the feedback (28)
+    ``ue = -1/2 R^-1 B^T grad Phi(e)^T W`` (both continuous, not sampled), and
+
+    .. math::
+        J = \frac{1}{S} \sum_s \frac{1}{|e_{0,s}|^2}
+            \int_0^H (e^T Q e + u_e^T R u_e)\, dt
+
+    integrated with the state by RK4 of step ``dt``. Differentiable in ``W``
+    (autograd through the rollout). With ``dynamics`` the identified model
+    ``A x + B u + C_hat^T f(x)`` this is the improvement's :math:`\hat J`; with
+    the true plant and ``C_hat = C`` the truth it is judged by.
+
+    Parameters
+    ----------
+    dynamics : callable
+        ``(x (K, n), u (K, m)) -> x' (K, n)`` over the ``K = B S`` rollouts
+        (run-major: rollout ``b S + s`` is start ``s`` of run ``b``).
+    controller : TrackingController
+        Gives the known ``A``, ``B`` (or ``g(x)``), ``f``, ``Q``, ``R`` and ``Phi``.
+    W : Tensor (B, l)
+    C_hat : Tensor (B, p, n)
+    e0 : Tensor (S, n) or (B, S, n)
+        Starting errors, each nonzero.
+    t0 : Tensor (S,) or (B, S)
+        Start times (the reference's phases); per run only for a reference
+        shared by the runs (``(K, n)`` tables).
+    reference : callable
+        ``t (K,) -> (xd, xd')``, each ``(K, n)`` or ``(K, B, n)``.
+    horizon, dt : float
+        Length of each rollout and the RK4 step.
+    decay : float, default 0.1
+        A rollout is stable when ``|e(H)| <= decay |e(0)|``.
+    runs : Tensor (B,) of int, optional
+        Which runs of a per-run reference ``(K, B_ref, n)`` these are (default:
+        all, ``B_ref = B``).
+
+    Returns
+    -------
+    J : Tensor (B,)
+        Infinite for a run with a non-finite rollout.
+    stable : Tensor (B,) of bool
+        Whether every rollout of the run decayed (``J`` of an unstable one
+        stays finite, so that a descent can leave it; a truth that must be
+        admissible takes ``inf`` there).
+    """
+    ident, critic = controller.identifier, controller.critic
+    Bn, n = W.shape[0], ident.n
+    S = t0.shape[-1]
+    e0 = e0.expand(Bn, S, n).reshape(Bn * S, n)
+    if t0.ndim == 2:  # one start time per run and start: (1, B S), run-major as the states
+        t0 = t0.expand(Bn, S).reshape(1, Bn * S)
+    steps = max(1, round(horizon / dt))
+    dt = horizon / steps
+    # the reference at every RK4 stage time, one call: (2 steps + 1, B S, .)
+    times = (t0.reshape(-1)[None, :] + torch.arange(2 * steps + 1, dtype=t0.dtype,
+                                                    device=t0.device)[:, None]
+             * (0.5 * dt)).reshape(-1)
+    grid = []
+    for r in reference(times):
+        if t0.ndim == 2:
+            if r.ndim != 2:
+                raise ValueError("start times per run need a reference shared by the runs "
+                                 "(tables (K, n))")
+            grid.append(r.reshape(2 * steps + 1, Bn * S, n))
+        else:
+            grid.append(_per_run(r if r.ndim == 2 or runs is None else r[:, runs],
+                                 2 * steps + 1, S, Bn, n))
+    K = 2 * steps + 1
+    with torch.no_grad():  # the feed-forward (18) does not depend on W
+        xd, xd_dot = grid
+        f_xd = ident.regressor(xd.reshape(-1, n)).reshape(K, Bn, S, -1)
+        unknown = torch.einsum("kbsp,bpn->kbsn", f_xd, C_hat).reshape(K * Bn * S, n)
+        flat = xd.reshape(-1, n)
+        us = controller.input_inverse(xd_dot.reshape(-1, n) - small.linear(flat, ident.A)
+                                      - unknown, flat).reshape(K, Bn * S, -1)
+
+    value_gradient = _value_gradient(critic.basis, W, S)
+
+    def rate(j, x):  # x' and the running cost at stage time j
+        e = x - xd[j]
+        g = ident.input_matrix(x)
+        dV = value_gradient(e)                                  # (B S, n): dV/de
+        ue = -small.linear(dV if g is None else (dV.unsqueeze(1) @ g).squeeze(1), critic.G)
+        running = (small.linear(e, critic.Q) * e).sum(-1) + (small.linear(ue, critic.R)
+                                                            * ue).sum(-1)
+        return dynamics(x, us[j] + ue), running
+
+    x, cost = xd[0] + e0, e0.new_zeros(Bn * S)
+    for i in range(steps):
+        k1, c1 = rate(2 * i, x)
+        k2, c2 = rate(2 * i + 1, x + (0.5 * dt) * k1)
+        k3, c3 = rate(2 * i + 1, x + (0.5 * dt) * k2)
+        k4, c4 = rate(2 * i + 2, x + dt * k3)
+        x = x + (dt / 6) * (k1 + 2 * (k2 + k3) + k4)
+        cost = cost + (dt / 6) * (c1 + 2 * (c2 + c3) + c4)
+    norm0 = (e0 * e0).sum(-1)
+    e_end = x - xd[-1]
+    finite = (torch.isfinite(x).all(-1) & torch.isfinite(cost)).reshape(Bn, S).all(-1)
+    stable = ((e_end * e_end).sum(-1) <= decay ** 2 * norm0).reshape(Bn, S).all(-1) & finite
+    J = (cost / norm0).reshape(Bn, S).mean(-1)
+    return torch.where(finite, J, torch.full_like(J, math.inf)), stable
+
+
+def _value_gradient(basis, W, S):
+    """``e -> W^T grad Phi(e)``, ``(B S, n) -> (B S, n)``, for the weights ``W (B, l)`` of each run.
+
+    A quadratic basis gives it as one product per run (``e (M + M^T)``,
+    batched over the run's ``S`` starts: a batch of tiny matrices is slow).
+    """
+    T = basis.quadratic_form()
+    if T is None:
+        W_rep = W.repeat_interleave(S, 0)
+        return lambda e: (W_rep.unsqueeze(-1) * basis.jacobian(e)).sum(1)
+    M = torch.einsum("bf,fij->bij", W, T.to(W))
+    M = M + M.mT  # symmetric: e M = (M e)^T
+    Bn, n = M.shape[0], M.shape[1]
+    return lambda e: torch.bmm(e.view(Bn, S, n), M).view(Bn * S, n)
+
+
+def _per_run(r, K, S, Bn, n):
+    """A reference table of ``K S`` times as ``(K, B S, n)``, run-major."""
+    if r.ndim == 2:
+        return r.reshape(K, 1, S, n).expand(K, Bn, S, n).reshape(K, Bn * S, n)
+    return r.reshape(K, S, Bn, n).transpose(1, 2).reshape(K, Bn * S, n)
+
+
+def bfgs(fun, x0: torch.Tensor, iterations: int, tol: float = 1e-8, step: float = 0.1):
+    """Minimise ``fun (B, l) -> (B,)`` in every run at once: BFGS with a backtracking line search.
+
+    Each run keeps its own inverse-Hessian estimate and step; one iteration
+    is one evaluation of ``fun`` and its gradient (autograd) at every run's
+    trial point. A trial is taken where it is finite and lowers ``fun`` by
+    Armijo's rule, else the run's step shrinks by 4. The first step of a run
+    moves ``step (1 + |x|)`` along the gradient. A run stops once its gradient
+    is below ``tol (1 + |fun|)``.
+
+    Returns ``(x, f, f0, converged)``, each per run; ``f`` is ``fun(x)``, ``f0`` is ``fun(x0)``.
+    """
+    def value_and_grad(x):
+        x = x.detach().requires_grad_(True)
+        with torch.enable_grad():
+            f = fun(x)
+            finite = torch.isfinite(f)
+            (g,) = torch.autograd.grad(torch.where(finite, f, torch.zeros_like(f)).sum(), x)
+        return f.detach(), g
+
+    x = x0.detach().clone()
+    Bn, l = x.shape
+    f, g = value_and_grad(x)
+    f0 = f
+    H = torch.eye(l, dtype=x.dtype, device=x.device).expand(Bn, l, l).clone()
+    scale = step * (1 + x.norm(dim=-1)) / g.norm(dim=-1).clamp(min=1e-300)
+    H = H * scale[:, None, None]
+    alpha = torch.ones(Bn, dtype=x.dtype, device=x.device)
+    first = torch.ones(Bn, dtype=torch.bool, device=x.device)
+    def done(f, g):
+        return torch.isfinite(f) & (g.norm(dim=-1) <= tol * (1 + f.abs()))
+
+    converged = done(f, g)
+    for _ in range(iterations):
+        if bool(converged.all()) or not bool(torch.isfinite(f).any()):
+            break
+        d = -(H @ g.unsqueeze(-1)).squeeze(-1)
+        trial = x + alpha[:, None] * d
+        f_new, g_new = value_and_grad(trial)
+        slope = (g * d).sum(-1)
+        ok = (torch.isfinite(f_new) & (f_new <= f + 1e-4 * alpha * slope) & ~converged
+              & torch.isfinite(g_new).all(-1))
+        s, y = trial - x, g_new - g
+        sy = (s * y).sum(-1)
+        update = ok & (sy > 1e-12 * s.norm(dim=-1) * y.norm(dim=-1))
+        # the first accepted step rescales H to the curvature seen (Nocedal & Wright, 6.20)
+        rescale = update & first
+        H = torch.where(rescale[:, None, None],
+                        torch.eye(l, dtype=x.dtype, device=x.device)
+                        * (sy / (y * y).sum(-1).clamp(min=1e-300))[:, None, None], H)
+        rho = torch.where(update, 1 / sy.where(update, torch.ones_like(sy)), torch.zeros_like(sy))
+        eye = torch.eye(l, dtype=x.dtype, device=x.device)
+        V = eye - rho[:, None, None] * s[:, :, None] * y[:, None, :]
+        H_new = V @ H @ V.mT + rho[:, None, None] * s[:, :, None] * s[:, None, :]
+        H = torch.where(update[:, None, None], H_new, H)
+        first = first & ~update
+        x = torch.where(ok[:, None], trial, x)
+        f = torch.where(ok, f_new, f)
+        g = torch.where(ok[:, None], g_new, g)
+        alpha = torch.where(ok, torch.ones_like(alpha), torch.where(converged, alpha, alpha / 4))
+        converged = converged | done(f, g) | (torch.isfinite(f) & (alpha < 1e-10))
+    return x, f, f0, converged
+
+
+class ModelPolicyImprovement(PolicyImprovement):
+    r"""Improve the critic's policy on the identified model: gradient descent on its cost.
+
+    Minimises :math:`\hat J(W)`, the closed loop's cost on the *identified*
+    plant ``x' = A x + B u + C_hat^T f(x)`` (``g(x)`` for ``B`` where the
+    plant has one), by :func:`closed_loop_cost` (RK4, autograd through it)
+    and a batched BFGS (:func:`bfgs`), warm-started from the current
+    ``W_hat``; :class:`PolicyImprovement` decides when, and takes a result
+    only where :math:`\hat J` is finite and lower.
+
+    **Which starts define "best".** :math:`\hat J` averages
+    ``int_0^H (e^T Q e + ue^T R ue) dt / |e0|^2`` over ``count`` starts
+    (:meth:`starts`): errors in ``directions`` unit directions
+    (:func:`start_directions`) at the ``radii`` (times the largest tracking
+    error the run has seen, the ``scale`` the loop passes), each at its own
+    start time in the coming ``window`` seconds of the reference (a
+    golden-ratio sequence, so the starts cover the reference's phases). The
+    policy it finds is the best in the critic's basis for *that*
+    distribution at the time of the improvement; the same cost on the true
+    plant is the truth to judge it by (``models.na2014.policy_cost`` is another
+    distribution: 64 starts, 4 phases).
+
+    Parameters
+    ----------
+    horizon : float, default 5.0
+        Length of each rollout, s: a few of the closed loop's slowest time
+        constants (the cost of the remaining error is left out, and a rollout
+        whose error has not fallen to ``decay`` of its start is unstable).
+    dt : float, default 0.1
+        RK4 step of the rollout, s: below the closed loop's fastest time
+        constant. On the paper's plant 0.1 finds a policy whose cost is within
+        1e-5 (relative) of the best found with 0.01.
+    directions : int, optional
+        Start directions; default ``max(8, 2 n)``.
+    radii : sequence of float, default (0.1, 0.5)
+        Start radii as fractions of the error scale.
+    count : int, default 256
+        Number of starts. More starts cost no more operations, only larger
+        ones; on the paper's plant 64 starts gave best policies that moved
+        with the time of the improvement (``W2`` 0.24 to 0.58), 256 did not
+        (0.44 to 0.47).
+    window : float, optional
+        The start times lie in ``[t, t + window)``; default ``8 horizon``.
+    iterations : int, default 8
+        BFGS iterations per improvement (each one rollout and its gradient).
+    tol : float, default 1e-6
+        A run's improvement has converged once ``|grad J_hat| <= tol (1 + J_hat)``.
+    decay : float, default 0.1
+        See :func:`closed_loop_cost`.
+    every, gate, model_change :
+        When to improve: see :class:`PolicyImprovement`.
+    """
+
+    def __init__(self, horizon: float = 5.0, dt: float = 0.1, directions: int | None = None,
+                 radii=(0.1, 0.5), count: int = 256, window: float | None = None,
+                 iterations: int = 8, tol: float = 1e-6, decay: float = 0.1, **when):
+        super().__init__(**when)
+        self.horizon = check.positive_float("horizon", horizon)
+        self.dt = check.positive_float("dt", dt)
+        if self.dt > self.horizon:
+            raise ValueError(f"dt must not exceed the horizon ({self.horizon}), got {self.dt}")
+        self.directions = None if directions is None else check.positive_int(
+            "directions", directions)
+        self.radii = tuple(check.positive_float("radii", r) for r in radii)
+        if not self.radii:
+            raise ValueError("radii must hold at least one radius, got none")
+        self.count = check.positive_int("count", count)
+        self.window = (8 * self.horizon if window is None
+                       else check.positive_float("window", window))
+        self.iterations = check.positive_int("iterations", iterations)
+        self.tol = check.positive_float("tol", tol)
+        self.decay = check.positive_float("decay", decay)
+
+    def starts(self, n: int, t: float, scale: torch.Tensor):
+        """``(e0 (B, S, n), t0 (S,))``: the start distribution at time ``t``.
+
+        ``scale (B,)`` is the error scale of each run. Start ``k`` takes
+        direction ``k mod D`` of :func:`start_directions`, radius
+        ``(k // D) mod R`` of ``radii``, and its own time ``t + window frac(k
+        GOLDEN)``: every start sees another phase of the reference.
+        """
+        like = dict(dtype=scale.dtype, device=scale.device)
+        D = self.directions or max(8, 2 * n)
+        k = torch.arange(self.count, dtype=torch.float64)
+        unit = start_directions(n, D, **like)[torch.arange(self.count) % D]
+        radii = torch.tensor(self.radii, **like)[(torch.arange(self.count) // D) % len(self.radii)]
+        t0 = (t + self.window * torch.frac(k * GOLDEN)).to(**like)
+        return scale[:, None, None] * (radii[:, None] * unit)[None], t0
+
+    def objective(self, controller, W, t, reference, scale, runs):
+        ident = controller.identifier
+        C_hat = ident.C_hat.detach()[runs]
+        S, R, n = self.count, W.shape[0], ident.n
+
+        def model(x, u):  # A x + C_hat^T f(x) + B u, the product with C_hat batched per run
+            unknown = torch.bmm(ident.regressor(x).view(R, S, -1), C_hat).view(R * S, n)
+            return (small.linear(x, ident.A) + unknown
+                    + ident.input_effect(u, ident.input_matrix(x)))
+
+        e0, t0 = self.starts(ident.n, t, scale)
+        return closed_loop_cost(model, controller, W, C_hat, e0, t0, reference, self.horizon,
+                                self.dt, self.decay, runs)[0]
+
+    def propose(self, controller, W, t, reference, scale, runs):
+        return bfgs(lambda w: self.objective(controller, w, t, reference, scale, runs), W,
+                    self.iterations, self.tol)
