@@ -43,15 +43,16 @@ import torch
 import torchadp as ta
 from models import converse_hjb, linear
 from torchadp import metrics
+from torchadp.improvement import ModelPolicyImprovement
 
 from ._cli import Parser, number_or_none, optional_figure, remove_new, save_figure
 
 DEFAULTS = dict(T=60.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=500.0, gamma2=1e3, seed=0, batch=1,
                 probe=1.0, probe_until=0.75, w0_scale=1.0, record_dt=0.1, krylov_dim="auto",
-                critic_gate=1e-3)
+                critic_gate=1e-3, off_trajectory=0, off_spread=1.0, critic="law")
 SIZES = (2, 4, 8, 16, 32)
-ROW_KEYS = ("plant", "n", "l", "c_rel_err", "w_rel_err", "e_rms_last_5s", "t_c_1e_2_s", "t_w_1e_2_s",
-            "wall_per_sim_s", "steps_per_s", "peak_mem_mb")
+ROW_KEYS = ("plant", "n", "l", "c_rel_err", "w_rel_err", "regret", "e_rms_last_5s", "t_c_1e_2_s",
+            "t_w_1e_2_s", "t_regret_1e_2_s", "wall_per_sim_s", "steps_per_s", "peak_mem_mb")
 
 
 def _krylov(text):
@@ -74,6 +75,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--critic-gate", type=number_or_none, default=d["critic_gate"],
                    help="identifier error bound below which the critic learns; 'none': "
                         "always")
+    p.add_argument("--critic", choices=("law", "improvement"), default=d["critic"],
+                   help="the critic law (38), or policy improvement through the identified "
+                        "model (torchadp.improvement) in its place")
+    p.add_argument("--off-trajectory", type=int, default=d["off_trajectory"], metavar="N",
+                   help="the critic law's HJB samples a step off the trajectory "
+                        "(ta.OffTrajectorySamples; 0: none)")
+    p.add_argument("--off-spread", type=float, default=d["off_spread"],
+                   help="their size relative to the largest error seen")
     p.add_argument("--probe", type=float, default=d["probe"],
                    help="probing amplitude of each sinusoid (max(4, n) per input)")
     p.add_argument("--seed", type=int, default=d["seed"], help="plant and probing seed")
@@ -121,9 +130,15 @@ def build(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="l
     controller = ta.TrackingController(ident, critic)
     id_law = ta.ParameterEstimationError([ident.C_hat], gain=settings["gamma1"],
                                          ell=settings["ell"])
-    critic_law = ta.ParameterEstimationError([critic.W_hat], gain=settings["gamma2"],
-                                             ell=settings["ell"],
-                                             krylov_dim=settings["krylov_dim"])
+    off = settings.get("off_trajectory", 0)
+    critic_law = improvement = None
+    if settings.get("critic", "law") == "law":
+        critic_law = ta.ParameterEstimationError(
+            [critic.W_hat], gain=settings["gamma2"], ell=settings["ell"],
+            krylov_dim=settings["krylov_dim"],
+            off_trajectory=ta.OffTrajectorySamples(off, settings["off_spread"]) if off else None)
+    else:
+        improvement = ModelPolicyImprovement()
     frequencies = max(4, n)
     probe = ta.SumOfSinusoids(settings["probe"] * frequencies, (batch, plant.m),
                               n_frequencies=frequencies, seed=settings["seed"] + 1,
@@ -136,7 +151,8 @@ def build(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="l
                          log_every=record_every,
                          truth={"C": plant.C, "W": plant.critic_weights()},
                          excitation_watch=None, compile="auto",
-                         critic_gate=settings["critic_gate"])
+                         critic_gate=settings["critic_gate"] if critic_law else None,
+                         policy_improvement=improvement)
     return loop, plant
 
 
@@ -162,6 +178,9 @@ def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="lin
     steady_steps_per_s = (tr.steps - done) / max(wall - first, 1e-12)
     c_err = metrics.relative_error(tr.C_hat, plant.C)
     w_err = metrics.relative_error(tr.W_hat, plant.critic_weights())
+    # the cost of the critic's policy against the Riccati one's (linear plants)
+    regret = torch.tensor([[plant.policy_regret(w) if plant_kind == "linear" else math.nan
+                            for w in rows.tolist()] for rows in tr.W_hat], dtype=torch.float64)
 
     if logger is not None:
         e_norm = tr.e[:, 0].norm(dim=-1)
@@ -179,6 +198,9 @@ def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="lin
         "plant": plant_kind, "n": n, "l": n * (n + 1) // 2,
         "c_rel_err": per_run(c_err[-1].tolist()),
         "w_rel_err": per_run(w_err[-1].tolist()),
+        "regret": per_run(regret[-1].tolist()),
+        "t_regret_1e_2_s": per_run(metrics.settling_time(tr.t, regret.abs(), 1e-2))
+        if plant_kind == "linear" else None,
         "e_rms_last_5s": per_run(metrics.rms_last(tr.t, tr.e, 5.0).tolist()),
         "t_c_1e_2_s": per_run(metrics.settling_time(tr.t, c_err, 1e-2)),
         "t_w_1e_2_s": per_run(metrics.settling_time(tr.t, w_err, 1e-2)),
@@ -245,7 +267,8 @@ def main(argv=None) -> int:
     settings = {**DEFAULTS, **{k: getattr(args, k) for k in ("T", "dt", "gamma1", "gamma2",
                                                              "probe", "seed", "batch",
                                                              "krylov_dim", "ell",
-                                                             "critic_gate")}}
+                                                             "critic_gate", "off_trajectory",
+                                                             "off_spread", "critic")}}
     rows_to_run = [("linear", n) for n in (args.n or SIZES)]
     converse = args.converse_n if args.converse_n is not None else ([] if args.n else [4])
     rows_to_run += [("converse-hjb", n) for n in converse]

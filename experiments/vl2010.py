@@ -29,7 +29,8 @@ from torchadp import metrics
 
 from ._cli import Parser, optional_figure, remove_new, save_figure
 
-DEFAULTS = dict(T=10.0, dt=1e-3, gamma2=1000.0, ell=1.0, probe_amplitude=1.0, k=1e-3)
+DEFAULTS = dict(T=10.0, dt=1e-3, gamma2=1000.0, ell=1.0, probe_amplitude=1.0, k=1e-3,
+                off_trajectory=0, off_spread=1.0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ell", type=float, default=d["ell"], help="forgetting rate of (34)")
     p.add_argument("--probe-amplitude", type=float, default=d["probe_amplitude"],
                    help="scale of the Vamvoudakis-Lewis probing signal (0: none)")
+    p.add_argument("--off-trajectory", type=int, default=d["off_trajectory"], metavar="N",
+                   help="HJB samples a step off the trajectory (ta.OffTrajectorySamples; 0: none)")
+    p.add_argument("--off-spread", type=float, default=d["off_spread"],
+                   help="their size relative to the largest error seen")
     p.add_argument("--out", default="runs/vl2010", help="output directory")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figure")
     return p
@@ -56,7 +61,13 @@ def run(settings: dict, logger: ta.Logger | None = None) -> ta.Trajectory:
                           model.regressor(), k=settings["k"], C0=model.C_TRUE)
     critic = ta.Critic(model.critic_basis(), model.input_gain, torch.tensor(model.Q, **f64),
                        model.R, W0=model.W0)
-    law = ta.ParameterEstimationError([critic.W_hat], gain=settings["gamma2"], ell=settings["ell"])
+    off = settings.get("off_trajectory", 0)
+    if off < 0:
+        raise ValueError(f"--off-trajectory must be a count >= 0, got {off}")
+    law = ta.ParameterEstimationError(
+        [critic.W_hat], gain=settings["gamma2"], ell=settings["ell"],
+        off_trajectory=ta.OffTrajectorySamples(off, settings.get("off_spread", 1.0)) if off
+        else None)
     probe = ta.VamvoudakisLewisProbe((1, 1), amplitude=settings["probe_amplitude"], **f64)
     return ta.simulate(model.dynamics, ta.TrackingController(ident, critic), None, law,
                        torch.tensor(model.X0, **f64),
@@ -107,7 +118,8 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     settings = {**DEFAULTS, "T": args.T, "dt": args.dt, "gamma2": args.gamma2, "ell": args.ell,
-                "probe_amplitude": args.probe_amplitude}
+                "probe_amplitude": args.probe_amplitude, "off_trajectory": args.off_trajectory,
+                "off_spread": args.off_spread}
     out = Path(args.out)
     before = set(out.rglob("*")) if out.exists() else None
     try:

@@ -57,6 +57,29 @@ class LinearPlant:
         """``W*`` in :func:`critic_basis`: ``P_ii`` for ``e_i^2``, ``2 P_ij`` for ``e_i e_j``."""
         return quadratic_weights(self.riccati())
 
+    def policy_regret(self, W) -> float:
+        """``tr(P_W) / tr(P*) - 1`` of the critic weights ``W (l,)``; inf if their policy is unstable.
+
+        The policy ``ue = -1/2 R^-1 B^T grad V(e) = -R^-1 B^T M e`` of
+        ``V = e^T M e`` (``M`` from ``W``) on the error dynamics ``e' = (A +
+        C^T) e + B ue`` costs ``e0^T P_W e0`` from ``e0``, with ``P_W`` from the
+        Lyapunov equation of the closed loop; ``tr(P_W)`` is its mean over
+        starts in every direction (``e0`` uniform on a sphere), ``tr(P*)`` the
+        Riccati policy's.
+        """
+        n = self.n
+        W = np.asarray(W, dtype=float)
+        iu = np.triu_indices(n)
+        M = np.zeros((n, n))
+        M[iu] = W
+        M = (M + M.T) / 2  # the off-diagonal weight 2 M_ij splits in two
+        K = np.linalg.solve(self.R, self.B.T @ M)
+        closed = self.A + self.C.T - self.B @ K
+        if np.linalg.eigvals(closed).real.max() >= 0:
+            return math.inf
+        P_W = scipy.linalg.solve_continuous_lyapunov(closed.T, -(self.Q + K.T @ self.R @ K))
+        return float(np.trace(P_W) / np.trace(self.riccati()) - 1)
+
     def regressor(self) -> Polynomial:
         """The identifier regressor ``f(x) = x``."""
         return Polynomial(self.n, degree=1)

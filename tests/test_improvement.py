@@ -209,3 +209,87 @@ def test_loop_checks_the_improvement():
     with pytest.raises(ValueError, match="gate"):
         ta.OnlineLoop(na2014.dynamics, controller, gradient, None, [0.0, 0.0], 1.0, 1e-3,
                       na2014.reference, policy_improvement=ModelPolicyImprovement())
+
+
+# -- HJB samples off the trajectory -------------------------------------------------------------
+
+def _regulator(off, gain=50.0, W0=(1.0, 0.0, 1.0)):
+    """The linear problem of ``problems.py`` with its exact model, regulated to 0 from 0."""
+    from problems import LIN_A, LIN_B, linear_plant
+
+    ident = ta.Identifier(LIN_A, LIN_B, Polynomial(2, degree=1), k=1e-2)
+    critic = ta.Critic(Polynomial(2, degree=2, min_degree=2), LIN_B, torch.eye(2), torch.eye(1),
+                       W0=list(W0))
+    law = ta.ParameterEstimationError([critic.W_hat], gain=gain, off_trajectory=off)
+    zero = lambda t: (torch.zeros(len(t), 2), torch.zeros(len(t), 2))  # noqa: E731
+    return linear_plant(), ta.TrackingController(ident, critic), law, zero
+
+
+def test_off_trajectory_samples_alone_reach_the_riccati_weights():
+    """x(0) = 0, xd = 0, no probing: the trajectory carries no data; the points do."""
+    plant, controller, law, zero = _regulator(ta.OffTrajectorySamples(count=16))
+    # the HJB targets hold ue of earlier weights for the filters' memory: W converges at
+    # about the forgetting rate ell = 1 (1e-3 at 5 s, 4e-5 at 8 s)
+    tr = ta.simulate(plant, controller, None, law, [0.0, 0.0], 12.0, 1e-2, zero)
+    assert tr.x.abs().max() == 0  # nothing moved: every sample of (33) is zero
+    _, W_lqr = riccati()
+    assert (tr.W_hat[-1, 0] - W_lqr).norm() / W_lqr.norm() < 1e-5
+    # without them the law has no data at all and W_hat stays at W0
+    plant, controller, law, zero = _regulator(None)
+    with pytest.warns(ta.ExcitationWarning, match="critic"):
+        tr = ta.simulate(plant, controller, None, law, [0.0, 0.0], 1.5, 1e-2, zero)
+    assert tr.W_hat[-1, 0].tolist() == [1.0, 0.0, 1.0]
+
+
+def test_off_trajectory_normalisation_fixes_the_scale_of_p2_whatever_the_spread():
+    """Each normalised sample adds 1 to trace(P2): after 3 s, 1 - exp(-3) for any points."""
+    for spread in (1e-2, 1.0, 1e2):
+        plant, controller, law, zero = _regulator(ta.OffTrajectorySamples(8, spread=spread),
+                                                  gain=1e-9)
+        ta.simulate(plant, controller, None, law, [0.0, 0.0], 3.0, 1e-2, zero)
+        P = law.filtered_matrices()[0]
+        assert P.diagonal(dim1=-2, dim2=-1).sum() == pytest.approx(1 - math.exp(-3), rel=1e-3)
+
+
+def test_off_trajectory_points_are_reproducible_and_scaled():
+    off = ta.OffTrajectorySamples(count=64, spread=2.0, floor=0.5)
+    index, scale = torch.tensor([3.0, 3.0, 4.0]), torch.tensor([0.1, 2.0, 2.0])
+    e = off.points(index, scale, 3)
+    torch.testing.assert_close(e[0] / 0.5, e[1] / 2.0)  # the floor for run 0, same draw
+    assert not torch.equal(e[1], e[2])  # the next sample draws new points
+    torch.testing.assert_close(off.points(index, scale, 3), e)  # no random state
+    rms = (e[1] ** 2).sum(-1).mean().sqrt()
+    assert rms == pytest.approx(2.0 * 2.0, rel=0.2)  # E|e|^2 = (spread scale)^2
+
+
+def test_off_trajectory_settings_are_checked():
+    for kwargs, name in (({"count": 0}, "count"), ({"spread": -1.0}, "spread"),
+                         ({"floor": math.inf}, "floor")):
+        with pytest.raises(ValueError, match=name):
+            ta.OffTrajectorySamples(**kwargs)
+    controller, id_law, _ = paper_setup()
+    with pytest.raises(ValueError, match="off_trajectory"):
+        ta.ParameterEstimationError([controller.identifier.C_hat], gain=1.0,
+                                    off_trajectory=ta.OffTrajectorySamples())
+    with pytest.raises(ValueError, match="off_trajectory"):
+        ta.ParameterEstimationError([controller.critic.W_hat], gain=1.0, off_trajectory=16)
+    law = ta.ParameterEstimationError([controller.critic.W_hat], gain=1.0,
+                                      off_trajectory=ta.OffTrajectorySamples())
+    with pytest.raises(ValueError, match="off_trajectory"):
+        ta.OnlineLoop(na2014.dynamics, controller, id_law, law, [0.0, 0.0], 1.0, 1e-3,
+                      na2014.reference, compile=True)
+
+
+def test_filter_step_adds_the_held_samples():
+    from torchadp.discretize import foh_coefficients
+    from torchadp.optim.pee import regressor_filter_step
+
+    g = torch.Generator().manual_seed(0)
+    PQ = torch.randn(2, 3, 4, generator=g, dtype=torch.float64)
+    s0, s1 = (torch.randn(2, 4, generator=g, dtype=torch.float64) for _ in range(2))
+    extra = torch.randn(2, 5, 4, generator=g, dtype=torch.float64)
+    decay, c0, c1 = foh_coefficients(1.0, 0.01)
+    with_extra = regressor_filter_step(PQ, s0, s1, decay, c0, c1, extra=extra)
+    held = (c0 + c1) * torch.einsum("bjp,bjq->bpq", extra[..., :3], extra) / 5
+    torch.testing.assert_close(with_extra, regressor_filter_step(PQ, s0, s1, decay, c0, c1)
+                               + held)

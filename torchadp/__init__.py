@@ -5,13 +5,14 @@ parameter-estimation-error law and its baselines as non-gradient optimizers, the
 critic and tracking controller modules, the online loop, and loggers.
 """
 
-from . import bases, metrics, optim
+from . import bases, improvement, metrics, optim
 from ._validation import positive_float
 from .critic import Critic
 from .identifier import Identifier
 from .checkpoint import save_atomic
 from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, MemoryLogger, NullLogger, TensorBoardLogger
+from .off_trajectory import OffTrajectorySamples
 from .loop import OnlineLoop, Trajectory, simulate
 from .optim import (AdaptiveLaw, NormalisedGradient, ObserverGradient, ParameterEstimationError,
                     RecursiveLeastSquares)
@@ -20,10 +21,10 @@ from .step import OnlineStep, rk4_step
 from .tracking import ControlSample, TrackingController
 
 __all__ = [
-    "bases", "metrics", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
+    "bases", "improvement", "metrics", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
     "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "OnlineLoop", "FaultGuard",
     "ExcitationWatch", "ExcitationWarning", "Divergence", "save_atomic", "AdaptiveLaw",
     "ParameterEstimationError", "NormalisedGradient", "RecursiveLeastSquares", "ObserverGradient",
-    "HeldUniformNoise", "SumOfSinusoids", "VamvoudakisLewisProbe", "ControlSample", "TrackingController", "OnlineStep", "positive_float",
+    "OffTrajectorySamples", "HeldUniformNoise", "SumOfSinusoids", "VamvoudakisLewisProbe", "ControlSample", "TrackingController", "OnlineStep", "positive_float",
 ]
 __version__ = "0.1.0"

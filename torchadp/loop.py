@@ -96,9 +96,14 @@ COMPILE_MIN_STEPS = 10_000
 _CHUNK_RECORD_NUMBERS = 4_000_000
 
 
-def _wants_compile(compile, steps, p, l, input_gain=None) -> bool:
+def _wants_compile(compile, steps, p, l, input_gain=None, off_trajectory=None) -> bool:
     if compile not in (True, False, "auto"):
         raise ValueError(f"compile must be True, False or 'auto', got {compile!r}")
+    if off_trajectory is not None:  # its points' Jacobians: the chunk is not built for them
+        if compile is True:
+            raise ValueError("compile=True is not available with a critic law's off_trajectory "
+                             "samples (use compile=False or 'auto')")
+        return False
     if input_gain is not None:  # its pseudo-inverse is a linalg call: the chunk is not built for it
         if compile is True:
             raise ValueError("compile=True needs a constant input matrix B; this plant has a "
@@ -413,7 +418,8 @@ class OnlineLoop:
         # the compiled chunk, and the one for chunks that end early (compiled when first needed)
         self._chunk_steps = self._chunk = self._part_chunk = self._chunk_step = None
         self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
-        if _wants_compile(compile, N, ident.p, critic.l, ident.input_gain):
+        if _wants_compile(compile, N, ident.p, critic.l, ident.input_gain,
+                          getattr(critic_law, "off_trajectory", None)):
             # the samples the loop books are multiples of this: the chunk records only those
             booked = math.gcd(record_every, log_every if self._logging else 0)
             self._chunk_steps = _chunk_steps(chunk_steps, B, ident, critic, record_every,

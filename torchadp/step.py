@@ -117,14 +117,24 @@ class OnlineStep:
                 if not self.unrolled and not bool(learning.any()):
                     update = False  # eagerly, with no run learning, the law skips moving W
             law_state = self.law_state(state, "critic_law")
+            off, extra = getattr(self.critic_law, "off_trajectory", None), {}
+            if off is not None:  # HJB samples off the trajectory, at the new reference
+                scale = torch.maximum(law_state["scale"], cs.e.norm(dim=-1))
+                points = off.points(law_state["draws"], scale, ident.n)
+                extra["extra"] = off.samples(ctrl, points, ref[0], ref[2], C_hat, W_hat)
             # Xi, Theta depend on W_hat through ue: a sample taken with the previous weights
             # lags the law by a step, an O(dt Gamma2) error. Predict W at t_i, then take the
             # sample at t_i with it and step again (the corrector).
             W_next = self._predict(law_state, regression_sample(cs.xi, cs.target.unsqueeze(-1)),
-                                   W_hat, update)
+                                   W_hat, update, **extra)
             cs = ctrl.with_weights(cs, W_next, hold=dt)
+            if off is not None:
+                extra["extra"] = off.samples(ctrl, points, ref[0], ref[2], C_hat, W_next)
             law_state, W_hat = self._laws["critic_law"](
-                law_state, regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update)
+                law_state, regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update,
+                **extra)
+            if off is not None:
+                law_state = {**law_state, "scale": scale, "draws": law_state["draws"] + 1}
             if learning is not None:  # data seen through a wrong model must not stay in the law
                 law_state = self.critic_law.restart_state(law_state, ~learning)
             new.update({f"critic_law.{k}": v for k, v in law_state.items()})

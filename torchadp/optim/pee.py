@@ -9,6 +9,7 @@ import torch
 
 from .. import _small as small
 from ..discretize import foh_coefficients
+from ..off_trajectory import OffTrajectorySamples
 from .base import (AdaptiveLaw, eigenvalue_range, matrix as _matrix, positive_gain,
                    regression_sample, where_update)
 
@@ -16,14 +17,22 @@ __all__ = ["ParameterEstimationError", "law_step", "regression_sample", "regress
            "eigenvalue_range"]
 
 
-def _rank_two(sample0, sample1, c0, c1, p):
-    """``U (B, p, 2)``, ``V (B, 2, p + n)`` with ``U V = c0 prod(sample0) + c1 prod(sample1)``."""
+def _rank_two(sample0, sample1, c0, c1, p, extra=None):
+    """``U (B, p, 2)``, ``V (B, 2, p + n)`` with ``U V = c0 prod(sample0) + c1 prod(sample1)``.
+
+    With ``extra`` samples ``(B, N, p + n)`` held over the interval, ``N`` more
+    columns and rows add ``(c0 + c1) mean_j prod(extra_j)`` (the exact weight
+    of a held input).
+    """
     U = torch.stack([sample0[:, :p], sample1[:, :p]], dim=-1)
     V = torch.stack([sample0 * c0, sample1 * c1], dim=-2)
+    if extra is not None:
+        U = torch.cat([U, extra[..., :p].mT], -1)
+        V = torch.cat([V, extra * ((c0 + c1) / extra.shape[1])], -2)
     return U, V
 
 
-def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False):
+def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False, extra=None):
     """Exact step of the filtered regressor matrices, eqs. (5) and (34).
 
     ``P' = -ell P + phi phi^T`` and ``Q' = -ell Q + phi y^T``, packed as
@@ -32,8 +41,9 @@ def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False):
     at each end). The coefficients come from
     :func:`torchadp.discretize.foh_coefficients` with rate ``ell``.
     ``unrolled``: the rank-two update as a broadcast sum (for a compiled loop).
+    ``extra``: samples held over the interval (see :func:`_rank_two`).
     """
-    U, V = _rank_two(sample0, sample1, c0, c1, PQ.shape[1])
+    U, V = _rank_two(sample0, sample1, c0, c1, PQ.shape[1], extra)
     if unrolled:
         return PQ * decay + (U.unsqueeze(-1) * V.unsqueeze(-3)).sum(-2)
     return torch.baddbmm(PQ, U, V, beta=decay)
@@ -259,6 +269,13 @@ class ParameterEstimationError(AdaptiveLaw):
     lower, upper : float or Tensor, optional
         Box projection of the estimate after each step (broadcast against it),
         e.g. to keep a critic's weights in an admissible set. None: unbounded.
+    off_trajectory : OffTrajectorySamples, optional
+        For a critic: HJB samples (33) at errors off the trajectory, added to
+        ``P``, ``Q`` at every sample (:class:`~torchadp.OffTrajectorySamples`;
+        the online loop evaluates them with the identified model and passes
+        them to the interval function as ``extra``). The law's state then also
+        holds the error ``scale`` each run has seen and the sample count
+        ``draws`` the points are drawn by.
     krylov_dim : int, 'auto' or None, default 'auto'
         Size of the Krylov space in which the law's step is applied
         (:func:`krylov_step`): ``O(krylov_dim p^2)`` per step instead of the
@@ -280,7 +297,7 @@ class ParameterEstimationError(AdaptiveLaw):
     """
 
     def __init__(self, params, gain, ell: float = 1.0, lower=None, upper=None,
-                 krylov_dim="auto"):
+                 krylov_dim="auto", off_trajectory=None):
         if isinstance(ell, bool) or not (isinstance(ell, (int, float)) and math.isfinite(ell)
                                          and ell > 0):
             raise ValueError(f"ell must be a finite number > 0, got {ell!r}")
@@ -297,6 +314,15 @@ class ParameterEstimationError(AdaptiveLaw):
                              f"{krylov_dim!r}")
         self.param_groups[0]["krylov_dim"] = krylov_dim
         self._coefficients = (None, None)
+        if off_trajectory is not None:
+            if not isinstance(off_trajectory, OffTrajectorySamples):
+                raise ValueError(f"off_trajectory must be an OffTrajectorySamples or None, got "
+                                 f"{type(off_trajectory).__name__}")
+            if theta.ndim != 2:
+                raise ValueError("off_trajectory is for a critic's weight vector (B, l), got an "
+                                 f"estimate of shape {tuple(theta.shape)}")
+            self.STATE = ParameterEstimationError.STATE + ("scale", "draws")
+        self.off_trajectory = off_trajectory
 
     STATE = ("PQ", "sample")
 
@@ -322,8 +348,12 @@ class ParameterEstimationError(AdaptiveLaw):
         """``P = Q = 0`` at the first sample."""
         theta = _matrix(self.estimate)
         p = theta.shape[1]
-        return {"PQ": sample.new_zeros(sample.shape[0], p, p + theta.shape[2]),
-                "sample": sample}
+        state = {"PQ": sample.new_zeros(sample.shape[0], p, p + theta.shape[2]),
+                 "sample": sample}
+        if self.off_trajectory is not None:
+            state.update(scale=sample.new_zeros(sample.shape[0]),
+                         draws=sample.new_zeros(sample.shape[0]))
+        return state
 
     def filtered_matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(P, Q)`` of eqs. (5)/(34), shapes ``(B, p, p)`` and ``(B, p, n)`` (zero before a step).
@@ -432,19 +462,22 @@ KRYLOV_DIM = 10
 PREDICTOR_KRYLOV_DIM = 8
 
 
-def _interval(state, sample, theta, update=True, *, coefficients, gain, dt, lower, upper,
-              unrolled, krylov_dim=None, predict=False):
+def _interval(state, sample, theta, update=True, extra=None, *, coefficients, gain, dt, lower,
+              upper, unrolled, krylov_dim=None, predict=False):
     """See :meth:`ParameterEstimationError.interval_function`; ``predict``: the estimate alone
-    (:meth:`ParameterEstimationError.prediction_function`)."""
+    (:meth:`ParameterEstimationError.prediction_function`); ``extra``: samples held over the
+    interval (off the trajectory, :func:`_rank_two`)."""
     decay, c0, c1 = coefficients
     start, sample_before = state["PQ"], state["sample"]
     p = start.shape[1]
     krylov = krylov_dim is not None and krylov_dim < p and not unrolled
     # the Krylov step never forms the interval's P, Q: a prediction needs no filter step
     PQ = (None if predict and krylov
-          else regressor_filter_step(start, sample_before, sample, decay, c0, c1, unrolled))
+          else regressor_filter_step(start, sample_before, sample, decay, c0, c1, unrolled,
+                                     extra))
+    kept = {k: v for k, v in state.items() if k not in ("PQ", "sample")}  # scale, draws
     if not isinstance(update, torch.Tensor) and not update:
-        return theta if predict else ({"PQ": PQ, "sample": sample}, theta)
+        return theta if predict else ({**kept, "PQ": PQ, "sample": sample}, theta)
     # P, Q at the middle of the interval (their trapezoidal mean): the law's step is then
     # second order in dt for P, Q that change over it (the end values would give first)
     if krylov:
@@ -452,7 +485,7 @@ def _interval(state, sample, theta, update=True, *, coefficients, gain, dt, lowe
             krylov_dim = min(krylov_dim, PREDICTOR_KRYLOV_DIM)
         # the mean, (1 + decay)/2 P_start + U V / 2, applied without forming it: one
         # pass over P per product, where forming it would be two more
-        U, V = _rank_two(sample_before, sample, c0, c1, p)
+        U, V = _rank_two(sample_before, sample, c0, c1, p, extra)
         P0, h = start[..., :p], 0.5 * (1 + decay)
 
         def mean_P_times(X):
@@ -469,7 +502,7 @@ def _interval(state, sample, theta, update=True, *, coefficients, gain, dt, lowe
     if lower is not None or upper is not None:
         new = new.clamp(min=lower, max=upper)
     new = where_update(update, new, theta)
-    return new if predict else ({"PQ": PQ, "sample": sample}, new)
+    return new if predict else ({**kept, "PQ": PQ, "sample": sample}, new)
 
 
 def _as(bound, like):
