@@ -9,8 +9,9 @@ new loop and so pays a trace again); and, for B = 1, the reference a user
 would write without torchadp: the same continuous-time equations (plant (42),
 filters (4), matrices (5) and (34), laws (7) and (38), the critic learning from
 t = 0) in numpy, solved by scipy's LSODA. The library's runs use the
-experiment's defaults (critic gate 0.05, fault guard and excitation watch
-on); "gate off" repeats the compiled run with the critic learning from t = 0,
+experiment's defaults with the paper's critic law (``--critic law``: critic
+gate 0.05, fault guard and excitation watch on; what the policy improvement
+adds is ``python -m benchmarks.improvement_cost``); "gate off" repeats the compiled run with the critic learning from t = 0,
 the LSODA problem's setting. Prints seconds, microseconds per step and
 ratios. Run it twice: the second process shows what a warm cache costs. A
 figure, not a test: the numbers depend on the machine and its load.
@@ -37,7 +38,7 @@ def time_run(batch, T, compile, **changes):
     and the threads the compiled chunks ran the batch in.
     """
     settings = {**na2014.DEFAULTS, "scenario": "noise-free", "noise": 0.0, "batch": batch,
-                "T": T, **changes}
+                "T": T, "critic": "law", **changes}
     loop = na2014.build(settings, compile=compile)
     start = time.perf_counter()
     tr = loop.run()

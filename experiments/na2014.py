@@ -15,16 +15,25 @@ Settings the paper gives: ``k = 0.001``, ``ell = 1``, ``Gamma1 = 350``,
 * ``W_hat(0) = [1, 1, 1]``: an admissible initial control
   (``ue = -(e1 + 2 e2)``); ``W_hat(0) = 0`` gives no feedback on an open loop
   that is unstable near ``x1 = 0``;
-* ``Gamma2 = 0.2``: the critic adapts far slower than the identifier;
-* ``critic_gate = 0.05``: the critic's weights move only while the
-  identifier's online error bound ``||M1||_F / lambda_min(P1)`` (Remark 3) is
-  below 0.05 (4% of ``||C||_F``). Learning from t = 0 through the still-wrong
-  model, as the paper does, diverged in most noise seeds (``--critic-gate
-  none`` runs it);
+* the critic (``--critic``): by default it learns by **policy improvement
+  through the identified model** (``torchadp.improvement.ModelPolicyImprovement``,
+  every ``--improve-every 1`` s once the identifier's relative online error
+  bound is below ``--improve-gate 1e-3`` and ``C_hat`` has settled; no probing,
+  no projection); the paper's law (38) cannot find the best policy on this
+  plant, whose value its quadratic basis cannot hold, and learns only during
+  the first transient. ``--critic law`` runs the paper's critic law as printed,
+  with the settings below; ``--critic none`` keeps ``W_hat(0)``;
+* with ``--critic law``: ``Gamma2 = 0.2`` (the critic adapts far slower than
+  the identifier) and ``critic_gate = 0.05``: the critic's weights move only
+  while the identifier's online error bound ``||M1||_F / lambda_min(P1)``
+  (Remark 3) is below 0.05 (4% of ``||C||_F``). Learning from t = 0 through
+  the still-wrong model, as the paper does, diverged in most noise seeds
+  (``--critic-gate none`` runs it);
 * noise: a new uniform draw every 1 ms (each sample of a 1 kHz sampler);
 * ``--scenario probing`` (not the paper's): clean measurements, a sum of 8
   sinusoids (bound 0.5, random phases per run) on the control until 15 s,
-  and its own settings, :data:`SCENARIO_GAINS`: ``Gamma1 = 3000``,
+  and its own settings, :data:`SCENARIO_GAINS`: the critic law,
+  ``Gamma1 = 3000``,
   ``Gamma2 = 1``, the critic learning from t = 0 (no gate), the pair
   ``python -m experiments.compare_laws`` chose for the PEE law on this
   plant, and ``W_hat`` projected onto ``W2`` in ``[-1, 1]``, ``W3`` in
@@ -67,14 +76,14 @@ DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
                 checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
                 threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0,
-                critic="improvement", improve_every=1.0, improve_gate=1e-3)
+                critic="improvement", improve_every=1.0, improve_gate=1e-3, off_trajectory=0)
 #: settings a scenario sets unless their flags are given (the paper's scenarios: DEFAULTS)
 SCENARIO_GAINS = {"probing": {"critic": "law", "gamma1": 3000.0, "gamma2": 1.0,
                               "critic_gate": None,
                               "critic_lower": [None, -1.0, 1.2],
                               "critic_upper": [None, 1.0, 3.0]}}
 COMPILE = {"auto": "auto", "on": True, "off": False}
-CRITICS = ("improvement", "law")
+CRITICS = ("improvement", "law", "none")
 
 
 class _ScenarioDefault:
@@ -100,12 +109,14 @@ PAPER = {  # what the paper reports (Section V, Figs. 1-6)
     "lambda_min_P1_min_after_0_5s": "> 0 at all times",
     "lambda_min_P2_final": "large until 2 s (noise-free) / 4 s (noise), then small",
     "critic_regret": "- (its W* = [0.5, 0, 1] has regret 0.105)",
+    "improved_at_s": "- (no policy improvement: the critic law (38))",
 }
 
 
 #: what the printed table says of a figure where its key alone would not
 LABELS = {"c_err_final": "c_err_final (||C_hat - C||_F)",
-          "critic_regret": "critic_regret ((J(W_hat) - J(W_best)) / J(W_best))"}
+          "critic_regret": "critic_regret ((J(W_hat) - J(W_best)) / J(W_best))",
+          "improved_at_s": "policy improvements taken (count, last at s)"}
 
 
 def _threads(text):
@@ -154,13 +165,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--critic", choices=CRITICS, default=SCENARIO_DEFAULT,
                    help="how the critic learns: 'improvement', policy improvement through the "
                         "identified model (torchadp.improvement; no critic law), or 'law', the "
-                        "paper's critic law (38) with --gamma2, --critic-gate and the bounds "
+                        "paper's critic law (38) with --gamma2, --critic-gate and the bounds, or "
+                        "'none': W_hat stays --w0 (a baseline) "
                         f"({d['critic']}; law with --scenario probing)")
     p.add_argument("--improve-every", type=float, default=d["improve_every"],
                    help="simulated seconds between policy improvements (--critic improvement)")
     p.add_argument("--improve-gate", type=number_or_none, default=d["improve_gate"],
                    help="relative online error bound of the identifier below which the policy "
                         "is improved; 'none': from the first improvement (--critic improvement)")
+    p.add_argument("--off-trajectory", type=int, default=d["off_trajectory"], metavar="N",
+                   help="with --critic law: N HJB samples a step off the trajectory "
+                        "(ta.OffTrajectorySamples; eager only); 0: none")
     p.add_argument("--critic-lower", type=number_or_none, nargs=3, metavar=("W1", "W2", "W3"),
                    default=SCENARIO_DEFAULT,
                    help="the critic law projects W_hat onto this lower bound ('none': no bound "
@@ -241,6 +256,8 @@ def settings_from_args(args) -> dict:
         raise ValueError(f"--x0-box must be a finite number > 0, got {s['x0_box']!r}")
     if s["noise"] < 0 or not math.isfinite(s["noise"]):
         raise ValueError(f"--noise must be a finite amplitude >= 0, got {s['noise']!r}")
+    if s["off_trajectory"] < 0:
+        raise ValueError(f"--off-trajectory must be a count >= 0, got {s['off_trajectory']!r}")
     for key in ("batch", "log_every"):
         if s[key] < 1:
             raise ValueError(f"{_flag(key)} must be >= 1, got {s[key]!r}")
@@ -278,8 +295,10 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
         critic_law = ta.ParameterEstimationError(
             [critic.W_hat], gain=s["gamma2"], ell=s["ell"],
             lower=_bound(s.get("critic_lower"), -math.inf),
-            upper=_bound(s.get("critic_upper"), math.inf))
-    else:
+            upper=_bound(s.get("critic_upper"), math.inf),
+            off_trajectory=ta.OffTrajectorySamples(s["off_trajectory"])
+            if s.get("off_trajectory") else None)
+    elif s["critic"] == "improvement":
         improvement = ModelPolicyImprovement(every=s["improve_every"], gate=s["improve_gate"])
     noise = None
     if s["noise"] > 0:
@@ -338,7 +357,7 @@ def _finite_or_none(values):
 #: the per-run figures of a summary
 SUMMARY_KEYS = ("C_hat", "W_hat", "c_err_final", "c_settle_s", "e_rms_last_5s",
                 "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final", "J_W_hat",
-                "critic_regret", "critic_admissible")
+                "critic_regret", "critic_admissible", "improved_at_s")
 
 
 def critic_cost(W_hat: torch.Tensor) -> dict:
@@ -380,8 +399,13 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
             "e_rms_last_5s": metrics.rms_last(t, tr.e, 5.0).tolist(),
             "lambda_min_P1_min_after_0_5s": _finite_or_none(
                 metrics.min_after(t, tr.excitation_identifier, 0.5).tolist()),
-            "lambda_min_P2_final": tr.excitation_critic[-1].tolist(),
+            # no critic law (policy improvement, or none): no P2 to report
+            "lambda_min_P2_final": tr.excitation_critic[-1].tolist()
+            if settings.get("critic", "law") == "law" else [None] * tr.C_hat.shape[1],
             **critic_cost(tr.W_hat[-1]),
+            # the times at which the policy improvement gave each run new weights
+            "improved_at_s": [[h["t"] for h in tr.extra.get("improvements", []) if h["taken"][b]]
+                              for b in range(tr.C_hat.shape[1])],
         }
     if tr.C_hat.shape[1] == 1:
         per_run = {key: value[0] for key, value in per_run.items()}
@@ -389,6 +413,7 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
                "W_best": model.W_BEST, "J_best": model.J_BEST, "J_W0": model.J_W0,
                **per_run, "masked_runs": sorted(tr.extra.get("masked", {})),
                "wall_s": tr.wall_s, "steps": tr.steps,
+               "improvement_s": tr.extra.get("improvement_s", 0.0),
                "threads": threads or torch.get_num_threads(),
                "chunk_threads": tr.extra.get("chunk_threads", 1),
                "simulated_s": float(t[-1]) if len(t) else 0.0}
@@ -430,16 +455,27 @@ def table(summary: dict) -> str:
         head = f"median [min, max] of {len(kept)} runs" + (
             f" ({len(masked)} of {B} masked, left out)" if masked else "")
     rows = [("quantity", head, "paper")]
-    for key in ("c_settle_s", "c_err_final", "W_hat", "e_rms_last_5s",
-                "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final", "critic_regret"):
-        if B == 1:
+    keys = ["c_settle_s", "c_err_final", "W_hat", "e_rms_last_5s",
+            "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final", "critic_regret"]
+    if summary["settings"].get("critic", "law") == "improvement":
+        keys.append("improved_at_s")
+    for key in keys:
+        if key == "improved_at_s":
+            times = [summary[key]] if B == 1 else [summary[key][b] for b in kept]
+            counts = [len(v) for v in times]
+            lasts = [v[-1] for v in times if v]
+            value = (f"{counts[0]}" if B == 1 else _spread(counts)) + (
+                f", last at {_fmt(lasts[0]) if B == 1 else _spread(lasts)}" if lasts else "")
+        elif B == 1:
             value = _fmt(summary[key])
         else:
             value = _spread([summary[key][b] for b in kept]) if kept else "-"
         if value == "never" and key != "c_settle_s":
             value = "-"  # no sample in the figure's window (a short run)
         rows.append((LABELS.get(key, key), value, PAPER[key]))
-    rows.append(("wall_s / steps", f"{summary['wall_s']:.2f} / {summary['steps']}", "-"))
+    rows.append(("wall_s / steps", f"{summary['wall_s']:.2f} / {summary['steps']}"
+                 + (f" ({summary['improvement_s']:.2f} s of it improving the policy)"
+                    if summary.get("improvement_s") else ""), "-"))
     width = [max(len(r[i]) for r in rows) for i in range(2)]
     return "\n".join(f"{a:<{width[0]}}  {b:<{width[1]}}  {c}" for a, b, c in rows)
 
@@ -497,8 +533,8 @@ def figures(tr: ta.Trajectory, out: Path, cost: dict | None = None) -> list[Path
     low, high = float(shown.min()), float(shown.max())
     pad = 0.1 * max(high - low, 0.05)
     ax.set_ylim(low - pad, high + pad)
-    ax.set(title="Fig. 2: critic weights W_hat (dashed: W_best; dotted: the paper's W*)",
-           xlabel="t [s]")
+    ax.set(title="Fig. 2: critic weights W_hat (dashed: W_best of policy_cost's starts; "
+                 "dotted: the paper's W*)", xlabel="t [s]")
     ax.legend()
     save(fig, "fig2_critic.png")
 

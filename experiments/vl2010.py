@@ -26,11 +26,12 @@ import torch
 import torchadp as ta
 from models import vl2010 as model
 from torchadp import metrics
+from torchadp.improvement import ModelPolicyImprovement
 
 from ._cli import Parser, optional_figure, remove_new, save_figure
 
 DEFAULTS = dict(T=10.0, dt=1e-3, gamma2=1000.0, ell=1.0, probe_amplitude=1.0, k=1e-3,
-                off_trajectory=0, off_spread=1.0)
+                off_trajectory=0, off_spread=1.0, critic="law")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="HJB samples a step off the trajectory (ta.OffTrajectorySamples; 0: none)")
     p.add_argument("--off-spread", type=float, default=d["off_spread"],
                    help="their size relative to the largest error seen")
+    p.add_argument("--critic", choices=("law", "improvement"), default=d["critic"],
+                   help="the critic law (38), or policy improvement through the (known) model "
+                        "in its place (torchadp.improvement, no gate: the model is exact)")
     p.add_argument("--out", default="runs/vl2010", help="output directory")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figure")
     return p
@@ -64,16 +68,20 @@ def run(settings: dict, logger: ta.Logger | None = None) -> ta.Trajectory:
     off = settings.get("off_trajectory", 0)
     if off < 0:
         raise ValueError(f"--off-trajectory must be a count >= 0, got {off}")
-    law = ta.ParameterEstimationError(
-        [critic.W_hat], gain=settings["gamma2"], ell=settings["ell"],
-        off_trajectory=ta.OffTrajectorySamples(off, settings.get("off_spread", 1.0)) if off
-        else None)
+    law = improvement = None
+    if settings.get("critic", "law") == "law":
+        law = ta.ParameterEstimationError(
+            [critic.W_hat], gain=settings["gamma2"], ell=settings["ell"],
+            off_trajectory=ta.OffTrajectorySamples(off, settings.get("off_spread", 1.0)) if off
+            else None)
+    else:
+        improvement = ModelPolicyImprovement(gate=None)
     probe = ta.VamvoudakisLewisProbe((1, 1), amplitude=settings["probe_amplitude"], **f64)
     return ta.simulate(model.dynamics, ta.TrackingController(ident, critic), None, law,
                        torch.tensor(model.X0, **f64),
                        settings["T"], settings["dt"], model.reference, probing=probe,
                        logger=logger, truth={"W": model.W_STAR}, record_every=1,
-                       excitation_watch=None)
+                       excitation_watch=None, policy_improvement=improvement)
 
 
 def summarize(tr: ta.Trajectory, settings: dict) -> dict:
@@ -119,7 +127,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     settings = {**DEFAULTS, "T": args.T, "dt": args.dt, "gamma2": args.gamma2, "ell": args.ell,
                 "probe_amplitude": args.probe_amplitude, "off_trajectory": args.off_trajectory,
-                "off_spread": args.off_spread}
+                "off_spread": args.off_spread, "critic": args.critic}
     out = Path(args.out)
     before = set(out.rglob("*")) if out.exists() else None
     try:
