@@ -62,8 +62,9 @@ def judge(loop, tr, truth_dt, iterations):
     t = [last.get(b, 0.0) for b in range(B)]
     scale = loop.error_scale.detach().to(torch.float64)
     J = true_cost(improvement, W, t, scale, truth_dt)
-    W_best, J_best, _, converged = bfgs(lambda w: true_cost(improvement, w, t, scale, truth_dt),
-                                        W, iterations, tol=1e-9)
+    W_best, J_best, _, converged, _ = bfgs(
+        lambda w, rows: true_cost(improvement, w, [t[r] for r in rows.tolist()], scale[rows],
+                                  truth_dt), W, iterations, tol=1e-9)
     own = ((J - J_best) / J_best).tolist()
     judged = experiment.critic_cost(W)
     return {"regret_own": own, "regret_policy_cost": judged["critic_regret"],

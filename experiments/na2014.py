@@ -17,8 +17,8 @@ Settings the paper gives: ``k = 0.001``, ``ell = 1``, ``Gamma1 = 350``,
   that is unstable near ``x1 = 0``;
 * the critic (``--critic``): by default it learns by **policy improvement
   through the identified model** (``torchadp.improvement.ModelPolicyImprovement``,
-  every ``--improve-every 1`` s once the identifier's relative online error
-  bound is below ``--improve-gate 1e-3`` and ``C_hat`` has settled; no probing,
+  every ``--improve-every 1`` s once ``C_hat`` has settled and the identifier's
+  relative online error bound is below ``--improve-gate 0.5``; no probing,
   no projection); the paper's law (38) cannot find the best policy on this
   plant, whose value its quadratic basis cannot hold, and learns only during
   the first transient. ``--critic law`` runs the paper's critic law as printed,
@@ -76,7 +76,7 @@ DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
                 checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
                 threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0,
-                critic="improvement", improve_every=1.0, improve_gate=1e-3, off_trajectory=0)
+                critic="improvement", improve_every=1.0, improve_gate=0.5, off_trajectory=0)
 #: settings a scenario sets unless their flags are given (the paper's scenarios: DEFAULTS)
 SCENARIO_GAINS = {"probing": {"critic": "law", "gamma1": 3000.0, "gamma2": 1.0,
                               "critic_gate": None,
@@ -172,7 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds between policy improvements (--critic improvement)")
     p.add_argument("--improve-gate", type=number_or_none, default=d["improve_gate"],
                    help="relative online error bound of the identifier below which the policy "
-                        "is improved; 'none': from the first improvement (--critic improvement)")
+                        "is improved once C_hat has settled; 'none': from the first "
+                        "improvement (--critic improvement)")
     p.add_argument("--off-trajectory", type=int, default=d["off_trajectory"], metavar="N",
                    help="with --critic law: N HJB samples a step off the trajectory "
                         "(ta.OffTrajectorySamples; eager only); 0: none")

@@ -25,8 +25,9 @@ from models import na2014 as model
 
 
 def probe_dt(scenario: str) -> None:
-    """The defaults at dt = 1e-3 and 5e-4: how much do C_hat and W_hat move?"""
-    base = dict(experiment.DEFAULTS, scenario=scenario, noise=experiment.NOISE[scenario])
+    """The defaults with the critic law at dt = 1e-3 and 5e-4: how much do C_hat and W_hat move?"""
+    base = dict(experiment.DEFAULTS, scenario=scenario, noise=experiment.NOISE[scenario],
+                critic="law")
     final = []
     for dt in (1e-3, 5e-4):
         tr = experiment.build(dict(base, dt=dt)).run()
@@ -37,9 +38,10 @@ def probe_dt(scenario: str) -> None:
 
 
 def probe_compiled() -> None:
-    """The experiment's defaults, both scenarios, 20 s: compiled against eager."""
+    """The experiment's defaults with the critic law, both scenarios, 20 s: compiled against eager."""
     for scenario in ("noise-free", "noise"):
-        settings = dict(experiment.DEFAULTS, scenario=scenario, noise=experiment.NOISE[scenario])
+        settings = dict(experiment.DEFAULTS, scenario=scenario, noise=experiment.NOISE[scenario],
+                        critic="law")
         eager = experiment.build(settings, compile=False).run()
         compiled = experiment.build(settings, compile=True).run()
         diffs = {name: (getattr(compiled, name) - getattr(eager, name)).abs().max().item()

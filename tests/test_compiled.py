@@ -69,20 +69,24 @@ class _StopAtLog(ta.Logger):
             raise KeyboardInterrupt
 
 
-def test_compiled_run_interrupted_and_resumed_equals_the_whole_run_bit_for_bit(tmp_path):
-    settings = _settings(scenario="noise", noise=0.1, T=2.0)
-    whole = experiment.build(settings, compile=True, chunk_steps=CHUNK).run()
-    path = tmp_path / "ck.pt"
-    first = experiment.build(settings, logger=_StopAtLog(1100), checkpoint_path=path,
+def _interrupted_and_resumed(settings, at, path):
+    """``(checkpoint, resumed trajectory)`` of a compiled run stopped where it logs step ``at``."""
+    first = experiment.build(settings, logger=_StopAtLog(at), checkpoint_path=path,
                              compile=True, chunk_steps=CHUNK)
     with pytest.raises(KeyboardInterrupt):
         first.run()
     state = torch.load(path, weights_only=True)
-    assert state["step"] == 800  # the last whole chunk before the interrupted one
     second = experiment.build(state["metadata"]["settings"], checkpoint_path=path,
                               compile=True, chunk_steps=CHUNK)
     second.load_state_dict(state)
-    resumed = second.run()
+    return state, second.run()
+
+
+def test_compiled_run_interrupted_and_resumed_equals_the_whole_run_bit_for_bit(tmp_path):
+    settings = _settings(scenario="noise", noise=0.1, T=2.0)
+    whole = experiment.build(settings, compile=True, chunk_steps=CHUNK).run()
+    state, resumed = _interrupted_and_resumed(settings, 1100, tmp_path / "ck.pt")
+    assert state["step"] == 800  # the last whole chunk before the interrupted one
     for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
         assert torch.equal(getattr(resumed, name), getattr(whole, name)), name
 
@@ -91,23 +95,14 @@ def test_compiled_policy_improvement_matches_eager_and_resumes_bit_for_bit(tmp_p
     # the main command's critic: no critic law, W_hat improved between chunks at 3 and 4 s
     settings = _settings(critic="improvement", T=4.0)
     eager, whole = _pair(settings)
-    # the bound is above the gate at 1 s, C_hat still moving at 2 s
+    # nothing to compare C_hat with at 1 s, C_hat still moving at 2 s
     assert [h["t"] for h in whole.extra["improvements"]] == [3.0, 4.0]
     assert whole.extra["improvements"][0]["taken"] == [True]
     for name in ("x", "u", "C_hat", "W_hat"):
         torch.testing.assert_close(getattr(whole, name), getattr(eager, name), rtol=0,
                                    atol=1e-10, msg=name)
-    path = tmp_path / "ck.pt"
-    first = experiment.build(settings, logger=_StopAtLog(3100), checkpoint_path=path,
-                             compile=True, chunk_steps=CHUNK)
-    with pytest.raises(KeyboardInterrupt):
-        first.run()
-    state = torch.load(path, weights_only=True)
+    state, resumed = _interrupted_and_resumed(settings, 3100, tmp_path / "ck.pt")
     assert state["step"] == 3000 and len(state["improvement"]["history"]) == 1
-    second = experiment.build(state["metadata"]["settings"], checkpoint_path=path,
-                              compile=True, chunk_steps=CHUNK)
-    second.load_state_dict(state)
-    resumed = second.run()
     for name in ("x", "u", "C_hat", "W_hat"):
         assert torch.equal(getattr(resumed, name), getattr(whole, name)), name
     assert resumed.extra["improvements"] == whole.extra["improvements"]

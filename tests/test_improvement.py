@@ -86,10 +86,10 @@ def test_bfgs_minimises_each_run_on_its_own():
     centre = torch.tensor([[1.0, -2.0], [3.0, 0.5]])
     scale = torch.tensor([[1.0, 10.0], [0.1, 1.0]])
 
-    def fun(x):
-        return (scale * (x - centre) ** 2).sum(-1)
+    def fun(x, rows):
+        return (scale[rows] * (x - centre[rows]) ** 2).sum(-1)
 
-    x, f, f0, converged = bfgs(fun, torch.zeros(2, 2), iterations=50, tol=1e-12)
+    x, f, f0, converged, H = bfgs(fun, torch.zeros(2, 2), iterations=50, tol=1e-12)
     torch.testing.assert_close(x, centre, rtol=0, atol=1e-8)
     assert converged.all() and (f < f0).all()
 
@@ -124,9 +124,11 @@ def test_never_takes_weights_with_a_larger_or_non_finite_cost():
 def test_improvement_lowers_the_model_cost_and_waits_for_the_gate():
     controller, id_law, _ = paper_setup()
     improvement = ModelPolicyImprovement(count=16, iterations=3)
-    # no data yet: the identifier's bound is infinite, nothing is improved
+    # no data yet: C_hat stays at C0 (settled), but the identifier's bound is infinite
     id_law.step(torch.ones(1, 3), torch.zeros(1, 2), 1e-3)
-    assert not improvement.improve(controller, id_law, 0.0, na2014.reference, torch.ones(1)).any()
+    for t in (0.0, 1.0):
+        assert not improvement.improve(controller, id_law, t, na2014.reference,
+                                       torch.ones(1)).any()
     with torch.no_grad():
         controller.identifier.C_hat.copy_(torch.tensor(na2014.C_TRUE))
     free = ModelPolicyImprovement(count=16, iterations=3, gate=None)
@@ -148,7 +150,7 @@ def test_loop_improves_the_critic_without_a_critic_law():
                          na2014.reference, policy_improvement=improvement, logger=logger)
     tr = loop.run()
     history = tr.extra["improvements"]
-    # the bound is above 1e-3 at 1 s; at 2 s C_hat has moved since 1 s: not settled
+    # nothing to compare C_hat with at 1 s; at 2 s it has moved since 1 s: not settled
     assert [h["t"] for h in history] == [3.0, 4.0]
     assert history[0]["taken"] == [True] and history[0]["J_new"][0] < history[0]["J_old"][0]
     assert (tr.W_hat[-1, 0] != tr.W_hat[0, 0]).any() and tr.extra["improvement_s"] > 0

@@ -36,16 +36,20 @@ class PolicyImprovement:
     Built on them, :meth:`improve` decides when and what is taken:
 
     * a run is *ready* when the identifier has converged by its own online
-      tests, no truth needed: the relative error bound
-      ``||M1||_F / (lambda_min(P1) ||C_hat||_F)`` of Remark 3 below ``gate``,
-      and ``C_hat`` settled (moved by at most ``model_change``, relative, since
-      the previous call); and when its model has moved since its last
-      improvement by more than ``model_change``, or that improvement had not
-      converged. The bound alone is not enough: it measures ``C_hat`` against
-      the least-squares fit of the filtered data ``P1``, ``Q1``, which noise
-      biases (on the paper's noise scenario it fell below 1e-2 at 4.5 s while
-      ``C_hat`` was 15% off, and stayed below 1e-3 from 6.5 s while the error
-      fell from 8% to 0.2% by 9.5 s);
+      tests, no truth needed: ``C_hat`` has settled (moved by at most
+      ``model_change``, relative, since the previous call), and the relative
+      error bound ``||M1||_F / (lambda_min(P1) ||C_hat||_F)`` of Remark 3 is
+      below ``gate`` (it is infinite before the identifier has data, so a
+      ``C_hat`` that stays at ``C0`` for want of data is not taken for a
+      converged one); and when its model has moved since its last improvement
+      by more than ``model_change``, or that improvement had not converged.
+      The bound is a loose test, measured both ways: noise biases the
+      filtered data ``P1``, ``Q1`` it measures ``C_hat`` against (on the
+      paper's noise scenario it was 9e-4 at 8 s while ``C_hat`` was 5.5% off),
+      and where ``lambda_min(P1)`` is small it overestimates (a linear plant
+      of 32 states with probing: 0.05 to 0.2 from 14 to 20 s while ``C_hat``
+      was 1.7% to 0.4% off; a tight gate never opens there). Settling is what
+      decides; a model that moves on after an improvement brings the next;
     * a ready run takes ``W_new`` only where ``J_new`` is finite and lower than
       ``J_old``: the controller never switches to a policy the model calls
       worse.
@@ -54,19 +58,17 @@ class PolicyImprovement:
     ----------
     every : float, default 1.0
         Simulated seconds between calls.
-    gate : float or None, default 1e-3
-        Relative error bound of the identifier below which a run is improved
-        (with ``C_hat`` settled); None: no convergence test, every run is
-        improved from the first call (the identifier law need not then be a
-        :class:`~torchadp.optim.ParameterEstimationError`). On the paper's
-        noise-free run the bound is 1.7e-2 at 1.25 s, 4.4e-4 at 1.5 s and below
-        1e-5 from 1.75 s on (``C_hat`` within 2e-5 of ``C``).
+    gate : float or None, default 0.5
+        Relative error bound of the identifier below which a settled run is
+        improved; None: no convergence test, every run is improved from the
+        first call (the identifier law need not then be a
+        :class:`~torchadp.optim.ParameterEstimationError`).
     model_change : float, default 1e-2
         Relative change of ``C_hat`` since a run's last improvement that makes
         it ready again.
     """
 
-    def __init__(self, every: float = 1.0, gate: float | None = 1e-3,
+    def __init__(self, every: float = 1.0, gate: float | None = 0.5,
                  model_change: float = 1e-2):
         self.every = check.positive_float("every", every)
         self.gate = None if gate is None else check.positive_float("gate", gate)

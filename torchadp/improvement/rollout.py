@@ -168,45 +168,56 @@ def _per_run(r, K, S, Bn, n):
     return r.reshape(K, S, Bn, n).transpose(1, 2).reshape(K, Bn * S, n)
 
 
-def bfgs(fun, x0: torch.Tensor, iterations: int, tol: float = 1e-8, step: float = 0.1):
-    """Minimise ``fun (B, l) -> (B,)`` in every run at once: BFGS with a backtracking line search.
+def bfgs(fun, x0: torch.Tensor, iterations: int, tol: float = 1e-8, step: float = 0.1,
+         H0: torch.Tensor | None = None):
+    """Minimise ``fun`` in every run at once: BFGS with a backtracking line search.
 
-    Each run keeps its own inverse-Hessian estimate and step; one iteration
-    is one evaluation of ``fun`` and its gradient (autograd) at every run's
-    trial point. A trial is taken where it is finite and lowers ``fun`` by
+    ``fun(x (R, l), rows (R,)) -> (R,)`` is the objective of the runs
+    ``rows`` (indices into ``x0``'s batch) at ``x``. Each run keeps its own
+    inverse-Hessian estimate and step; one iteration is one evaluation of
+    ``fun`` and its gradient (autograd) at the trial points of the runs not
+    yet converged (a converged run costs nothing more). A trial is taken where it is finite and lowers ``fun`` by
     Armijo's rule, else the run's step shrinks by 4. The first step of a run
-    moves ``step (1 + |x|)`` along the gradient. A run stops once its gradient
-    is below ``tol (1 + |fun|)``.
+    moves ``step (1 + |x|)`` along the gradient, unless ``H0 (B, l, l)`` gives
+    its inverse-Hessian estimate (where finite): a warm start from an earlier
+    search. A run stops once its gradient is below ``tol (1 + |fun|)``.
 
-    Returns ``(x, f, f0, converged)``, each per run; ``f`` is ``fun(x)``, ``f0`` is ``fun(x0)``.
+    Returns ``(x, f, f0, converged, H)``, each per run; ``f`` is ``fun(x)``,
+    ``f0`` is ``fun(x0)``, ``H`` the inverse-Hessian estimates at the end.
     """
-    def value_and_grad(x):
+    def value_and_grad(x, rows):
         x = x.detach().requires_grad_(True)
         with torch.enable_grad():
-            f = fun(x)
+            f = fun(x, rows)
             finite = torch.isfinite(f)
             (g,) = torch.autograd.grad(torch.where(finite, f, torch.zeros_like(f)).sum(), x)
         return f.detach(), g
 
     x = x0.detach().clone()
     Bn, l = x.shape
-    f, g = value_and_grad(x)
+    f, g = value_and_grad(x, torch.arange(Bn, device=x.device))
     f0 = f
     H = torch.eye(l, dtype=x.dtype, device=x.device).expand(Bn, l, l).clone()
     scale = step * (1 + x.norm(dim=-1)) / g.norm(dim=-1).clamp(min=1e-300)
     H = H * scale[:, None, None]
-    alpha = torch.ones(Bn, dtype=x.dtype, device=x.device)
     first = torch.ones(Bn, dtype=torch.bool, device=x.device)
+    if H0 is not None:
+        warm = torch.isfinite(H0).flatten(1).all(-1)
+        H = torch.where(warm[:, None, None], H0.nan_to_num(), H)
+        first = ~warm
+    alpha = torch.ones(Bn, dtype=x.dtype, device=x.device)
     def done(f, g):
         return torch.isfinite(f) & (g.norm(dim=-1) <= tol * (1 + f.abs()))
 
     converged = done(f, g)
     for _ in range(iterations):
-        if bool(converged.all()) or not bool(torch.isfinite(f).any()):
+        active = (~converged & torch.isfinite(f)).nonzero().flatten()
+        if not len(active):
             break
         d = -(H @ g.unsqueeze(-1)).squeeze(-1)
         trial = x + alpha[:, None] * d
-        f_new, g_new = value_and_grad(trial)
+        f_new, g_new = f.clone(), g.clone()
+        f_new[active], g_new[active] = value_and_grad(trial[active], active)
         slope = (g * d).sum(-1)
         ok = (torch.isfinite(f_new) & (f_new <= f + 1e-4 * alpha * slope) & ~converged
               & torch.isfinite(g_new).all(-1))
@@ -229,7 +240,7 @@ def bfgs(fun, x0: torch.Tensor, iterations: int, tol: float = 1e-8, step: float 
         g = torch.where(ok[:, None], g_new, g)
         alpha = torch.where(ok, torch.ones_like(alpha), torch.where(converged, alpha, alpha / 4))
         converged = converged | done(f, g) | (torch.isfinite(f) & (alpha < 1e-10))
-    return x, f, f0, converged
+    return x, f, f0, converged, H
 
 
 class ModelPolicyImprovement(PolicyImprovement):
@@ -276,9 +287,12 @@ class ModelPolicyImprovement(PolicyImprovement):
     window : float, optional
         The start times lie in ``[t, t + window)``; default ``8 horizon``.
     iterations : int, default 8
-        BFGS iterations per improvement (each one rollout and its gradient).
-    tol : float, default 1e-6
-        A run's improvement has converged once ``|grad J_hat| <= tol (1 + J_hat)``.
+        BFGS iterations per improvement (each one rollout and its gradient),
+        warm-started from the run's inverse-Hessian estimate of its last one.
+    tol : float, default 1e-4
+        A run's improvement has converged once ``|grad J_hat| <= tol (1 + J_hat)``
+        (where the Hessian is of order 1, as on the paper's plant, a cost within
+        about ``tol^2`` of the minimum).
     decay : float, default 0.1
         See :func:`closed_loop_cost`.
     every, gate, model_change :
@@ -287,7 +301,7 @@ class ModelPolicyImprovement(PolicyImprovement):
 
     def __init__(self, horizon: float = 5.0, dt: float = 0.1, directions: int | None = None,
                  radii=(0.1, 0.5), count: int = 256, window: float | None = None,
-                 iterations: int = 8, tol: float = 1e-6, decay: float = 0.1, **when):
+                 iterations: int = 8, tol: float = 1e-4, decay: float = 0.1, **when):
         super().__init__(**when)
         self.horizon = check.positive_float("horizon", horizon)
         self.dt = check.positive_float("dt", dt)
@@ -304,6 +318,7 @@ class ModelPolicyImprovement(PolicyImprovement):
         self.iterations = check.positive_int("iterations", iterations)
         self.tol = check.positive_float("tol", tol)
         self.decay = check.positive_float("decay", decay)
+        self.H = None  # (B, l, l): each run's inverse-Hessian estimate (nan: none yet)
 
     def starts(self, n: int, t: float, scale: torch.Tensor):
         """``(e0 (B, S, n), t0 (S,))``: the start distribution at time ``t``.
@@ -336,5 +351,24 @@ class ModelPolicyImprovement(PolicyImprovement):
                                 self.dt, self.decay, runs)[0]
 
     def propose(self, controller, W, t, reference, scale, runs):
-        return bfgs(lambda w: self.objective(controller, w, t, reference, scale, runs), W,
-                    self.iterations, self.tol)
+        """BFGS from ``W``, with each run's inverse-Hessian estimate of its last improvement."""
+        l = W.shape[1]
+        if self.H is None or self.H.shape[1:] != (l, l):
+            self.H = torch.full((controller.critic.batch_size, l, l), math.nan, dtype=W.dtype,
+                                device=W.device)
+        W, J, J0, converged, H = bfgs(
+            lambda w, rows: self.objective(controller, w, t, reference, scale[rows], runs[rows]),
+            W, self.iterations, self.tol, H0=self.H[runs])
+        self.H[runs] = H
+        return W, J, J0, converged
+
+    def reset(self) -> None:
+        super().reset()
+        self.H = None
+
+    def state_dict(self) -> dict:
+        return {**super().state_dict(), "H": self.H}
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self.H = state["H"]
