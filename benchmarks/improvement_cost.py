@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     p.add_argument("--T", type=float, default=20.0)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    print("scenario    B  loop, improvement  loop, critic frozen  added  inside improve()")
+    print("scenario    B  loop, improvement  loop, --critic none  added  inside improve()")
     for scenario in args.scenarios:
         for batch in args.batches:
             walls = {}

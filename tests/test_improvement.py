@@ -1,6 +1,7 @@
 """Policy improvement through the identified model: the rollout cost, BFGS, the acceptance rule."""
 
 import math
+import warnings
 
 import pytest
 import torch
@@ -196,6 +197,7 @@ def test_start_directions_are_unit_and_spread():
     (lambda: ModelPolicyImprovement(every=math.nan), "every"),
     (lambda: ModelPolicyImprovement(gate=-1.0), "gate"),
     (lambda: ModelPolicyImprovement(model_change=0.0), "model_change"),
+    (lambda: ModelPolicyImprovement(settle=-1e-3), "settle"),
 ])
 def test_bad_settings_name_the_argument(make, name):
     with pytest.raises(ValueError, match=name):
@@ -295,3 +297,30 @@ def test_filter_step_adds_the_held_samples():
     held = (c0 + c1) * torch.einsum("bjp,bjq->bpq", extra[..., :3], extra) / 5
     torch.testing.assert_close(with_extra, regressor_filter_step(PQ, s0, s1, decay, c0, c1)
                                + held)
+
+
+def test_a_second_loop_on_the_same_improvement_warns_until_it_is_reset():
+    controller, id_law, _ = paper_setup()
+    improvement = ModelPolicyImprovement(every=0.05)
+
+    def loop(**options):
+        return ta.OnlineLoop(na2014.dynamics, controller, id_law, None, [0.0, 0.0], 0.1, 1e-3,
+                             na2014.reference, policy_improvement=improvement, **options)
+
+    loop().run()
+    with pytest.warns(UserWarning, match="policy_improvement's record"):
+        loop()
+    controller.reset(), id_law.reset(), improvement.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loop()
+
+
+def test_only_the_runs_among_those_given_are_improved():
+    """The loop passes its runs not masked by a fault: a masked run's W_hat stays frozen."""
+    controller = paper_controller(batch_size=3)
+    improvement = _Scripted(torch.full((3, 3), 2.0), torch.zeros(3), torch.ones(3), gate=None)
+    taken = improvement.improve(controller, None, 1.0, na2014.reference, torch.ones(3),
+                                among=torch.tensor([True, False, True]))
+    assert taken.tolist() == [True, False, True]
+    assert controller.critic.W_hat[1].tolist() == [1.0, 1.0, 1.0]

@@ -142,16 +142,19 @@ def _rows(table, idx):
     return table[idx, :1] if table.shape[1] > 1 and table.stride(1) == 0 else table[idx]
 
 
-def _warn_on_carry_over(ident, critic, identifier_law, critic_law):
+def _warn_on_carry_over(ident, critic, identifier_law, critic_law, improvement=None):
     carried = [f"{name}'s P, Q" for name, law in (("identifier_law", identifier_law),
                                                   ("critic_law", critic_law))
                if law is not None and law.stepped]
+    if improvement is not None and improvement.C_last is not None:
+        carried.append("policy_improvement's record")
     carried += [f"{name} (not {start})" for name, value, start, initial in (
         ("C_hat", ident.C_hat, "C0", ident.C0), ("W_hat", critic.W_hat, "W0", critic.W0))
         if not torch.equal(value, initial)]
     if carried:
         warnings.warn(f"this loop starts from an earlier run's state: {', '.join(carried)} carry "
-                      f"over. For a fresh run call controller.reset() and reset() on each law; "
+                      f"over. For a fresh run call controller.reset() and reset() on each law "
+                      f"(and on the policy improvement); "
                       f"to continue on purpose pass carry_over=True", UserWarning, stacklevel=3)
 
 
@@ -337,7 +340,7 @@ class OnlineLoop:
         B, n, m = ident.batch_size, ident.n, ident.m
         self.threads, self.tiles = _threads.choose(threads, B), 1
         if not carry_over:
-            _warn_on_carry_over(ident, critic, identifier_law, critic_law)
+            _warn_on_carry_over(ident, critic, identifier_law, critic_law, policy_improvement)
         if isinstance(x0, torch.Tensor) and (x0.dtype, x0.device) != (dtype, device):
             raise ValueError(f"x0 is {x0.dtype} on {x0.device} but the controller is {dtype} on "
                              f"{device}; move one of them")
@@ -583,8 +586,9 @@ class OnlineLoop:
         self._all_alive = bool(self.alive.all())
         self.low_since, self.reported = state["low_since"], state["reported"]
         self.excitation_peak = dict(state["excitation_peak"])
-        self.error_scale = state["error_scale"]
-        if self.improvement is not None:
+        # (checkpoints from before the policy improvement hold neither)
+        self.error_scale = state.get("error_scale", self.error_scale)
+        if self.improvement is not None and state.get("improvement") is not None:
             self.improvement.load_state_dict(state["improvement"])
         self._keep_good()
 
@@ -920,7 +924,8 @@ class OnlineLoop:
             improvement = self.improvement
             calls = len(improvement.history)
             taken = improvement.improve(self.controller, self.identifier_law, i * self.dt,
-                                        self.reference, self.error_scale.clone())
+                                        self.reference, self.error_scale.clone(),
+                                        among=None if self._all_alive else self.alive)
             self.rec.extra["improvement_s"] = (self.rec.extra.get("improvement_s", 0.0)
                                                + time.perf_counter() - started)
             if not self._logging or len(improvement.history) == calls:

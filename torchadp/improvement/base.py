@@ -37,7 +37,7 @@ class PolicyImprovement:
 
     * a run is *ready* when the identifier has converged by its own online
       tests, no truth needed: ``C_hat`` has settled (moved by at most
-      ``model_change``, relative, since the previous call), and the relative
+      ``settle``, relative, since the previous call), and the relative
       error bound ``||M1||_F / (lambda_min(P1) ||C_hat||_F)`` of Remark 3 is
       below ``gate`` (it is infinite before the identifier has data, so a
       ``C_hat`` that stays at ``C0`` for want of data is not taken for a
@@ -63,15 +63,22 @@ class PolicyImprovement:
         improved; None: no convergence test, every run is improved from the
         first call (the identifier law need not then be a
         :class:`~torchadp.optim.ParameterEstimationError`).
+    settle : float, default 3e-3
+        Relative change of ``C_hat`` over one call's period below which it has
+        settled. On the paper's noise scenario ``C_hat`` moves 0.8% in the
+        second to 8 s while still 5% off, and 0.14% in the second to 11 s, 0.03%
+        off: a run waits for an accurate model rather than improving on a
+        poor one and again as it moves.
     model_change : float, default 1e-2
         Relative change of ``C_hat`` since a run's last improvement that makes
         it ready again.
     """
 
-    def __init__(self, every: float = 1.0, gate: float | None = 0.5,
+    def __init__(self, every: float = 1.0, gate: float | None = 0.5, settle: float = 3e-3,
                  model_change: float = 1e-2):
         self.every = check.positive_float("every", every)
         self.gate = None if gate is None else check.positive_float("gate", gate)
+        self.settle = check.positive_float("settle", settle)
         self.model_change = check.positive_float("model_change", model_change)
         self.C_last = None     # (B, p, n): C_hat at each run's last improvement (nan: none)
         self.C_prev = None     # (B, p, n): C_hat at the previous call
@@ -122,20 +129,24 @@ class PolicyImprovement:
                                  "ParameterEstimationError identifier law (its online error "
                                  "bound); pass gate=None to improve without one")
             due = due & (identifier_law.error_bound() / size < self.gate) & (
-                moved(self.C_prev) <= self.model_change)
+                moved(self.C_prev) <= self.settle)
         self.C_prev = C_hat.clone()
         return due
 
     @torch.no_grad()
-    def improve(self, controller, identifier_law, t: float, reference, scale) -> torch.Tensor:
+    def improve(self, controller, identifier_law, t: float, reference, scale,
+                among: torch.Tensor | None = None) -> torch.Tensor:
         """Improve the ready runs' ``W_hat`` in place; returns which runs took new weights.
 
         ``scale (B,)``: the size of the tracking errors each run has seen (the
         starts of :meth:`objective` scale with it); ``reference``: the loop's
-        ``t (K,) -> (xd, xd')``.
+        ``t (K,) -> (xd, xd')``; ``among (B,)`` of bool: only these runs may
+        be improved (the loop's runs not masked by a fault).
         """
         W_hat = controller.critic.W_hat
         ready = self.ready(controller, identifier_law)
+        if among is not None:
+            ready = ready & among
         if not bool(ready.any()):
             return torch.zeros_like(ready)
         runs = ready.nonzero().flatten()
