@@ -32,3 +32,11 @@ def test_failure_quickstart_keeps_the_partial_trajectory_and_uses_metrics(capsys
     assert scope["metrics"].rms_last(tr.t, tr.e, 2.0).item() < 0.1
     assert tr.e[-1].norm() < 0.02
     assert (tr.C_hat[-1, 0] - scope["C"]).abs().max() < 1e-3
+
+
+def test_policy_improvement_quickstart_learns_the_critic(capsys):
+    scope = _run_block("### Quickstart: the critic by policy improvement")
+    out = capsys.readouterr().out
+    assert "[3.0, 4.0]" in out
+    regret = (scope["J"] - scope["plant42"].J_BEST) / scope["plant42"].J_BEST
+    assert regret < 0.025 and scope["admissible"]
