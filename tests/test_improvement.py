@@ -185,6 +185,9 @@ def test_start_directions_are_unit_and_spread():
     assert e0.shape == (1, 16, 2) and len(set(t0.tolist())) == 16
     assert sorted(set(e0[0].norm(dim=-1).round(decimals=12).tolist())) == [0.2, 1.0]
     assert float(t0.min()) == 3.0 and float(t0.max()) < 13.0
+    # a run that has seen no error (a regulator at its set point) starts at the floor
+    e0, _ = improvement.starts(2, 0.0, torch.tensor([0.0], dtype=torch.float64))
+    assert sorted(set(e0[0].norm(dim=-1).round(decimals=12).tolist())) == [1e-3, 5e-3]
 
 
 @pytest.mark.parametrize("make, name", [
@@ -193,6 +196,7 @@ def test_start_directions_are_unit_and_spread():
     (lambda: ModelPolicyImprovement(horizon=1.0, dt=2.0), "dt"),
     (lambda: ModelPolicyImprovement(count=0), "count"),
     (lambda: ModelPolicyImprovement(radii=()), "radii"),
+    (lambda: ModelPolicyImprovement(floor=0.0), "floor"),
     (lambda: ModelPolicyImprovement(iterations=2.5), "iterations"),
     (lambda: ModelPolicyImprovement(every=math.nan), "every"),
     (lambda: ModelPolicyImprovement(gate=-1.0), "gate"),

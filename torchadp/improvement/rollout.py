@@ -279,6 +279,9 @@ class ModelPolicyImprovement(PolicyImprovement):
         Start directions; default ``max(8, 2 n)``.
     radii : sequence of float, default (0.1, 0.5)
         Start radii as fractions of the error scale.
+    floor : float, default 1e-2
+        The smallest error scale (a regulator started at its set point has seen
+        no error; the cost, normalised by ``|e0|^2``, is then that of small errors).
     count : int, default 256
         Number of starts. More starts cost no more operations, only larger
         ones; on the paper's plant 64 starts gave best policies that moved
@@ -300,7 +303,8 @@ class ModelPolicyImprovement(PolicyImprovement):
     """
 
     def __init__(self, horizon: float = 5.0, dt: float = 0.1, directions: int | None = None,
-                 radii=(0.1, 0.5), count: int = 256, window: float | None = None,
+                 radii=(0.1, 0.5), floor: float = 1e-2, count: int = 256,
+                 window: float | None = None,
                  iterations: int = 8, tol: float = 1e-4, decay: float = 0.1, **when):
         super().__init__(**when)
         self.horizon = check.positive_float("horizon", horizon)
@@ -312,6 +316,7 @@ class ModelPolicyImprovement(PolicyImprovement):
         self.radii = tuple(check.positive_float("radii", r) for r in radii)
         if not self.radii:
             raise ValueError("radii must hold at least one radius, got none")
+        self.floor = check.positive_float("floor", floor)
         self.count = check.positive_int("count", count)
         self.window = (8 * self.horizon if window is None
                        else check.positive_float("window", window))
@@ -323,7 +328,7 @@ class ModelPolicyImprovement(PolicyImprovement):
     def starts(self, n: int, t: float, scale: torch.Tensor):
         """``(e0 (B, S, n), t0 (S,))``: the start distribution at time ``t``.
 
-        ``scale (B,)`` is the error scale of each run. Start ``k`` takes
+        ``scale (B,)`` is the error scale of each run (at least ``floor``). Start ``k`` takes
         direction ``k mod D`` of :func:`start_directions`, radius
         ``(k // D) mod R`` of ``radii``, and its own time ``t + window frac(k
         GOLDEN)``: every start sees another phase of the reference.
@@ -334,7 +339,7 @@ class ModelPolicyImprovement(PolicyImprovement):
         unit = start_directions(n, D, **like)[torch.arange(self.count) % D]
         radii = torch.tensor(self.radii, **like)[(torch.arange(self.count) // D) % len(self.radii)]
         t0 = (t + self.window * torch.frac(k * GOLDEN)).to(**like)
-        return scale[:, None, None] * (radii[:, None] * unit)[None], t0
+        return scale.clamp(min=self.floor)[:, None, None] * (radii[:, None] * unit)[None], t0
 
     def objective(self, controller, W, t, reference, scale, runs):
         ident = controller.identifier
