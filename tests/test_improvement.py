@@ -328,3 +328,24 @@ def test_only_the_runs_among_those_given_are_improved():
                                 among=torch.tensor([True, False, True]))
     assert taken.tolist() == [True, False, True]
     assert controller.critic.W_hat[1].tolist() == [1.0, 1.0, 1.0]
+
+
+def test_a_first_improvement_starts_from_the_batch_inverse_hessian(monkeypatch):
+    import torchadp.improvement.rollout as rollout
+
+    seen = {}
+
+    def fake_bfgs(fun, x0, iterations, tol, H0=None):
+        seen["H0"] = H0.clone()
+        n = len(x0)
+        return x0, torch.zeros(n), torch.ones(n), torch.ones(n, dtype=torch.bool), H0
+    monkeypatch.setattr(rollout, "bfgs", fake_bfgs)
+    controller = paper_controller(batch_size=3)
+    improvement = ModelPolicyImprovement()
+    improvement.H = torch.full((3, 3, 3), math.nan, dtype=torch.float64)
+    improvement.H[0] = 2 * torch.eye(3)
+    improvement.H[1] = 4 * torch.eye(3)
+    improvement.propose(controller, torch.ones(2, 3), 0.0, na2014.reference, torch.ones(2),
+                        torch.tensor([1, 2]))
+    torch.testing.assert_close(seen["H0"], torch.stack([4 * torch.eye(3), 3 * torch.eye(3)])
+                               .to(torch.float64))

@@ -292,10 +292,12 @@ class ModelPolicyImprovement(PolicyImprovement):
     iterations : int, default 8
         BFGS iterations per improvement (each one rollout and its gradient),
         warm-started from the run's inverse-Hessian estimate of its last one.
-    tol : float, default 1e-4
-        A run's improvement has converged once ``|grad J_hat| <= tol (1 + J_hat)``
-        (where the Hessian is of order 1, as on the paper's plant, a cost within
-        about ``tol^2`` of the minimum).
+    tol : float, default 1e-5
+        A run's improvement has converged once ``|grad J_hat| <= tol (1 + J_hat)``.
+        Where the cost is flat in a direction (``W2`` on the paper's plant) a
+        looser one stops early along it: at 1e-4 the policies' regret against
+        ``policy_cost`` was 0.020 by median over 32 noisy runs, at 1e-5 0.017, at
+        1e-6 0.013, for 4.6, 5.1 and 5.9 s of improving.
     decay : float, default 0.1
         See :func:`closed_loop_cost`.
     every, gate, model_change :
@@ -305,7 +307,7 @@ class ModelPolicyImprovement(PolicyImprovement):
     def __init__(self, horizon: float = 5.0, dt: float = 0.1, directions: int | None = None,
                  radii=(0.1, 0.5), floor: float = 1e-2, count: int = 256,
                  window: float | None = None,
-                 iterations: int = 8, tol: float = 1e-4, decay: float = 0.1, **when):
+                 iterations: int = 8, tol: float = 1e-5, decay: float = 0.1, **when):
         super().__init__(**when)
         self.horizon = check.positive_float("horizon", horizon)
         self.dt = check.positive_float("dt", dt)
@@ -356,14 +358,24 @@ class ModelPolicyImprovement(PolicyImprovement):
                                 self.dt, self.decay, runs)[0]
 
     def propose(self, controller, W, t, reference, scale, runs):
-        """BFGS from ``W``, with each run's inverse-Hessian estimate of its last improvement."""
+        """BFGS from ``W``, with each run's inverse-Hessian estimate of its last improvement.
+
+        A run improved for the first time starts from the mean estimate of the
+        batch's runs improved before (the runs of a batch share their plant
+        and basis); the first ones from a scaled identity.
+        """
         l = W.shape[1]
         if self.H is None or self.H.shape[1:] != (l, l):
             self.H = torch.full((controller.critic.batch_size, l, l), math.nan, dtype=W.dtype,
                                 device=W.device)
+        H0 = self.H[runs]
+        known = torch.isfinite(self.H).flatten(1).all(-1)
+        if bool(known.any()):
+            cold = ~torch.isfinite(H0).flatten(1).all(-1)
+            H0[cold] = self.H[known].mean(0)
         W, J, J0, converged, H = bfgs(
             lambda w, rows: self.objective(controller, w, t, reference, scale[rows], runs[rows]),
-            W, self.iterations, self.tol, H0=self.H[runs])
+            W, self.iterations, self.tol, H0=H0)
         self.H[runs] = H
         return W, J, J0, converged
 
