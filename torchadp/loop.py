@@ -623,8 +623,9 @@ class OnlineLoop:
             rec.C_hat[ks], rec.W_hat[ks] = C_hat[idx], W_hat[idx]
             rec.excitation_identifier[ks] = lam["P1"][idx]
             rec.excitation_critic[ks] = lam["P2"][idx]
-            e = x[idx] - self.ref[0][ref_idx]
-            self.error_scale = torch.maximum(self.error_scale, e.norm(dim=-1).amax(0))
+            if self.improvement is not None:  # only the improvement reads it
+                e = x[idx] - self.ref[0][ref_idx]
+                self.error_scale = torch.maximum(self.error_scale, e.norm(dim=-1).amax(0))
             if self.watch is not None:
                 self._watch_excitation([steps[r] for r in rows], {
                     name: None if r is None else (r[0][idx], r[1][idx])

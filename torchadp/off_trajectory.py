@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -10,12 +11,17 @@ from . import _small as small
 from . import _validation as check
 
 
-def _generalised_golden(n: int) -> float:
-    """The root ``g > 1`` of ``g^(n + 1) = g + 1`` (Roberts' R_n low-discrepancy sequence)."""
+@functools.lru_cache(maxsize=None)
+def _r_sequence_steps(n: int) -> tuple[float, ...]:
+    """``frac(g^-(i+1))``, ``i < n``, with ``g > 1`` the root of ``g^(n + 1) = g + 1``.
+
+    The steps of Roberts' R_n low-discrepancy sequence (once per ``n``: the
+    loop asks at every sample).
+    """
     g = 2.0
     for _ in range(60):
         g = (1 + g) ** (1 / (n + 1))
-    return g
+    return tuple(math.fmod(g ** -(i + 1), 1.0) for i in range(n))
 
 
 class OffTrajectorySamples:
@@ -69,8 +75,7 @@ class OffTrajectorySamples:
 
     def points(self, index: torch.Tensor, scale: torch.Tensor, n: int) -> torch.Tensor:
         """Errors ``(B, count, n)`` for the ``index``-th sample ``(B,)`` of runs of error ``scale (B,)``."""
-        alpha = torch.tensor([math.fmod(_generalised_golden(n) ** -(i + 1), 1.0)
-                              for i in range(n)], dtype=scale.dtype, device=scale.device)
+        alpha = torch.tensor(_r_sequence_steps(n), dtype=scale.dtype, device=scale.device)
         k = index[:, None] * self.count + torch.arange(self.count, dtype=scale.dtype,
                                                        device=scale.device)   # (B, count)
         u = torch.frac(0.5 + k[..., None] * alpha)                            # (B, count, n)

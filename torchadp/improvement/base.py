@@ -158,8 +158,10 @@ class PolicyImprovement:
         self.converged[runs] = converged
         taken = torch.zeros_like(ready)
         taken[runs] = take
-        J = {key: torch.full(ready.shape, math.nan, dtype=J_old.dtype).index_put_(
-            (runs.cpu(),), value.cpu()).tolist() for key, value in (("J_old", J_old),
-                                                                   ("J_new", J_new))}
-        self.history.append({"t": t, "ready": ready.tolist(), "taken": taken.tolist(), **J})
+        record = {"t": t, "ready": ready.tolist(), "taken": taken.tolist()}
+        for key, value in (("J_old", J_old), ("J_new", J_new)):  # per run, nan where not ready
+            full = torch.full(ready.shape, math.nan, dtype=value.dtype, device=value.device)
+            full[runs] = value
+            record[key] = full.tolist()
+        self.history.append(record)
         return taken
