@@ -372,7 +372,8 @@ def critic_cost(W_hat: torch.Tensor) -> dict:
     finite = torch.isfinite(W).all(-1)
     J = torch.full((W.shape[0],), float("inf"), dtype=torch.float64)
     if finite.any():
-        J[finite] = model.policy_cost(W[finite])[0]
+        with torch.inference_mode():  # a judge, not differentiated: cheaper per operation
+            J[finite] = model.policy_cost(W[finite])[0]
     ok = torch.isfinite(J)
     return {"J_W_hat": [float(j) if o else None for j, o in zip(J.tolist(), ok.tolist())],
             "critic_regret": [float((j - model.J_BEST) / model.J_BEST) if o else None
@@ -381,16 +382,28 @@ def critic_cost(W_hat: torch.Tensor) -> dict:
 
 
 def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
-              divergence: ta.Divergence | None = None) -> dict:
+              divergence: ta.Divergence | None = None, curve_every_s: float = 0.5) -> dict:
     """The figures of merit of the paper's example, per run (see :mod:`torchadp.metrics`).
 
     For a run that diverged, ``tr`` is the part recorded before the fault
     (``Divergence.trajectory``) and ``divergence`` goes into the summary.
+    ``critic_regret_curve``: ``J(W_hat(t))`` and the regret of run 0 every
+    ``curve_every_s`` s (lists ``t``, ``step``, the loop's sample index,
+    ``J`` and ``regret``; None where not admissible).
     """
     C = torch.tensor(model.C_TRUE, dtype=tr.C_hat.dtype, device=tr.C_hat.device)
     t = tr.t.to(tr.C_hat.device)
-    per_run = {key: [None] * tr.C_hat.shape[1] for key in SUMMARY_KEYS}
+    B = tr.C_hat.shape[1]
+    per_run = {key: [None] * B for key in SUMMARY_KEYS}
+    curve = {"t": [], "step": [], "J": [], "regret": []}
     if len(t):
+        # the runs' final weights and run 0's curve in one batched evaluation
+        stride = max(1, round(curve_every_s / float(t[1] - t[0]))) if len(t) > 1 else 1
+        idx = list(range(0, len(t), stride))
+        judged = critic_cost(torch.cat([tr.W_hat[-1], tr.W_hat[idx, 0]]))
+        curve["t"] = tr.t[idx].tolist()
+        curve.update(step=[round(v / settings["dt"]) for v in curve["t"]],
+                     J=judged["J_W_hat"][B:], regret=judged["critic_regret"][B:])
         c_err = metrics.relative_error(tr.C_hat, C) * C.norm()  # ||C_hat - C||_F, (K, B)
         per_run = {
             "C_hat": tr.C_hat[-1].tolist(),
@@ -403,7 +416,7 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
             # no critic law (policy improvement, or none): no P2 to report
             "lambda_min_P2_final": tr.excitation_critic[-1].tolist()
             if settings.get("critic", "law") == "law" else [None] * tr.C_hat.shape[1],
-            **critic_cost(tr.W_hat[-1]),
+            **{k: v[:B] for k, v in judged.items()},
             # the times at which the policy improvement gave each run new weights
             "improved_at_s": [[h["t"] for h in tr.extra.get("improvements", []) if h["taken"][b]]
                               for b in range(tr.C_hat.shape[1])],
@@ -417,7 +430,8 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
                "improvement_s": tr.extra.get("improvement_s", 0.0),
                "threads": threads or torch.get_num_threads(),
                "chunk_threads": tr.extra.get("chunk_threads", 1),
-               "simulated_s": float(t[-1]) if len(t) else 0.0}
+               "simulated_s": float(t[-1]) if len(t) else 0.0,
+               "critic_regret_curve": curve}
     if divergence is not None:
         summary["divergence"] = {"time": divergence.time, "step": divergence.step,
                                  "run": divergence.run, "signal": divergence.signal,
@@ -481,39 +495,27 @@ def table(summary: dict) -> str:
     return "\n".join(f"{a:<{width[0]}}  {b:<{width[1]}}  {c}" for a, b, c in rows)
 
 
-def policy_cost_curve(tr: ta.Trajectory, dt: float, every_s: float = 0.5) -> dict:
-    """``J(W_hat(t))`` and the regret of run 0 every ``every_s`` s (None: not admissible).
-
-    Returns lists ``t``, ``step`` (the loop's sample index, ``dt`` its step),
-    ``J`` and ``regret`` (:func:`critic_cost` of the recorded weights).
-    """
-    stride = max(1, round(every_s / float(tr.t[1] - tr.t[0]))) if len(tr.t) > 1 else 1
-    idx = list(range(0, len(tr.t), stride))
-    cost = critic_cost(tr.W_hat[idx, 0])
-    t = tr.t[idx].tolist()
-    return {"t": t, "step": [round(v / dt) for v in t], "J": cost["J_W_hat"],
-            "regret": cost["critic_regret"]}
-
-
 def figures(tr: ta.Trajectory, out: Path, cost: dict | None = None) -> list[Path]:
     """Figs. 1-6 of the paper for run 0, and Fig. 7, ``cost``'s ``J(W_hat(t))`` (needs matplotlib)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # figures without pyplot (0.4 s to import) and without tight_layout (it draws each figure
+    # twice); margins fixed for these 7 x 4 in axes
+    from matplotlib.figure import Figure
 
     t = tr.t.cpu()
     C, W = torch.tensor(model.C_TRUE), torch.tensor(model.W_STAR)
     paths = []
 
+    def subplots():
+        fig = Figure(figsize=(7, 4))
+        fig.subplots_adjust(left=0.1, right=0.98, bottom=0.12, top=0.87)
+        return fig, fig.subplots()
+
     def save(fig, name):
-        fig.tight_layout()
         path = out / name
         fig.savefig(path, dpi=110)
-        plt.close(fig)
         paths.append(path)
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = subplots()
     for i in range(C.shape[0]):
         for j in range(C.shape[1]):
             line, = ax.plot(t, tr.C_hat[:, 0, i, j].cpu(), label=f"C[{i},{j}]")
@@ -522,7 +524,7 @@ def figures(tr: ta.Trajectory, out: Path, cost: dict | None = None) -> list[Path
     ax.legend(ncol=3, fontsize=8)
     save(fig, "fig1_identifier.png")
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = subplots()
     best = torch.tensor(model.W_BEST)
     for i in range(W.shape[0]):
         line, = ax.plot(t, tr.W_hat[:, 0, i].cpu(), label=f"W{i + 1}")
@@ -534,22 +536,22 @@ def figures(tr: ta.Trajectory, out: Path, cost: dict | None = None) -> list[Path
     low, high = float(shown.min()), float(shown.max())
     pad = 0.1 * max(high - low, 0.05)
     ax.set_ylim(low - pad, high + pad)
-    ax.set(title="Fig. 2: critic weights W_hat (dashed: W_best of policy_cost's starts; "
+    ax.set(title="Fig. 2: critic weights W_hat\n(dashed: W_best of policy_cost's starts; "
                  "dotted: the paper's W*)", xlabel="t [s]")
     ax.legend()
     save(fig, "fig2_critic.png")
 
     if cost is not None:
-        fig, ax = plt.subplots(figsize=(7, 4))
+        fig, ax = subplots()
         ax.plot(cost["t"], cost["J"], "o-", ms=3, label="J(W_hat(t))")
         ax.axhline(model.J_BEST, ls="--", color="k", lw=0.9, label="J(W_best)")
         ax.axhline(model.J_W0, ls=":", color="grey", lw=0.9, label="J(W(0))")
-        ax.set(title="Fig. 7: cost of the critic's policy while it learns (run 0; gaps: not "
+        ax.set(title="Fig. 7: cost of the critic's policy while it learns\n(run 0; gaps: not "
                      "admissible)", xlabel="t [s]", ylabel="J")
         ax.legend()
         save(fig, "fig7_policy_cost.png")
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = subplots()
     ax.semilogy(t, tr.excitation_identifier[:, 0].cpu().clamp(min=1e-16), label="lambda_min(P1)")
     ax.semilogy(t, tr.excitation_critic[:, 0].cpu().clamp(min=1e-16), label="lambda_min(P2)")
     ax.set(title="Fig. 3: excitation", xlabel="t [s]")
@@ -558,7 +560,7 @@ def figures(tr: ta.Trajectory, out: Path, cost: dict | None = None) -> list[Path
 
     for number, name, sig, labels in ((4, "tracking", None, None), (5, "error", tr.e, ["e1", "e2"]),
                                       (6, "control", tr.u, ["u"])):
-        fig, ax = plt.subplots(figsize=(7, 4))
+        fig, ax = subplots()
         if sig is None:
             for i in range(tr.x.shape[-1]):
                 line, = ax.plot(t, tr.x[:, 0, i].cpu(), label=f"x{i + 1}")
@@ -634,8 +636,7 @@ def main(argv=None) -> int:
                        if r is not None]
             finals["final/critic_regret_worst"] = max(regrets) if regrets else math.nan
             logger.log_hyperparams(settings, finals)
-            cost = policy_cost_curve(tr, settings["dt"])
-            summary["critic_regret_curve"] = {k: cost[k] for k in ("t", "regret")}
+            cost = summary["critic_regret_curve"]
             prefix = "run0/" if settings["batch"] > 1 else ""
             for step, J, r in zip(cost["step"], cost["J"], cost["regret"]):
                 if J is not None:  # not admissible: no point

@@ -124,21 +124,28 @@ def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST
             return (Wk.unsqueeze(1) @ basis.jacobian(e)).squeeze(1)[:, 1].neg()
         return -(Wk[:, 1] * e[:, 0] + 2 * Wk[:, 2] * e[:, 1])  # dV/de2 = W2 e1 + 2 W3 e2
 
-    def f(tt, z):
-        x, xd, xd_dot = z[:, :2], *reference(tt)
-        us = (xd_dot - xd @ A_.T - _f(xd) @ C)[:, 1] / 2  # B^+ = [0, 1/2]
-        ue = feedback(x - xd)
-        e = x - xd
-        return torch.cat([dynamics(x, (us + ue)[:, None]),
+    # the reference and the steady-state control depend on time only: at every stage time
+    # of every step, for the S starts, in one call each (the loop's cost is per operation)
+    steps = round(horizon / dt)
+    ti = t0 + (torch.arange(steps, dtype=W.dtype) * dt)[:, None]       # (steps, S)
+    stages = torch.stack([ti, ti + dt / 2, ti + dt])                   # (3, steps, S)
+    xd, xd_dot = reference(stages.reshape(-1))
+    us = (xd_dot - xd @ A_.T - _f(xd) @ C)[:, 1] / 2  # B^+ = [0, 1/2]
+    xd, us = xd.reshape(3, steps, S, 2), us.reshape(3, steps, S)
+
+    def f(stage, i, z):
+        x, xr = z[:, :2], xd[stage, i].repeat(K, 1)
+        e = x - xr
+        ue = feedback(e)
+        return torch.cat([dynamics(x, (us[stage, i].repeat(K) + ue)[:, None]),
                           ((e * e).sum(-1) + ue * ue)[:, None]], -1)
 
     z = torch.cat([x, torch.zeros(K * S, 1, dtype=W.dtype)], -1)
-    for i in range(round(horizon / dt)):
-        ti = t + i * dt
-        k1 = f(ti, z)
-        k2 = f(ti + dt / 2, z + dt / 2 * k1)
-        k3 = f(ti + dt / 2, z + dt / 2 * k2)
-        k4 = f(ti + dt, z + dt * k3)
+    for i in range(steps):
+        k1 = f(0, i, z)
+        k2 = f(1, i, z + dt / 2 * k1)
+        k3 = f(1, i, z + dt / 2 * k2)
+        k4 = f(2, i, z + dt * k3)
         z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     e_end = z[:, :2] - reference(t + horizon)[0]
     norm0 = (e0 * e0).sum(-1).repeat(K)

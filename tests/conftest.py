@@ -1,6 +1,27 @@
 import pytest
 import torch
 
+from torchadp import aot
+
+
+@pytest.fixture(autouse=True)
+def _no_packages():
+    """Compiled chunks are traced by ``torch.compile`` here, not packaged (:mod:`torchadp.aot`).
+
+    A package costs about 15 s a graph to build; inductor's disk cache serves
+    a trace in a few seconds. The tests of packages ask for ``package_cache``.
+    """
+    aot.set_cache_dir(None)
+    yield
+    aot.set_cache_dir(None)
+
+
+@pytest.fixture
+def package_cache(tmp_path):
+    """A fresh package directory for this test."""
+    aot.set_cache_dir(tmp_path / "packages")
+    return tmp_path / "packages"
+
 
 @pytest.fixture(autouse=True)
 def _float64_default():

@@ -200,22 +200,23 @@ def test_whole_chunks_are_chosen_where_they_fit_the_run():
 
 
 def test_a_chunk_whose_stack_allocation_fails_compiles_without_it(monkeypatch):
-    from torchadp._inductor import OPTION
+    from torchadp._inductor import OPTION, stack_allocation_options
     from torchadp.step import CompiledChunk
 
-    compile_ = CompiledChunk._compile
+    assert OPTION in stack_allocation_options()  # this torch has what the stack needs
+    jit = CompiledChunk._jit
 
-    def failing_with_the_stack(self, *layouts):
+    def failing_with_the_stack(self, graph):
+        compiled = jit(self, graph)
         if OPTION in self.options:
             def fails(*args):
                 raise RuntimeError("C++ compile error")
             return fails
-        return compile_(self, *layouts)
+        return compiled
 
-    monkeypatch.setattr(CompiledChunk, "_compile", failing_with_the_stack)
+    monkeypatch.setattr(CompiledChunk, "_jit", failing_with_the_stack)
     settings = _settings(T=0.8)
     compiled = experiment.build(settings, compile=True, chunk_steps=CHUNK)
-    assert OPTION in compiled._chunk.options  # this torch has what the stack needs
     run = compiled.run()
     assert OPTION not in compiled._chunk.options
     eager = experiment.build(settings, compile=False).run()

@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import math
 import types
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
+from . import aot
 from ._inductor import OPTION, stack_allocation_options
 from .optim.base import regression_sample
 
@@ -177,6 +179,8 @@ class OnlineStep:
 INDUCTOR_OPTIONS = {"cpp_wrapper": True, "cpp.vec_isa_ok": False,
                     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan":
                                                           "torchadp-5"}}
+#: the same for a chunk packaged ahead of time (:mod:`torchadp.aot`, always C++)
+AOT_OPTIONS = {"cpp.vec_isa_ok": False}
 
 
 class Packing:
@@ -308,9 +312,9 @@ class CompiledChunk:
         if masked and stride != 1:
             raise ValueError("a masked chunk records every sample (stride=1)")
         self.step, self.masked, self.stride, self.tiles = step, masked, stride, tiles
-        self.options = INDUCTOR_OPTIONS if device.type == "cpu" else {}
-        if device.type == "cpu":
-            self.options = {**self.options, **stack_allocation_options()}
+        self.device = device
+        self.options = None  # chosen at the first build: finding them imports inductor
+        self.packaged = None  # the package's path, where the chunk runs from one
         self._compiled = self._layouts = None
 
     def __call__(self, state: dict, inputs: dict):
@@ -362,7 +366,7 @@ class CompiledChunk:
         shapes = (layouts[0].slices, tuple(p.slices for p in layouts[1]), layouts[2].slices)
         ready = self._compiled is not None and shapes == self._layouts
         if not ready:
-            self._compiled, self._layouts = self._compile(*layouts), shapes
+            self._compiled, self._layouts = None, shapes
         return layouts, ready
 
     def _run(self, layouts, carried: dict, groups: dict):
@@ -371,15 +375,63 @@ class CompiledChunk:
         args = (layouts[0].pack(carried, dtype),
                 tuple(p.pack(g, dtype).unflatten(0, (-1, self.stride)) if self.stride > 1
                       else p.pack(g, dtype) for p, g in zip(layouts[1], groups.values())))
+        if self._compiled is None:
+            self._compiled = self._build(layouts, args)
+            if self.packaged is not None:
+                return self._compiled(*args)
         try:
             return self._compiled(*args)
         except Exception:  # noqa: BLE001  (anything torch.compile may raise)
-            if OPTION not in self.options:
+            if self.packaged is not None or OPTION not in self.options:
                 raise
             # the stack allocation leans on inductor's internals: without it, once more
             self.options = {k: v for k, v in self.options.items() if k != OPTION}
-            self._compiled = self._compile(*layouts)
+            self._compiled = self._jit(self._graph(*layouts)[0])
             return self._compiled(*args)
+
+    def _build(self, layouts, args):
+        """The chunk's callable: a stored package (CPU, :mod:`torchadp.aot`) or ``torch.compile``."""
+        graph, sample = self._graph(*layouts)
+        root = aot.cache_dir() if self.device.type == "cpu" else None
+        if root is None:
+            return self._jit(graph)
+        first = tuple(x[0, 0] if self.stride > 1 else x[0] for x in args[1])
+        shapes = [(tuple(x.shape), x.dtype) for x in args[1]]
+        path = root / (aot.fingerprint(sample, (args[0], first),
+                                       {**AOT_OPTIONS, "stride": self.stride,
+                                        "masked": self.masked, "inputs": shapes}) + aot.SUFFIX)
+        if not path.exists():
+            try:
+                self._package(graph, args, path)
+            except Exception as err:  # noqa: BLE001  (anything export or inductor may raise)
+                warnings.warn(f"the chunk could not be packaged ahead of time "
+                              f"({type(err).__name__}: {str(err).splitlines()[0][:200]}); "
+                              f"compiling it in this process instead", RuntimeWarning,
+                              stacklevel=6)
+                return self._jit(graph)
+        self.packaged = path
+        return aot.load(path, runners=self.tiles)
+
+    def _package(self, graph, args, path):
+        options = {**AOT_OPTIONS, **stack_allocation_options()}
+        try:
+            aot.build(graph, args, options, path)
+        except Exception:  # noqa: BLE001
+            if OPTION not in options:
+                raise
+            # the stack allocation leans on inductor's internals: without it, once more
+            aot.build(graph, args, AOT_OPTIONS, path)
+
+    def _jit(self, graph):
+        if self.options is None:
+            self.options = {**INDUCTOR_OPTIONS, **stack_allocation_options()} \
+                if self.device.type == "cpu" else {}
+        # dynamo keeps compiled graphs per code object: a fresh copy of the code per chunk
+        # keeps many loops in one process under its recompile limit, and lets a loop's
+        # graph go with the loop
+        fresh = types.FunctionType(graph.__code__.replace(), graph.__globals__, "chunk", None,
+                                   graph.__closure__)
+        return torch.compile(fresh, fullgraph=True, dynamic=False, options=self.options)
 
     def _flags(self, state: dict) -> dict:
         """The carried flags, all False: the gate's mask (gated critic), the faults (bounds)."""
@@ -389,31 +441,36 @@ class CompiledChunk:
         return {k: torch.zeros(x.shape[0], dtype=torch.bool, device=x.device)
                 for k in FLAGS if present[k]}
 
-    def _compile(self, state_packing, input_packings, record_packing):
+    def _graph(self, state_packing, input_packings, record_packing):
+        """``(chunk, sample)``: the chunk as a function of the flat tensors, and one sample of it.
+
+        ``sample(flat_state, xs)``: the records of one sample (``xs``: one
+        sample's flat inputs); what :func:`torchadp.aot.fingerprint` runs.
+        """
         step, masked, stride = self.step, self.masked, self.stride
+
+        def sample(carry, xs):
+            """One sample: the packed state and flags one sample on."""
+            inputs = {}
+            for packing, x in zip(input_packings, xs):
+                inputs.update(packing.unpack(x))
+            ref, feedforward, noise, probe, active = _body_inputs(inputs)
+            state = state_packing.unpack(carry)
+            new, out = step(state, ref, feedforward, noise, probe)
+            if "bad" in state:
+                new["bad"] = state["bad"] | out["bad"]
+            if "learning" in state:
+                new["learning"] = out["learning"]
+            flat = state_packing.pack(new, carry.dtype)
+            if masked:  # samples past the end of the run leave the state as it is
+                flat = torch.where(active.reshape(1, 1), flat, carry)
+            return flat
+
+        def record(flat):
+            return record_packing.pack(_record(step, state_packing.unpack(flat)), flat.dtype)
 
         def chunk(flat_state, flat_inputs):
             from torch._higher_order_ops.scan import scan
-
-            def sample(carry, xs):
-                """One sample: the packed state and flags one sample on."""
-                inputs = {}
-                for packing, x in zip(input_packings, xs):
-                    inputs.update(packing.unpack(x))
-                ref, feedforward, noise, probe, active = _body_inputs(inputs)
-                state = state_packing.unpack(carry)
-                new, out = step(state, ref, feedforward, noise, probe)
-                if "bad" in state:
-                    new["bad"] = state["bad"] | out["bad"]
-                if "learning" in state:
-                    new["learning"] = out["learning"]
-                flat = state_packing.pack(new, carry.dtype)
-                if masked:  # samples past the end of the run leave the state as it is
-                    flat = torch.where(active.reshape(1, 1), flat, carry)
-                return flat
-
-            def record(flat):
-                return record_packing.pack(_record(step, state_packing.unpack(flat)), flat.dtype)
 
             if stride == 1:
                 def body(carry, xs):
@@ -427,9 +484,4 @@ class CompiledChunk:
 
             return scan(body, flat_state, flat_inputs)
 
-        # dynamo keeps compiled graphs per code object: a fresh copy of the code per chunk
-        # keeps many loops in one process under its recompile limit, and lets a loop's
-        # graph go with the loop
-        fresh = types.FunctionType(chunk.__code__.replace(), chunk.__globals__, "chunk", None,
-                                   chunk.__closure__)
-        return torch.compile(fresh, fullgraph=True, dynamic=False, options=self.options)
+        return chunk, lambda flat_state, xs: record(sample(flat_state, xs))

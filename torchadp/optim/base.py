@@ -13,6 +13,12 @@ def regression_sample(phi, y):
     return torch.cat([phi, y], dim=-1)
 
 
+def _unwrapped(name: str):
+    """The function behind :class:`torch.optim.Optimizer`'s method ``name``."""
+    method = getattr(Optimizer, name)
+    return getattr(method, "__wrapped__", method)
+
+
 class AdaptiveLaw(Optimizer):
     """A non-gradient optimizer that moves one estimate from samples, online.
 
@@ -56,6 +62,13 @@ class AdaptiveLaw(Optimizer):
             raise ValueError(
                 f"the estimate must have shape (B, p, n) or (B, p), got {tuple(theta.shape)}")
         super().__init__(params, defaults)
+
+    # torch wraps these so that dynamo never traces them, and the wrapper imports dynamo at
+    # its first call (0.8 s of a process that needs none); no law is traced as an optimizer
+    # (the compiled chunk calls the pure functions), so the laws call the wrapped functions
+    add_param_group = _unwrapped("add_param_group")
+    state_dict = _unwrapped("state_dict")
+    load_state_dict = _unwrapped("load_state_dict")
 
     @property
     def estimate(self) -> torch.Tensor:

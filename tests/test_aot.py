@@ -1,0 +1,132 @@
+"""Chunks packaged ahead of time (torchadp.aot): the key, the package against eager, the load.
+
+One package is built here (about 15 s): the compiled tests' setting, the
+paper's experiment at B = 1 with chunks of 400 samples.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from experiments import na2014 as experiment
+from torchadp import aot
+
+CHUNK = 400
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _settings(**changes):
+    return {**experiment.DEFAULTS, "scenario": "noise-free", "noise": 0.0, "critic": "law",
+            "T": 0.8, **changes}
+
+
+def test_the_key_sees_constants_literals_and_shapes_but_not_input_values():
+    A = torch.tensor([[0.0, 1.0], [-1.0, 0.0]])
+
+    def body(x, xs):
+        return (x @ A.T.to(x.dtype)).mul(0.5) + xs[0]
+
+    x, xs = torch.ones(3, 2), (torch.zeros(3, 2),)
+    key = aot.fingerprint(body, (x, xs), {})
+    assert aot.fingerprint(body, (2 * x, (xs[0] + 1,)), {}) == key  # inputs: by shape only
+    assert aot.fingerprint(body, (x, xs), {"stride": 2}) != key
+    assert aot.fingerprint(body, (torch.ones(4, 2), (torch.zeros(4, 2),)), {}) != key
+    assert aot.fingerprint(body, (x.float(), (xs[0].float(),)), {}) != key
+    A[1, 0] = -2.0  # a constant the body reads, changed in place
+    assert aot.fingerprint(body, (x, xs), {}) != key
+    A[1, 0] = -1.0
+
+    def other(x, xs):  # the same, with another literal
+        return (x @ A.T.to(x.dtype)).mul(0.25) + xs[0]
+    assert aot.fingerprint(other, (x, xs), {}) != key
+    assert aot.fingerprint(body, (x, xs), {}) == key
+
+
+def test_the_cache_directory_is_set_cleared_and_checked(tmp_path, monkeypatch):
+    aot.set_cache_dir(tmp_path)
+    assert aot.cache_dir() == tmp_path
+    (tmp_path / "a.pt2").write_bytes(b"x")
+    (tmp_path / "notes.txt").write_text("kept")
+    assert aot.clear_cache() == 1 and (tmp_path / "notes.txt").exists()
+    assert aot.clear_cache() == 0
+    with pytest.raises(ValueError, match="path"):
+        aot.set_cache_dir(3)
+    aot.set_cache_dir(None)
+    assert aot.cache_dir() is None
+    monkeypatch.setattr(aot, "_chosen", aot._UNSET)
+    monkeypatch.setenv("TORCHADP_CACHE_DIR", str(tmp_path / "env"))
+    assert aot.cache_dir() == tmp_path / "env"
+    monkeypatch.setenv("TORCHADP_CACHE_DIR", "")
+    assert aot.cache_dir() is None
+
+
+_FRESH = """
+import json, sys
+import torch
+from experiments import na2014 as experiment
+settings = json.loads(sys.argv[1])
+loop = experiment.build(settings, compile=True, chunk_steps={chunk})
+run = loop.run()
+print(json.dumps({{"packaged": str(loop._chunk.packaged), "W_hat": run.W_hat[-1].tolist(),
+                  "x": run.x[-1].tolist(), "first_step_s": run.extra["first_step_s"],
+                  "dynamo": "torch._dynamo" in sys.modules,
+                  "inductor": "torch._inductor" in sys.modules}}))
+"""
+
+
+def test_a_packaged_chunk_matches_eager_and_loads_in_a_fresh_process_without_dynamo(
+        package_cache, monkeypatch):
+    settings = _settings()
+    eager = experiment.build(settings, compile=False).run()
+    loop = experiment.build(settings, compile=True, chunk_steps=CHUNK)
+    run = loop.run()
+    path = loop._chunk.packaged
+    assert path is not None and path.parent == package_cache and path.exists()
+    for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
+        torch.testing.assert_close(getattr(run, name), getattr(eager, name), rtol=0,
+                                   atol=1e-10, msg=name)
+    # a later process with the same loop loads it: the same numbers, and no trace
+    env = {**os.environ, "TORCHADP_CACHE_DIR": str(package_cache), "OMP_NUM_THREADS": "1",
+           "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-c", _FRESH.format(chunk=CHUNK),
+                          json.dumps(settings)], env=env, cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    fresh = json.loads(out.stdout.splitlines()[-1])
+    assert fresh["packaged"] == str(path)
+    assert not fresh["dynamo"] and not fresh["inductor"]
+    assert fresh["W_hat"] == run.W_hat[-1].tolist() and fresh["x"] == run.x[-1].tolist()
+    # another constant (the identifier's gain): another key, another package
+    other = experiment.build({**settings, "gamma1": 2 * settings["gamma1"]}, compile=True,
+                             chunk_steps=CHUNK)
+    def fails(*args):
+        raise RuntimeError("no build here")
+
+    monkeypatch.setattr(aot, "build", fails)
+    with pytest.warns(RuntimeWarning, match="could not be packaged"):
+        other.run()  # compiled in the process instead
+    assert other._chunk.packaged is None
+
+
+def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cache,
+                                                                     monkeypatch):
+    from torchadp._inductor import OPTION
+    from torchadp.step import CompiledChunk
+
+    calls = []
+
+    def build(graph, args, options, path):
+        calls.append(dict(options))
+        if OPTION in options:
+            raise RuntimeError("C++ compile error")
+
+    monkeypatch.setattr(aot, "build", build)
+    chunk = CompiledChunk(experiment.build(_settings(), compile=True)._chunk_step,
+                          torch.device("cpu"))
+    chunk._package(None, (), package_cache / "k.pt2")
+    assert [OPTION in c for c in calls] == [True, False]
