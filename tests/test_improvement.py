@@ -95,6 +95,23 @@ def test_bfgs_minimises_each_run_on_its_own():
     assert converged.all() and (f < f0).all()
 
 
+def test_bfgs_in_groups_of_runs_is_bfgs_on_all_of_them():
+    centre = torch.tensor([[1.0, -2.0], [3.0, 0.5], [0.0, 1.0]])
+    seen = []
+
+    def fun(x, rows):
+        seen.append(len(rows))
+        return ((x - centre[rows]) ** 4).sum(-1) + (x * x).sum(-1)
+
+    whole = bfgs(fun, torch.zeros(3, 2), iterations=6)
+    assert max(seen) == 3
+    seen.clear()
+    grouped = bfgs(fun, torch.zeros(3, 2), iterations=6, group=2)
+    assert max(seen) == 2
+    for a, b in zip(whole, grouped):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
 class _Scripted(PolicyImprovement):
     """Proposes fixed weights with fixed costs: the acceptance rule alone."""
 
@@ -335,7 +352,7 @@ def test_a_first_improvement_starts_from_the_batch_inverse_hessian(monkeypatch):
 
     seen = {}
 
-    def fake_bfgs(fun, x0, iterations, tol, H0=None):
+    def fake_bfgs(fun, x0, iterations, tol, H0=None, group=None):
         seen["H0"] = H0.clone()
         n = len(x0)
         return x0, torch.zeros(n), torch.ones(n), torch.ones(n, dtype=torch.bool), H0

@@ -11,6 +11,10 @@ from .. import _validation as check
 from .base import PolicyImprovement
 
 
+#: rollouts in one evaluation of the improvement's objective at most (runs beyond go in
+#: groups): each holds about 40 kB of autograd graph (1024 runs of 256 starts in one: 11 GB)
+ROLLOUTS = 16384
+
 #: the fractional parts of k GOLDEN, k = 0, 1, ..., are the most evenly spread sequence in [0, 1)
 GOLDEN = (math.sqrt(5) - 1) / 2
 
@@ -169,7 +173,7 @@ def _per_run(r, K, S, Bn, n):
 
 
 def bfgs(fun, x0: torch.Tensor, iterations: int, tol: float = 1e-8, step: float = 0.1,
-         H0: torch.Tensor | None = None):
+         H0: torch.Tensor | None = None, group: int | None = None):
     """Minimise ``fun`` in every run at once: BFGS with a backtracking line search.
 
     ``fun(x (R, l), rows (R,)) -> (R,)`` is the objective of the runs
@@ -181,11 +185,17 @@ def bfgs(fun, x0: torch.Tensor, iterations: int, tol: float = 1e-8, step: float 
     moves ``step (1 + |x|)`` along the gradient, unless ``H0 (B, l, l)`` gives
     its inverse-Hessian estimate (where finite): a warm start from an earlier
     search. A run stops once its gradient is below ``tol (1 + |fun|)``.
+    ``group``: at most this many runs in one evaluation (each evaluation's
+    autograd graph is freed before the next; the runs are independent).
 
     Returns ``(x, f, f0, converged, H)``, each per run; ``f`` is ``fun(x)``,
     ``f0`` is ``fun(x0)``, ``H`` the inverse-Hessian estimates at the end.
     """
     def value_and_grad(x, rows):
+        if group is not None and len(rows) > group:
+            parts = [value_and_grad(x[i:i + group], rows[i:i + group])
+                     for i in range(0, len(rows), group)]
+            return tuple(torch.cat(p) for p in zip(*parts))
         x = x.detach().requires_grad_(True)
         with torch.enable_grad():
             f = fun(x, rows)
@@ -375,7 +385,7 @@ class ModelPolicyImprovement(PolicyImprovement):
             H0[cold] = self.H[known].mean(0)
         W, J, J0, converged, H = bfgs(
             lambda w, rows: self.objective(controller, w, t, reference, scale[rows], runs[rows]),
-            W, self.iterations, self.tol, H0=H0)
+            W, self.iterations, self.tol, H0=H0, group=max(1, ROLLOUTS // self.count))
         self.H[runs] = H
         return W, J, J0, converged
 
