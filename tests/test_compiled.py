@@ -262,3 +262,27 @@ def test_tiles_of_the_batch_run_in_threads_as_one_batch():
         CompiledChunk(loop._chunk_step, torch.device("cpu"), tiles=0)
     with pytest.raises(ValueError, match="divide"):
         CompiledChunk(loop._chunk_step, torch.device("cpu"), tiles=3)(loop._live(), {})
+
+
+def test_a_state_dependent_input_gain_compiles_and_matches_eager():
+    """g(x) (the Vamvoudakis-Lewis plant): its pseudo-inverse in the chunk is elementwise."""
+    from models import vl2010
+
+    def loop(compile):
+        ident = ta.Identifier(vl2010.A, vl2010.input_gain, vl2010.regressor(), k=1e-3)
+        critic = ta.Critic(vl2010.critic_basis(), vl2010.input_gain, vl2010.Q, vl2010.R,
+                           W0=vl2010.W0)
+        laws = (ta.ParameterEstimationError([ident.C_hat], gain=100.0, ell=1.0),
+                ta.ParameterEstimationError([critic.W_hat], gain=10.0, ell=1.0))
+        return ta.OnlineLoop(vl2010.dynamics, ta.TrackingController(ident, critic), *laws,
+                             torch.tensor(vl2010.X0), 0.8, 1e-3, vl2010.reference,
+                             probing=ta.VamvoudakisLewisProbe((1, 1), amplitude=1.0),
+                             compile=compile, chunk_steps=CHUNK)
+
+    compiled = loop(True)
+    assert compiled._chunk is not None
+    eager, run = loop(False).run(), compiled.run()
+    for name in ("x", "u", "C_hat", "W_hat"):
+        torch.testing.assert_close(getattr(run, name), getattr(eager, name), rtol=0,
+                                   atol=1e-10, msg=name)
+    assert (eager.C_hat[-1] - eager.C_hat[0]).abs().max() > 0.01  # the identifier learnt

@@ -252,7 +252,8 @@ def test_error_bound_below_agrees_with_the_error_bound():
 
 @pytest.mark.parametrize("p", [1, 3, 6])
 def test_unrolled_solve_and_definiteness_agree_with_linalg(p):
-    from torchadp.optim.pee import positive_definite_unrolled, solve_unrolled
+    from torchadp._small import solve_unrolled
+    from torchadp.optim.pee import positive_definite_unrolled
 
     g = torch.Generator().manual_seed(p)
     M = torch.randn(6, p, p, generator=g)

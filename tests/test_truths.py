@@ -98,10 +98,6 @@ def test_input_gain_is_checked():
     critic = ta.Critic(vl2010.critic_basis(), lambda x: vl2010.input_gain(x), vl2010.Q, vl2010.R)
     with pytest.raises(ValueError, match="same input gain"):
         ta.TrackingController(ident, critic)
-    controller = vl_controller()
-    with pytest.raises(ValueError, match="constant input matrix"):
-        ta.OnlineLoop(vl2010.dynamics, controller, None, None, vl2010.X0, 1.0, 1e-3,
-                      vl2010.reference, compile=True)
 
 
 def test_vl2010_experiment_reports_and_refuses_bad_flags(tmp_path):

@@ -26,3 +26,33 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     if _compiling():
         return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
     return a @ b
+
+
+def solve_unrolled(D, r):
+    """``D^-1 r`` by Gaussian elimination written out row by row, ``D (B, p, p)``, ``r (B, p, q)``.
+
+    No pivoting: for the symmetric positive definite ``D`` of :func:`law_step`
+    none is needed. Made of elementwise operations only, so a compiled loop
+    fuses it (a ``torch.linalg`` call there is a library call per step); the
+    number of operations grows as ``p^2``, so it is for small ``p``.
+    """
+    p = D.shape[-1]
+    rows = list(torch.cat([D, r], dim=-1).unbind(-2))
+    for i in range(p):
+        rows[i] = rows[i] / rows[i][:, i:i + 1]
+        for j in range(p):
+            if j != i:
+                rows[j] = rows[j] - rows[j][:, i:i + 1] * rows[i]
+    return torch.stack(rows, dim=-2)[..., p:]
+
+
+def solve_normal(g: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """``g^+ v = (g^T g)^-1 g^T v`` for ``g (B, n, m)`` of full column rank, ``v (B, n)``: ``(B, m)``.
+
+    Compiled, the normal equations are solved by :func:`solve_unrolled` (``g^T g``
+    is positive definite): elementwise, so the graph fuses it.
+    """
+    gt = g.mT
+    if _compiling():
+        return solve_unrolled(matmul(gt, g), matmul(gt, v.unsqueeze(-1))).squeeze(-1)
+    return torch.linalg.solve(gt @ g, gt @ v.unsqueeze(-1)).squeeze(-1)

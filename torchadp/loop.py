@@ -96,7 +96,7 @@ COMPILE_MIN_STEPS = 10_000
 _CHUNK_RECORD_NUMBERS = 4_000_000
 
 
-def _wants_compile(compile, steps, p, l, input_gain=None, off_trajectory=None) -> bool:
+def _wants_compile(compile, steps, p, l, m=1, off_trajectory=None) -> bool:
     if compile not in (True, False, "auto"):
         raise ValueError(f"compile must be True, False or 'auto', got {compile!r}")
     if off_trajectory is not None:  # its points' Jacobians: the chunk is not built for them
@@ -104,15 +104,10 @@ def _wants_compile(compile, steps, p, l, input_gain=None, off_trajectory=None) -
             raise ValueError("compile=True is not available with a critic law's off_trajectory "
                              "samples (use compile=False or 'auto')")
         return False
-    if input_gain is not None:  # its pseudo-inverse is a linalg call: the chunk is not built for it
-        if compile is True:
-            raise ValueError("compile=True needs a constant input matrix B; this plant has a "
-                             "state-dependent input gain g(x) (use compile=False or 'auto')")
-        return False
-    small = max(p, l) <= COMPILE_MAX_FEATURES
+    small = max(p, l, m) <= COMPILE_MAX_FEATURES
     if compile is True and not small:
         raise ValueError(f"compile=True needs at most {COMPILE_MAX_FEATURES} regressor and "
-                         f"critic features, got p = {p}, l = {l}")
+                         f"critic features and inputs, got p = {p}, l = {l}, m = {m}")
     return compile is True or (compile == "auto" and small and steps >= COMPILE_MIN_STEPS)
 
 
@@ -421,7 +416,7 @@ class OnlineLoop:
         # the compiled chunk, and the one for chunks that end early (compiled when first needed)
         self._chunk_steps = self._chunk = self._part_chunk = self._chunk_step = None
         self._logging = bool(self.log_runs) and not isinstance(self.logger, NullLogger)
-        if _wants_compile(compile, N, ident.p, critic.l, ident.input_gain,
+        if _wants_compile(compile, N, ident.p, critic.l, ident.m,
                           getattr(critic_law, "off_trajectory", None)):
             # the samples the loop books are multiples of this: the chunk records only those
             booked = math.gcd(record_every, log_every if self._logging else 0)

@@ -90,8 +90,7 @@ class TrackingController(nn.Module):
         """``B^+ v``, or ``g(x)^+ v`` for a state-dependent input gain, shape ``(B, m)``."""
         if self.B_pinv is not None:
             return small.linear(v, self.B_pinv)
-        g = self.identifier.input_gain(x)
-        return torch.linalg.solve(g.mT @ g, g.mT @ v.unsqueeze(-1)).squeeze(-1)
+        return small.solve_normal(self.identifier.input_gain(x), v)
 
     def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None, C_hat=None,
                 W_hat=None, hold: float | None = None) -> ControlSample:

@@ -49,24 +49,6 @@ def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False, e
     return torch.baddbmm(PQ, U, V, beta=decay)
 
 
-def solve_unrolled(D, r):
-    """``D^-1 r`` by Gaussian elimination written out row by row, ``D (B, p, p)``, ``r (B, p, q)``.
-
-    No pivoting: for the symmetric positive definite ``D`` of :func:`law_step`
-    none is needed. Made of elementwise operations only, so a compiled loop
-    fuses it (a ``torch.linalg`` call there is a library call per step); the
-    number of operations grows as ``p^2``, so it is for small ``p``.
-    """
-    p = D.shape[-1]
-    rows = list(torch.cat([D, r], dim=-1).unbind(-2))
-    for i in range(p):
-        rows[i] = rows[i] / rows[i][:, i:i + 1]
-        for j in range(p):
-            if j != i:
-                rows[j] = rows[j] - rows[j][:, i:i + 1] * rows[i]
-    return torch.stack(rows, dim=-2)[..., p:]
-
-
 def positive_definite_unrolled(S):
     """Whether each symmetric ``S (B, p, p)`` is positive definite, ``(B,)`` of bool.
 
@@ -170,7 +152,7 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
         ``L`` of a symmetric positive definite matrix.
     dt : float
     unrolled : bool, default False
-        Solve with :func:`solve_unrolled` (for a compiled loop, small ``p``)
+        Solve with :func:`torchadp._small.solve_unrolled` (for a compiled loop, small ``p``)
         instead of ``torch.linalg.solve_ex``.
     krylov_dim : int, optional
         Apply the step's rational function in a Krylov space of this size
@@ -201,7 +183,7 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
     if factor:
         S = gain.mT @ P @ gain
         z = (torch.linalg.solve_triangular(gain, theta, upper=False) if not unrolled
-             else solve_unrolled(gain.expand(theta.shape[0], -1, -1), theta))
+             else small.solve_unrolled(gain.expand(theta.shape[0], -1, -1), theta))
         b = gain.mT @ Q
     else:
         S, z, b = gain * P, theta, gain * Q
@@ -210,7 +192,7 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
     if unrolled:  # products as broadcast sums, which a compiled graph fuses with the rest
         D = eye + hS * (2 / 3) + small.matmul(hS, hS) * (1 / 6)
         r = b - small.matmul(S, z)
-        step = solve_unrolled(D, r + small.matmul(hS, r) * (1 / 6))
+        step = small.solve_unrolled(D, r + small.matmul(hS, r) * (1 / 6))
     else:
         D = torch.baddbmm(torch.add(eye, hS, alpha=2 / 3), hS, hS, alpha=1 / 6)
         r = torch.baddbmm(b, S, z, alpha=-1)
