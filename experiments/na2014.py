@@ -372,8 +372,10 @@ def critic_cost(W_hat: torch.Tensor) -> dict:
     finite = torch.isfinite(W).all(-1)
     J = torch.full((W.shape[0],), float("inf"), dtype=torch.float64)
     if finite.any():
+        # each distinct weight vector once (a policy improvement's W_hat holds between steps)
+        distinct, where = torch.unique(W[finite], dim=0, return_inverse=True)
         with torch.inference_mode():  # a judge, not differentiated: cheaper per operation
-            J[finite] = model.policy_cost(W[finite])[0]
+            J[finite] = model.policy_cost(distinct)[0][where]
     ok = torch.isfinite(J)
     return {"J_W_hat": [float(j) if o else None for j, o in zip(J.tolist(), ok.tolist())],
             "critic_regret": [float((j - model.J_BEST) / model.J_BEST) if o else None

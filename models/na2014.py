@@ -133,12 +133,15 @@ def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST
     us = (xd_dot - xd @ A_.T - _f(xd) @ C)[:, 1] / 2  # B^+ = [0, 1/2]
     xd, us = xd.reshape(3, steps, S, 2), us.reshape(3, steps, S)
 
+    ones = torch.ones(2, 1, dtype=W.dtype)
+
     def f(stage, i, z):
         x, xr = z[:, :2], xd[stage, i].repeat(K, 1)
         e = x - xr
         ue = feedback(e)
+        # |e|^2 as a product: a sum over a last dimension of 2 costs 5 times as much
         return torch.cat([dynamics(x, (us[stage, i].repeat(K) + ue)[:, None]),
-                          ((e * e).sum(-1) + ue * ue)[:, None]], -1)
+                          torch.addcmul((e * e) @ ones, ue[:, None], ue[:, None])], -1)
 
     z = torch.cat([x, torch.zeros(K * S, 1, dtype=W.dtype)], -1)
     for i in range(steps):

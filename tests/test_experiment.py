@@ -146,3 +146,11 @@ def test_loss_of_excitation_is_a_finding_in_the_printed_summary(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "finding: loss of excitation: lambda_min(P2)" in proc.stdout
     assert "ExcitationWarning" not in proc.stderr
+
+
+def test_the_lsoda_script_has_the_papers_constants_and_the_experiments_settings():
+    from benchmarks import lsoda_na2014 as script
+    from models import na2014 as model
+
+    assert (script.A, script.B, script.R) == (model.A, model.B, model.R)
+    assert script.SETTINGS == {k: na2014.DEFAULTS[k] for k in script.SETTINGS}
