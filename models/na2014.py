@@ -47,9 +47,22 @@ def _f(x):
     return torch.stack([x[:, 1], x[:, 1] * (c + 2) ** 2, c], dim=-1)
 
 
+def _f_jacobian(x):
+    c, s = torch.cos(2 * x[:, 0]), torch.sin(2 * x[:, 0])
+    zero, one = torch.zeros_like(c), torch.ones_like(c)
+    return torch.stack([torch.stack([zero, one], -1),
+                        torch.stack([-4 * x[:, 1] * (c + 2) * s, (c + 2) ** 2], -1),
+                        torch.stack([-2 * s, zero], -1)], -2)
+
+
 def regressor() -> Custom:
-    """The identifier regressor ``f(x) = [x2, x2 (cos(2 x1) + 2)^2, cos(2 x1)]``."""
-    return Custom(_f, n_inputs=2, names=["x2", "x2 (cos(2 x1) + 2)^2", "cos(2 x1)"])
+    """The identifier regressor ``f(x) = [x2, x2 (cos(2 x1) + 2)^2, cos(2 x1)]``.
+
+    Its Jacobian written out: a compiled graph cannot hold ``torch.func``'s
+    inside a loop (the policy improvement's rollouts, :mod:`torchadp.improvement.sensitivity`).
+    """
+    return Custom(_f, n_inputs=2, names=["x2", "x2 (cos(2 x1) + 2)^2", "cos(2 x1)"],
+                  jacobian=_f_jacobian)
 
 
 def critic_basis() -> Polynomial:

@@ -51,8 +51,10 @@ def test_the_cache_directory_is_set_cleared_and_checked(tmp_path, monkeypatch):
     aot.set_cache_dir(tmp_path)
     assert aot.cache_dir() == tmp_path
     (tmp_path / "a.pt2").write_bytes(b"x")
+    (tmp_path / "a.so").write_bytes(b"x")  # its unpacked model library
     (tmp_path / "notes.txt").write_text("kept")
     assert aot.clear_cache() == 1 and (tmp_path / "notes.txt").exists()
+    assert not (tmp_path / "a.so").exists()
     assert aot.clear_cache() == 0
     with pytest.raises(ValueError, match="path"):
         aot.set_cache_dir(3)
@@ -90,6 +92,15 @@ def test_a_packaged_chunk_matches_eager_and_loads_in_a_fresh_process_without_dyn
     for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
         torch.testing.assert_close(getattr(run, name), getattr(eager, name), rtol=0,
                                    atol=1e-10, msg=name)
+    # the model library through its C interface (GIL released) = torch's loader
+    chunk = loop._chunk
+    inputs = {k: v for k, v in loop._chunk_inputs(1, CHUNK).items() if k != "active"}
+    carried, groups = chunk._prepare(loop._live(), inputs)
+    args = chunk._args(chunk._layouts_of(carried, groups)[0], carried, groups)
+    assert type(chunk._compiled).__name__ == "_CModel"
+    loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1, -1)
+    for ours, torchs in zip(chunk._compiled(*args), loader.run([args[0], *args[1]])):
+        assert torch.equal(ours, torchs)
     # a later process with the same loop loads it: the same numbers, and no trace
     env = {**os.environ, "TORCHADP_CACHE_DIR": str(package_cache), "OMP_NUM_THREADS": "1",
            "PYTHONPATH": str(ROOT)}
@@ -108,7 +119,7 @@ def test_a_packaged_chunk_matches_eager_and_loads_in_a_fresh_process_without_dyn
         raise RuntimeError("no build here")
 
     monkeypatch.setattr(aot, "build", fails)
-    with pytest.warns(RuntimeWarning, match="could not be packaged"):
+    with pytest.warns(RuntimeWarning, match="could not package"):
         other.run()  # compiled in the process instead
     assert other._chunk.packaged is None
 
@@ -116,7 +127,6 @@ def test_a_packaged_chunk_matches_eager_and_loads_in_a_fresh_process_without_dyn
 def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cache,
                                                                      monkeypatch):
     from torchadp._inductor import OPTION
-    from torchadp.step import CompiledChunk
 
     calls = []
 
@@ -124,9 +134,11 @@ def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cach
         calls.append(dict(options))
         if OPTION in options:
             raise RuntimeError("C++ compile error")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"")
 
     monkeypatch.setattr(aot, "build", build)
-    chunk = CompiledChunk(experiment.build(_settings(), compile=True)._chunk_step,
-                          torch.device("cpu"))
-    chunk._package(None, (), package_cache / "k.pt2")
+    monkeypatch.setattr(aot, "load", lambda path, runners=1: "loaded")
+    x = torch.ones(2)
+    assert aot.packaged(None, torch.neg, (x,), (x,), {})[0] == "loaded"
     assert [OPTION in c for c in calls] == [True, False]

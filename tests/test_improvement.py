@@ -59,6 +59,66 @@ def test_cost_gradient_matches_finite_differences(basis):
     assert grad[0, 1:].abs().min() > 1e-3
 
 
+def _sensitivity_inputs(batch=2, count=8, horizon=1.0):
+    from torchadp.improvement.rollout import rollout_tables
+    from torchadp.improvement.sensitivity import stage_tables
+
+    controller = paper_controller(C=[[0.1, -0.4], [0.0, 0.6], [0.1, 0.9]], batch_size=batch)
+    improvement = ModelPolicyImprovement(horizon=horizon, dt=0.1, count=count)
+    runs, scale = torch.arange(batch), torch.tensor([1.0, 0.5])[:batch]
+    C_hat = controller.identifier.C_hat.detach()
+    e0, t0 = improvement.starts(2, 0.5, scale)
+    e0, xd, us, _, dt = rollout_tables(controller, C_hat, e0, t0, na2014.reference, horizon,
+                                       0.1, runs)
+    return controller, improvement, runs, scale, (C_hat, e0, stage_tables(xd),
+                                                  stage_tables(us)), dt
+
+
+@pytest.mark.parametrize("graph", [False, True], ids=["loop", "scan"])
+def test_sensitivities_give_the_cost_and_gradient_autograd_gives(graph):
+    from torchadp.improvement import sensitivity
+
+    controller, improvement, runs, scale, tables, dt = _sensitivity_inputs()
+    assert sensitivity.applies(controller)
+    W = torch.tensor([[0.7, 0.3, 1.4], [1.0, 0.9, 0.8]], requires_grad=True)
+    J = improvement.objective(controller, W, 0.5, na2014.reference, scale, runs)
+    (grad,) = torch.autograd.grad(J.sum(), W)
+    J2, stable, grad2 = sensitivity.cost_and_gradient(controller, dt, improvement.decay,
+                                                      graph=graph)(W.detach(), *tables)
+    torch.testing.assert_close(J2, J.detach(), rtol=1e-12, atol=0)
+    torch.testing.assert_close(grad2, grad, rtol=1e-10, atol=1e-14)
+    assert grad.abs().max() > 1e-2
+
+
+def test_sensitivities_need_a_quadratic_critic_a_constant_b_and_a_written_jacobian():
+    from torchadp.improvement import sensitivity
+
+    controller = paper_controller()
+    assert sensitivity.applies(controller)
+    controller.identifier.regressor = Custom(na2014._f, 2, ["a", "b", "c"])  # torch.func's
+    assert not sensitivity.applies(controller)
+    controller = paper_controller()
+    controller.critic.basis = GaussianRBF(torch.zeros(3, 2), 1.0)
+    assert not sensitivity.applies(controller)
+
+
+def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cache):
+    controller, _, runs, scale, _, _ = _sensitivity_inputs(batch=2, count=8)
+    W = controller.critic.W_hat.detach().clone()
+    proposals = []
+    for cache in (None, package_cache):
+        ta.aot.set_cache_dir(cache)
+        improvement = ModelPolicyImprovement(horizon=1.0, dt=0.1, count=8, iterations=4)
+        proposals.append(improvement.propose(controller, W.clone(), 0.5, na2014.reference,
+                                             scale, runs))
+        fast = improvement._fast
+        assert (fast is not None and None not in fast[1].built.values()) == (cache is not None)
+    assert len(list(package_cache.glob("*.pt2"))) == 1
+    for autograd, packaged in zip(*proposals):
+        torch.testing.assert_close(packaged, autograd, rtol=1e-9, atol=1e-12)
+    assert (proposals[0][1] < proposals[0][2]).all()  # it lowered J
+
+
 def test_true_linear_model_gives_the_lqr_gain():
     """x' = A x + u, Q = R = I: the best stationary policy is the Riccati one, from any starts."""
     A = [[-2.0, 2.0], [0.0, -3.0]]  # closed-loop poles below -2: the 4 s horizon's tail < 1e-13

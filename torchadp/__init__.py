@@ -5,7 +5,7 @@ parameter-estimation-error law and its baselines as non-gradient optimizers, the
 critic and tracking controller modules, the online loop, and loggers.
 """
 
-from . import bases, improvement, metrics, optim
+from . import aot, bases, improvement, metrics, optim
 from ._validation import positive_float
 from .critic import Critic
 from .identifier import Identifier
@@ -21,7 +21,7 @@ from .step import OnlineStep, rk4_step
 from .tracking import ControlSample, TrackingController
 
 __all__ = [
-    "bases", "improvement", "metrics", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
+    "aot", "bases", "improvement", "metrics", "optim", "Critic", "Identifier", "Logger", "MemoryLogger", "NullLogger",
     "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "OnlineLoop", "FaultGuard",
     "ExcitationWatch", "ExcitationWarning", "Divergence", "save_atomic", "AdaptiveLaw",
     "ParameterEstimationError", "NormalisedGradient", "RecursiveLeastSquares", "ObserverGradient",

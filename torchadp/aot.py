@@ -1,30 +1,35 @@
-"""The compiled chunk built ahead of time, stored, and loaded without a trace.
+"""Compiled graphs built ahead of time, stored, and loaded without a trace.
 
-``torch.compile`` traces a chunk's Python in every process (the paper's chunk:
-3.4 s of dynamo tracing, after 2.5 s of importing dynamo and inductor), even
-when inductor's disk cache then serves the C++. Here the chunk's graph is
-exported once (``torch.export``), built by AOTInductor into a package
+``torch.compile`` traces a graph's Python in every process (the paper's
+chunk: 3.4 s of dynamo tracing, after 2.5 s of importing dynamo and
+inductor), even when inductor's disk cache then serves the C++. Here a graph
+(the loop's chunk, :class:`torchadp.step.CompiledChunk`; the policy
+improvement's rollouts, :mod:`torchadp.improvement.sensitivity`) is exported
+once (``torch.export``), built by AOTInductor into a package
 (``torch._inductor.aoti_compile_and_package``) and stored under a key; a later
-process with the same key loads the package through the C++ loader
-(``torch._C._aoti.AOTIModelPackageLoader``: 2 ms, no dynamo or inductor import).
+process with the same key loads the package's model library and calls it
+through its C interface (:func:`load`: milliseconds, no dynamo or inductor
+import, the GIL released while it runs).
 
-The key is a fingerprint of what the graph computes: one eager sample of the
-chunk's body run under a recording :class:`~torch.overrides.TorchFunctionMode`
-(every torch call in order, its non-tensor arguments by value, the shapes and
-dtypes of its tensors, and the values of tensors it did not make: the plant's,
-the modules' and the laws' constants), with the inputs' shapes and dtypes, the
-inductor options, the versions of torch and Python, and a hash of torchadp's
-own sources. A user's plant or basis that changes (its code or its constants)
-changes the key. Python that the sample does not reach (a branch taken only on
-other values) is not seen; the eager step stays the reference, and the tests
-hold the two together.
+The key is a fingerprint of what the graph computes: a part of its work (one
+sample, one step) run eagerly under a recording
+:class:`~torch.overrides.TorchFunctionMode` (every torch call in order, its
+non-tensor arguments by value, the shapes and dtypes of its tensors, and the
+values of tensors it did not make: the plant's, the modules' and the laws'
+constants), with the inputs' shapes and dtypes, the inductor options, the
+versions of torch and Python, and a hash of torchadp's own sources. A user's
+plant or basis that changes (its code or its constants) changes the key.
+Python that the recorded part does not reach (a branch taken only on other
+values) is not seen; the eager code stays the reference, and the tests hold
+the two together.
 
-The packages (one file each, about 2 MB) live in ``$TORCHADP_CACHE_DIR``
-(empty: none), else ``$XDG_CACHE_HOME/torchadp``, else ``~/.cache/torchadp``;
-:func:`set_cache_dir` moves the cache for this process (``None``: no
-packages; chunks compile with ``torch.compile`` in each process, the path
-GPUs take too) and :func:`clear_cache` deletes the packages. Building one
-costs about 15 s (the paper's chunk, cold); loading it 2 ms.
+The packages (one file each, about 2 MB, and its unpacked library) live in
+``$TORCHADP_CACHE_DIR`` (empty: none), else ``$XDG_CACHE_HOME/torchadp``,
+else ``~/.cache/torchadp``; :func:`set_cache_dir` moves the cache for this
+process (``None``: no packages; the chunk compiles with ``torch.compile`` in
+each process, the path GPUs take too, and the improvement differentiates by
+autograd) and :func:`clear_cache` deletes the packages. Building one costs
+10 to 30 s (the paper's chunk about 15 s, cold); loading it 2 ms.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import platform
 import sys
 import tempfile
 import warnings
+import weakref
 from pathlib import Path
 
 import torch
@@ -78,6 +84,7 @@ def clear_cache() -> int:
     found = list(root.glob(f"*{SUFFIX}"))
     for path in found:
         path.unlink(missing_ok=True)
+        path.with_suffix(".so").unlink(missing_ok=True)  # its unpacked model library
     return len(found)
 
 
@@ -105,8 +112,11 @@ class _Recorder(TorchFunctionMode):
             if index is None:  # not an input or a result of an earlier call: a constant
                 index = self.known[id(value)] = len(self.known)
                 self.alive.append(value)
-                data = value.detach().cpu().contiguous().reshape(-1)
-                body = hashlib.sha256(data.view(torch.uint8).numpy().tobytes()).hexdigest()
+                try:
+                    data = value.detach().cpu().contiguous().reshape(-1)
+                    body = hashlib.sha256(data.view(torch.uint8).numpy().tobytes()).hexdigest()
+                except RuntimeError:  # a transform's wrapper (inside vmap): made of inputs
+                    return f"V{index}{tuple(value.shape)}{value.dtype}"
                 return f"C{index}{tuple(value.shape)}{value.dtype}:{body}"
             return f"T{index}{tuple(value.shape)}{value.dtype}{value.device.type}"
         if isinstance(value, (list, tuple)):
@@ -166,7 +176,8 @@ def build(graph, args: tuple, options: dict, path: Path) -> None:
         def forward(self, *inputs):
             return graph(*inputs)
 
-    program = torch.export.export(Chunk(), args, strict=True)
+    with torch.set_grad_enabled(torch.is_grad_enabled()):  # an export that fails may not restore it
+        program = torch.export.export(Chunk(), args, strict=True)
     specs = program.graph_signature.input_specs
     for i, spec in enumerate(specs):
         if spec.kind == InputKind.CONSTANT_TENSOR:
@@ -181,14 +192,121 @@ def build(graph, args: tuple, options: dict, path: Path) -> None:
         os.replace(built, path)
 
 
-def load(path: Path, runners: int = 1):
-    """``run(*inputs) -> tuple`` of the package at ``path``, through the C++ loader only.
+def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=None,
+             runners: int = 1):
+    """``(run, path)``: ``graph`` built into a package (or found built) and loaded; or None.
 
-    ``runners``: how many threads may call it at once.
+    The key is :func:`fingerprint` of ``sample(*sample_args)`` (a part of the
+    graph's work: one sample, one step) with the inductor ``options``, what
+    else ``key`` (a dict) names, and the shapes of ``args``, the graph's inputs. On CPU inductor's temporaries go on the
+    stack where it can (:mod:`torchadp._inductor`; built without if that
+    fails). None where packages are off (:func:`cache_dir`) or the graph
+    cannot be exported or built (with a warning): the caller compiles or
+    runs it otherwise.
     """
-    loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, runners, -1)
+    root = cache_dir()
+    if root is None:
+        return None
+    shapes = [(tuple(a.shape), a.dtype, a.device.type) for a in _flat(args)]
+    path = root / (fingerprint(sample, sample_args, {**options, **(key or {}), "inputs": shapes})
+                   + SUFFIX)
+    if not path.exists():
+        from ._inductor import stack_allocation_options
 
-    def run(*inputs):
-        flat = [a for arg in inputs for a in (arg if isinstance(arg, tuple) else (arg,))]
-        return tuple(loader.run(flat))
-    return run
+        try:
+            stack = stack_allocation_options()
+            try:
+                build(graph, args, {**options, **stack}, path)
+            except Exception:  # noqa: BLE001  (the stack leans on inductor's internals)
+                if not stack:
+                    raise
+                build(graph, args, options, path)
+        except Exception as err:  # noqa: BLE001  (anything export or inductor may raise)
+            warnings.warn(f"could not package a graph ahead of time ({type(err).__name__}: "
+                          f"{str(err).splitlines()[0][:200] if str(err) else ''}); "
+                          f"it is compiled or run in this process instead", RuntimeWarning,
+                          stacklevel=3)
+            return None
+    return load(path, runners), path
+
+
+def load(path: Path, runners: int = 1):
+    """``run(*inputs) -> tuple`` of the package at ``path``, without importing inductor.
+
+    ``runners``: how many threads may call it at once. The package's model
+    library is called through its C interface by :mod:`ctypes`, which
+    releases the GIL, so tiles of a batch run in parallel threads (torch's
+    loader, ``AOTIModelPackageLoader``, holds the GIL while it runs); a
+    package that needs torch's proxy executor (an operator without a C shim)
+    goes through that loader.
+    """
+    library = _library(path)
+    if library is None:
+        loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, runners, -1)
+        return lambda *inputs: tuple(loader.run(_flat(inputs)))
+    return _CModel(library, runners)
+
+
+def _flat(inputs):
+    return [a for arg in inputs for a in (arg if isinstance(arg, tuple) else (arg,))]
+
+
+def _library(path: Path) -> Path | None:
+    """The model library of the package at ``path``, unpacked beside it; None: use the loader."""
+    import zipfile
+
+    target = path.with_suffix(".so")
+    if target.exists():
+        return target
+    with zipfile.ZipFile(path) as package:
+        names = package.namelist()
+        libraries = [n for n in names if n.endswith(".so")]
+        # the proxy executor's serialised operators: only torch's loader runs those
+        extern = [n for n in names if n.endswith(".json") and not n.endswith("_metadata.json")]
+        if len(libraries) != 1 or extern:
+            return None
+        with tempfile.NamedTemporaryFile(dir=path.parent, delete=False) as out:
+            out.write(package.read(libraries[0]))
+    os.replace(out.name, target)
+    return target
+
+
+class _CModel:
+    """An AOTInductor model library run through its C interface (``aoti_runtime/interface.h``)."""
+
+    def __init__(self, library: Path, runners: int):
+        import ctypes
+
+        self.ctypes, self.lib = ctypes, ctypes.CDLL(str(library))
+        self.handle = ctypes.c_void_p()
+        self._check(self.lib.AOTInductorModelContainerCreateWithDevice(
+            ctypes.byref(self.handle), ctypes.c_size_t(runners), b"cpu", None), "create")
+        count = ctypes.c_size_t()
+        self._check(self.lib.AOTInductorModelContainerGetNumOutputs(self.handle,
+                                                                    ctypes.byref(count)), "ask")
+        self.outputs = count.value
+        api = ctypes.pythonapi
+        self.pointer, self.capsule = api.PyCapsule_GetPointer, api.PyCapsule_New
+        self.pointer.restype, self.pointer.argtypes = ctypes.c_void_p, [ctypes.py_object,
+                                                                        ctypes.c_char_p]
+        self.capsule.restype = ctypes.py_object
+        self.capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
+        weakref.finalize(self, self.lib.AOTInductorModelContainerDelete, self.handle)
+
+    @staticmethod
+    def _check(code, what):
+        if code != 0:
+            raise RuntimeError(f"AOTInductor model library: {what} failed (error {code})")
+
+    def __call__(self, *inputs):
+        ctypes = self.ctypes
+        handles = [self.pointer(c, None) for c in
+                   torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(_flat(inputs))]
+        outputs = (ctypes.c_void_p * self.outputs)()
+        # the run takes the input handles and gives the caller the output handles
+        self._check(self.lib.AOTInductorModelContainerRun(
+            self.handle, (ctypes.c_void_p * len(handles))(*handles),
+            ctypes.c_size_t(len(handles)), outputs, ctypes.c_size_t(self.outputs), None, None),
+            "run")
+        return tuple(torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs(
+            [self.capsule(h, None, None) for h in outputs]))

@@ -369,12 +369,16 @@ class CompiledChunk:
             self._compiled, self._layouts = None, shapes
         return layouts, ready
 
-    def _run(self, layouts, carried: dict, groups: dict):
-        """``(flat_state, flat_records)`` of the chunk over one tile's runs."""
+    def _args(self, layouts, carried: dict, groups: dict) -> tuple:
+        """The graph's inputs for one tile: ``(flat_state, flat_inputs)``."""
         dtype = carried["x"].dtype
-        args = (layouts[0].pack(carried, dtype),
+        return (layouts[0].pack(carried, dtype),
                 tuple(p.pack(g, dtype).unflatten(0, (-1, self.stride)) if self.stride > 1
                       else p.pack(g, dtype) for p, g in zip(layouts[1], groups.values())))
+
+    def _run(self, layouts, carried: dict, groups: dict):
+        """``(flat_state, flat_records)`` of the chunk over one tile's runs."""
+        args = self._args(layouts, carried, groups)
         if self._compiled is None:
             self._compiled = self._build(layouts, args)
             if self.packaged is not None:
@@ -392,35 +396,15 @@ class CompiledChunk:
     def _build(self, layouts, args):
         """The chunk's callable: a stored package (CPU, :mod:`torchadp.aot`) or ``torch.compile``."""
         graph, sample = self._graph(*layouts)
-        root = aot.cache_dir() if self.device.type == "cpu" else None
-        if root is None:
-            return self._jit(graph)
-        first = tuple(x[0, 0] if self.stride > 1 else x[0] for x in args[1])
-        shapes = [(tuple(x.shape), x.dtype) for x in args[1]]
-        path = root / (aot.fingerprint(sample, (args[0], first),
-                                       {**AOT_OPTIONS, "stride": self.stride,
-                                        "masked": self.masked, "inputs": shapes}) + aot.SUFFIX)
-        if not path.exists():
-            try:
-                self._package(graph, args, path)
-            except Exception as err:  # noqa: BLE001  (anything export or inductor may raise)
-                warnings.warn(f"the chunk could not be packaged ahead of time "
-                              f"({type(err).__name__}: {str(err).splitlines()[0][:200]}); "
-                              f"compiling it in this process instead", RuntimeWarning,
-                              stacklevel=6)
-                return self._jit(graph)
-        self.packaged = path
-        return aot.load(path, runners=self.tiles)
-
-    def _package(self, graph, args, path):
-        options = {**AOT_OPTIONS, **stack_allocation_options()}
-        try:
-            aot.build(graph, args, options, path)
-        except Exception:  # noqa: BLE001
-            if OPTION not in options:
-                raise
-            # the stack allocation leans on inductor's internals: without it, once more
-            aot.build(graph, args, AOT_OPTIONS, path)
+        if self.device.type == "cpu":
+            first = tuple(x[0, 0] if self.stride > 1 else x[0] for x in args[1])
+            built = aot.packaged(graph, sample, args, (args[0], first), AOT_OPTIONS,
+                                 key={"stride": self.stride, "masked": self.masked},
+                                 runners=self.tiles)
+            if built is not None:
+                run, self.packaged = built
+                return run
+        return self._jit(graph)
 
     def _jit(self, graph):
         if self.options is None:

@@ -8,6 +8,8 @@ import torch
 
 from .. import _small as small
 from .. import _validation as check
+from .. import aot
+from . import sensitivity
 from .base import PolicyImprovement
 
 
@@ -37,6 +39,48 @@ def start_directions(n: int, count: int, dtype=torch.float64, device=None) -> to
     more = torch.randn(count - 2 * n, n, generator=g, dtype=torch.float64).to(dtype=dtype,
                                                                             device=device)
     return torch.cat([axes, more / more.norm(dim=-1, keepdim=True)])
+
+
+def rollout_tables(controller, C_hat, e0, t0, reference, horizon: float, dt: float,
+                   runs=None):
+    """What the rollouts of :func:`closed_loop_cost` read, independent of ``W``.
+
+    Returns ``(e0 (B S, n), xd (2 K + 1, B S, n), us (2 K + 1, B S, m), K, dt)``:
+    the starting errors, run-major; the reference and the steady-state
+    control (18) at every RK4 stage time (every half step); the number of
+    steps and their length (``horizon / K``).
+    """
+    ident = controller.identifier
+    Bn, n = C_hat.shape[0], ident.n
+    S = t0.shape[-1]
+    e0 = e0.expand(Bn, S, n).reshape(Bn * S, n)
+    if t0.ndim == 2:  # one start time per run and start: (1, B S), run-major as the states
+        t0 = t0.expand(Bn, S).reshape(1, Bn * S)
+    steps = max(1, round(horizon / dt))
+    dt = horizon / steps
+    # the reference at every RK4 stage time, one call: (2 steps + 1, B S, .)
+    times = (t0.reshape(-1)[None, :] + torch.arange(2 * steps + 1, dtype=t0.dtype,
+                                                    device=t0.device)[:, None]
+             * (0.5 * dt)).reshape(-1)
+    grid = []
+    for r in reference(times):
+        if t0.ndim == 2:
+            if r.ndim != 2:
+                raise ValueError("start times per run need a reference shared by the runs "
+                                 "(tables (K, n))")
+            grid.append(r.reshape(2 * steps + 1, Bn * S, n))
+        else:
+            grid.append(_per_run(r if r.ndim == 2 or runs is None else r[:, runs],
+                                 2 * steps + 1, S, Bn, n))
+    K = 2 * steps + 1
+    with torch.no_grad():  # the feed-forward (18) does not depend on W
+        xd, xd_dot = grid
+        f_xd = ident.regressor(xd.reshape(-1, n)).reshape(K, Bn, S, -1)
+        unknown = torch.einsum("kbsp,bpn->kbsn", f_xd, C_hat).reshape(K * Bn * S, n)
+        flat = xd.reshape(-1, n)
+        us = controller.input_inverse(xd_dot.reshape(-1, n) - small.linear(flat, ident.A)
+                                      - unknown, flat).reshape(K, Bn * S, -1)
+    return e0, xd, us, steps, dt
 
 
 def closed_loop_cost(dynamics, controller, W, C_hat, e0, t0, reference, horizon: float,
@@ -92,36 +136,9 @@ def closed_loop_cost(dynamics, controller, W, C_hat, e0, t0, reference, horizon:
         admissible takes ``inf`` there).
     """
     ident, critic = controller.identifier, controller.critic
-    Bn, n = W.shape[0], ident.n
-    S = t0.shape[-1]
-    e0 = e0.expand(Bn, S, n).reshape(Bn * S, n)
-    if t0.ndim == 2:  # one start time per run and start: (1, B S), run-major as the states
-        t0 = t0.expand(Bn, S).reshape(1, Bn * S)
-    steps = max(1, round(horizon / dt))
-    dt = horizon / steps
-    # the reference at every RK4 stage time, one call: (2 steps + 1, B S, .)
-    times = (t0.reshape(-1)[None, :] + torch.arange(2 * steps + 1, dtype=t0.dtype,
-                                                    device=t0.device)[:, None]
-             * (0.5 * dt)).reshape(-1)
-    grid = []
-    for r in reference(times):
-        if t0.ndim == 2:
-            if r.ndim != 2:
-                raise ValueError("start times per run need a reference shared by the runs "
-                                 "(tables (K, n))")
-            grid.append(r.reshape(2 * steps + 1, Bn * S, n))
-        else:
-            grid.append(_per_run(r if r.ndim == 2 or runs is None else r[:, runs],
-                                 2 * steps + 1, S, Bn, n))
-    K = 2 * steps + 1
-    with torch.no_grad():  # the feed-forward (18) does not depend on W
-        xd, xd_dot = grid
-        f_xd = ident.regressor(xd.reshape(-1, n)).reshape(K, Bn, S, -1)
-        unknown = torch.einsum("kbsp,bpn->kbsn", f_xd, C_hat).reshape(K * Bn * S, n)
-        flat = xd.reshape(-1, n)
-        us = controller.input_inverse(xd_dot.reshape(-1, n) - small.linear(flat, ident.A)
-                                      - unknown, flat).reshape(K, Bn * S, -1)
-
+    Bn, S = W.shape[0], t0.shape[-1]
+    e0, xd, us, steps, dt = rollout_tables(controller, C_hat, e0, t0, reference, horizon, dt,
+                                           runs)
     value_gradient = _value_gradient(critic.basis, W, S)
 
     def rate(j, x):  # x' and the running cost at stage time j
@@ -177,7 +194,8 @@ def bfgs(fun, x0: torch.Tensor, iterations: int, tol: float = 1e-8, step: float 
     """Minimise ``fun`` in every run at once: BFGS with a backtracking line search.
 
     ``fun(x (R, l), rows (R,)) -> (R,)`` is the objective of the runs
-    ``rows`` (indices into ``x0``'s batch) at ``x``. Each run keeps its own
+    ``rows`` (indices into ``x0``'s batch) at ``x``, differentiated by
+    autograd; or ``-> (f (R,), gradient (R, l))``, its gradient given. Each run keeps its own
     inverse-Hessian estimate and step; one iteration is one evaluation of
     ``fun`` and its gradient (autograd) at the trial points of the runs not
     yet converged (a converged run costs nothing more). A trial is taken where it is finite and lowers ``fun`` by
@@ -199,6 +217,8 @@ def bfgs(fun, x0: torch.Tensor, iterations: int, tol: float = 1e-8, step: float 
         x = x.detach().requires_grad_(True)
         with torch.enable_grad():
             f = fun(x, rows)
+            if isinstance(f, tuple):  # the gradient given
+                return f[0].detach(), f[1].detach()
             finite = torch.isfinite(f)
             (g,) = torch.autograd.grad(torch.where(finite, f, torch.zeros_like(f)).sum(), x)
         return f.detach(), g
@@ -336,6 +356,7 @@ class ModelPolicyImprovement(PolicyImprovement):
         self.tol = check.positive_float("tol", tol)
         self.decay = check.positive_float("decay", decay)
         self.H = None  # (B, l, l): each run's inverse-Hessian estimate (nan: none yet)
+        self._fast = None  # (controller, its packaged objective): see _packaged
 
     def starts(self, n: int, t: float, scale: torch.Tensor):
         """``(e0 (B, S, n), t0 (S,))``: the start distribution at time ``t``.
@@ -367,6 +388,36 @@ class ModelPolicyImprovement(PolicyImprovement):
         return closed_loop_cost(model, controller, W, C_hat, e0, t0, reference, self.horizon,
                                 self.dt, self.decay, runs)[0]
 
+    def _packaged(self, controller):
+        """The objective with its gradient as a package (:mod:`.sensitivity`), or None.
+
+        None where packages are off (:func:`torchadp.aot.cache_dir`) or the
+        controller is not one the sensitivities serve: then autograd.
+        """
+        if aot.cache_dir() is None or not sensitivity.applies(controller):
+            return None
+        if self._fast is None or self._fast[0] is not controller:
+            steps = max(1, round(self.horizon / self.dt))
+            self._fast = controller, sensitivity.Packaged(controller, self.horizon / steps,
+                                                          self.decay)
+        return self._fast[1]
+
+    def _packaged_cost(self, packaged, controller, W, t, reference, scale, runs, width):
+        """``(J, dJ/dW)`` of :meth:`objective` through ``packaged``, or None (no package).
+
+        The runs are padded to ``width`` (with copies of the last): one shape, one package.
+        """
+        count = len(runs)
+        pad = torch.arange(width, device=runs.device).clamp(max=count - 1)
+        W, runs, scale = W.detach()[pad], runs[pad], scale[pad]
+        ident = controller.identifier
+        C_hat = ident.C_hat.detach()[runs]
+        e0, t0 = self.starts(ident.n, t, scale)
+        e0, xd, us, _, _ = rollout_tables(controller, C_hat, e0, t0, reference, self.horizon,
+                                          self.dt, runs)
+        out = packaged(W, C_hat, e0, sensitivity.stage_tables(xd), sensitivity.stage_tables(us))
+        return None if out is None else (out[0][:count], out[2][:count])
+
     def propose(self, controller, W, t, reference, scale, runs):
         """BFGS from ``W``, with each run's inverse-Hessian estimate of its last improvement.
 
@@ -383,9 +434,18 @@ class ModelPolicyImprovement(PolicyImprovement):
         if bool(known.any()):
             cold = ~torch.isfinite(H0).flatten(1).all(-1)
             H0[cold] = self.H[known].mean(0)
-        W, J, J0, converged, H = bfgs(
-            lambda w, rows: self.objective(controller, w, t, reference, scale[rows], runs[rows]),
-            W, self.iterations, self.tol, H0=H0, group=max(1, ROLLOUTS // self.count))
+        group = max(1, ROLLOUTS // self.count)
+        packaged = self._packaged(controller)
+
+        def fun(w, rows):
+            if packaged is not None:
+                out = self._packaged_cost(packaged, controller, w, t, reference, scale[rows],
+                                          runs[rows], min(group, len(runs)))
+                if out is not None:
+                    return out
+            return self.objective(controller, w, t, reference, scale[rows], runs[rows])
+
+        W, J, J0, converged, H = bfgs(fun, W, self.iterations, self.tol, H0=H0, group=group)
         self.H[runs] = H
         return W, J, J0, converged
 

@@ -1,0 +1,163 @@
+r"""The improvement's objective and its gradient by forward sensitivities, as one graph.
+
+:func:`~torchadp.improvement.rollout.closed_loop_cost` takes its gradient in
+``W`` by autograd through the rollout: in Python, a few thousand small
+operations forward and as many back, for each of BFGS's evaluations (the
+paper's run: 0.86 s of its 1.0 s loop; at 1024 runs, minutes). Here the
+derivative of the state in the weights, ``Sx = dx/dW (n x l)``, and of the
+running cost are carried beside the state through the same RK4 steps:
+
+.. math::
+    \dot S_x = (A + \hat C^T \partial f/\partial x)\, S_x + B\, \partial u_e/\partial W,
+    \qquad \partial u_e/\partial W_k = -G \big((T_k + T_k^T) e + M_s S_{x,k}\big),
+
+with ``ue = -G M_s e``, ``M_s = M + M^T``, ``M = sum_k W_k T_k`` (a critic of
+quadratic forms, :meth:`~torchadp.bases.Basis.quadratic_form`) and
+``G = 1/2 R^-1 B^T`` (a constant ``B``). RK4 applied to the state and its
+sensitivities together is the derivative of RK4 applied to the state, so the
+gradient is the one autograd gives (a test holds them to 1e-10). The result
+is a pure function of tensors with one loop (``scan``) and no autograd:
+:func:`packaged` builds it into a package (:mod:`torchadp.aot`) and runs it as
+C++.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .. import aot
+from .. import _small as small
+from ..bases import Basis, Concatenated, Custom
+
+
+def applies(controller) -> bool:
+    """Whether :func:`cost_and_gradient` serves this controller.
+
+    A critic of quadratic forms, a constant ``B`` and a regressor whose
+    Jacobian is written out (``torch.func``'s cannot go inside the graph's loop:
+    a :class:`~torchadp.bases.Custom` regressor needs its ``jacobian``).
+    """
+    return (controller.critic.basis.quadratic_form() is not None
+            and controller.identifier.B is not None
+            and _closed_form(controller.identifier.regressor))
+
+
+def _closed_form(basis) -> bool:
+    """Whether ``basis`` computes its Jacobian itself (not by :mod:`torch.func`)."""
+    if isinstance(basis, Custom):
+        return basis.jacobian_fn is not None
+    if isinstance(basis, Concatenated):
+        return all(_closed_form(part) for part in basis.parts)
+    return type(basis)._jacobian is not Basis._jacobian
+
+
+def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False):
+    """``f(W, C_hat, e0, xd, us) -> (J, stable, dJ/dW)`` of the identified model's rollouts.
+
+    The arguments are those of :func:`~torchadp.improvement.rollout.closed_loop_cost`
+    after :func:`~torchadp.improvement.rollout.rollout_tables`: ``W (B, l)``,
+    ``C_hat (B, p, n)``, ``e0 (B S, n)``, and the stage tables ``xd (K, 3, B S, n)``
+    and ``us (K, 3, B S, m)`` (the reference and the steady-state control at the
+    start, middle and end of each of the ``K`` steps of length ``dt``).
+    Returns ``J (B,)`` and ``stable (B,)`` as ``closed_loop_cost`` does and the
+    gradient ``(B, l)`` (zero where ``J`` is not finite). ``graph=True``: the
+    steps as a ``scan`` (for export), else a Python loop; the same arithmetic.
+    """
+    ident, critic = controller.identifier, controller.critic
+    A, Bm, G, Q, R = ident.A, ident.B, critic.G, critic.Q, critic.R
+    T = critic.basis.quadratic_form().to(A)
+    T_sym = T + T.mT                                          # (l, n, n)
+    regressor = ident.regressor
+
+    def run(W, C_hat, e0, xd, us):
+        Bn, l = W.shape
+        n = e0.shape[-1]
+        S = e0.shape[0] // Bn
+        M = torch.einsum("bk,kij->bij", W, T_sym)             # M + M^T per run
+
+        def per_run(v):  # (B S, ...) -> (B, S, ...)
+            return v.reshape(Bn, S, *v.shape[1:])
+
+        def rate(x, Sx, xr, u_s):
+            e = x - xr
+            dV = per_run(e).bmm(M).reshape(-1, n)            # M symmetric: e M = (M e)^T
+            ue = -small.linear(dV, G)
+            # d(M e)/dW_k = (T_k + T_k^T) e + M Sx_k
+            dVdW = (torch.einsum("kij,bj->bik", T_sym, e)
+                    + torch.einsum("rij,rsjk->rsik", M, per_run(Sx)).reshape(-1, n, l))
+            duedW = -torch.einsum("mi,bik->bmk", G, dVdW)
+            f, Jf = regressor(x), regressor.jacobian(x)      # (B S, p), (B S, p, n)
+            x_dot = (small.linear(x, A)
+                     + torch.einsum("rsp,rpn->rsn", per_run(f), C_hat).reshape(-1, n)
+                     + small.linear(u_s + ue, Bm))
+            # d x'/dx = A + C_hat^T df/dx
+            Jx = A + torch.einsum("rpn,rspj->rsnj", C_hat, per_run(Jf)).reshape(-1, n, n)
+            S_dot = Jx.bmm(Sx) + torch.einsum("nm,bmk->bnk", Bm, duedW)
+            Qe, Rue = small.linear(e, Q), small.linear(ue, R)
+            running = (Qe * e).sum(-1) + (Rue * ue).sum(-1)
+            d_running = 2 * (torch.einsum("bn,bnk->bk", Qe, Sx)
+                             + torch.einsum("bm,bmk->bk", Rue, duedW))
+            return x_dot, S_dot, running, d_running
+
+        def step(carry, tables):
+            x, Sx, c, dc = carry
+            xr, u_s = tables
+            k1 = rate(x, Sx, xr[0], u_s[0])
+            k2 = rate(x + (0.5 * dt) * k1[0], Sx + (0.5 * dt) * k1[1], xr[1], u_s[1])
+            k3 = rate(x + (0.5 * dt) * k2[0], Sx + (0.5 * dt) * k2[1], xr[1], u_s[1])
+            k4 = rate(x + dt * k3[0], Sx + dt * k3[1], xr[2], u_s[2])
+            new = tuple(v + (dt / 6) * (a + 2 * (b + c_) + d)
+                        for v, a, b, c_, d in zip(carry, k1, k2, k3, k4))
+            return new
+
+        carry = (xd[0, 0] + e0, e0.new_zeros(Bn * S, n, l), e0.new_zeros(Bn * S),
+                 e0.new_zeros(Bn * S, l))
+        if graph:
+            from torch._higher_order_ops.scan import scan
+
+            carry, _ = scan(lambda c, xs: (step(c, xs), xs[0].new_zeros(0)), carry, (xd, us))
+        else:
+            for i in range(xd.shape[0]):
+                carry = step(carry, (xd[i], us[i]))
+        x, _, cost, dcost = carry
+        norm0 = (e0 * e0).sum(-1)
+        e_end = x - xd[-1, 2]
+        finite = (torch.isfinite(x).all(-1) & torch.isfinite(cost)).reshape(Bn, S).all(-1)
+        stable = ((e_end * e_end).sum(-1) <= decay ** 2 * norm0).reshape(Bn, S).all(-1) & finite
+        J = (cost / norm0).reshape(Bn, S).mean(-1)
+        grad = (dcost / norm0[:, None]).reshape(Bn, S, l).mean(1)
+        return (torch.where(finite, J, torch.full_like(J, math.inf)), stable,
+                torch.where(finite[:, None], grad, torch.zeros_like(grad)))
+
+    return run
+
+
+def stage_tables(table: torch.Tensor) -> torch.Tensor:
+    """``(2 K + 1, ...)`` values at every half step -> ``(K, 3, ...)``: each step's three stage times."""
+    K = (table.shape[0] - 1) // 2
+    return torch.stack([table[0:-1:2], table[1::2], table[2::2]], 1)[:K]
+
+
+class Packaged:
+    """:func:`cost_and_gradient` built into a package per input shape (:mod:`torchadp.aot`).
+
+    ``None`` is returned by :meth:`__call__` where packages are off or the
+    graph could not be built: the caller takes its autograd path then.
+    """
+
+    def __init__(self, controller, dt: float, decay: float):
+        self.eager = cost_and_gradient(controller, dt, decay)
+        self.graph = cost_and_gradient(controller, dt, decay, graph=True)
+        self.built = {}
+
+    def __call__(self, *args):
+        key = tuple((tuple(a.shape), a.dtype, a.device.type) for a in args)
+        if key not in self.built:
+            first = (*args[:3], args[3][:1], args[4][:1])  # one step: what the key records
+            # scalar C++, as the chunk's (rows of 2 to 5 numbers: SIMD would be masked tails)
+            built = aot.packaged(self.graph, self.eager, args, first, {"cpp.vec_isa_ok": False})
+            self.built[key] = None if built is None else built[0]
+        run = self.built[key]
+        return None if run is None else run(*args)
