@@ -9,12 +9,11 @@ second builds a new loop, which loads it again; :mod:`torchadp.aot`); and,
 for B = 1, the reference a user would write without torchadp:
 ``benchmarks/lsoda_na2014.py``, the same continuous-time equations in
 numpy, solved by scipy's LSODA (its whole process: ``benchmarks.process_wall``).
-The library's runs use the
-experiment's defaults with the paper's critic law (``--critic law``: critic
-gate 0.05, fault guard and excitation watch on; what the policy improvement
-adds is ``python -m benchmarks.improvement_cost``); "gate off" repeats the compiled run with the critic learning from t = 0,
-the LSODA problem's setting. Prints seconds, microseconds per step and
-ratios. Run it twice: the second process shows what a warm cache costs. A
+The library's runs use the experiment's defaults with the paper's critic law (``--critic
+law``: critic gate 0.05, fault guard and excitation watch on; what the policy improvement
+adds is ``python -m benchmarks.improvement_cost``); "gate off" repeats the compiled run with
+the critic learning from t = 0, the LSODA problem's setting. Prints seconds, microseconds
+per step and ratios. Run it twice: the second process shows what a warm cache costs. A
 figure, not a test: the numbers depend on the machine and its load.
 """
 

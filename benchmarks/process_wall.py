@@ -9,13 +9,13 @@ Each round runs, one after another in fresh processes (``OMP_NUM_THREADS=1``):
 same with ``--critic law`` (the paper's critic law (38)), each also with
 ``--no-figures``, and ``benchmarks/lsoda_na2014.py`` (the same equations in
 numpy, solved by LSODA: the script a researcher writes instead). Before the
-rounds, one run of each experiment command fills the caches (compiled
-packages, inductor's); ``--cold`` times that run on empty cache directories
-(``TORCHADP_CACHE_DIR``, ``TORCHINDUCTOR_CACHE_DIR``) as a fresh clone meets
-it. Prints per command the median process wall, its ratio to the LSODA
-script's, and the median ``wall_s`` (the loop's own wall, from the run's
-``summary.json``). A figure, not a test: the numbers depend on the machine
-and its load; the ratios are measured in the same rounds.
+rounds, one run of each experiment command fills the caches (compiled packages, inductor's);
+``--cold`` times that run on cache directories that start empty (``TORCHADP_CACHE_DIR``,
+``TORCHINDUCTOR_CACHE_DIR``), as a fresh clone meets them: the first command of each critic
+builds its packages, its ``--no-figures`` twin then finds them. Prints per command the
+median process wall, its ratio to the LSODA script's, and the median ``wall_s`` (the loop's
+own wall, from the run's ``summary.json``). A figure, not a test: the numbers depend on the
+machine and its load; the ratios are measured in the same rounds.
 """
 
 from __future__ import annotations

@@ -206,8 +206,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "in, 'auto' (one per core, at most one per 512 runs) or a number")
     p.add_argument("--compile", choices=sorted(COMPILE), default=d["compile"],
                    help="run the loop in compiled chunks: 'auto' for runs of 10,000 steps or "
-                        "more (a compile takes seconds from the disk cache, about 15 s the first "
-                        "time), 'on', 'off'")
+                        "more (the first run of a shape builds a package, about 15 s; later "
+                        "processes load it in milliseconds: torchadp.aot), 'on', 'off'")
     p.add_argument("--resume", metavar="PATH", default=None,
                    help="continue from a checkpoint; its settings are used, other flags ignored")
     p.add_argument("--out", default=None, help="output folder (default runs/na2014, or the "
@@ -498,7 +498,7 @@ def table(summary: dict) -> str:
 
 
 def figures(tr: ta.Trajectory, out: Path, cost: dict | None = None) -> list[Path]:
-    """Figs. 1-6 of the paper for run 0, and Fig. 7, ``cost``'s ``J(W_hat(t))`` (needs matplotlib)."""
+    """Figs. 1-6 of the paper for run 0, and Fig. 7, ``cost``'s ``J(W_hat(t))`` (matplotlib)."""
     # figures without pyplot (0.4 s to import) and without tight_layout (it draws each figure
     # twice); margins fixed for these 7 x 4 in axes
     from matplotlib.figure import Figure

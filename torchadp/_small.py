@@ -47,7 +47,7 @@ def solve_unrolled(D, r):
 
 
 def solve_normal(g: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """``g^+ v = (g^T g)^-1 g^T v`` for ``g (B, n, m)`` of full column rank, ``v (B, n)``: ``(B, m)``.
+    """``g^+ v = (g^T g)^-1 g^T v``, ``(B, m)``, for ``g (B, n, m)`` of full column rank.
 
     Compiled, the normal equations are solved by :func:`solve_unrolled` (``g^T g``
     is positive definite): elementwise, so the graph fuses it.

@@ -151,7 +151,7 @@ def fingerprint(body, args: tuple, options: dict) -> str:
     ``args``: tensors and tuples of them (the graph's inputs).
     """
     digest = hashlib.sha256()
-    flat = [a for arg in args for a in (arg if isinstance(arg, tuple) else (arg,))]
+    flat = _flat(args)
     for value in (torch.__version__, sys.version, platform.machine(), _sources_hash(),
                   sorted(options.items()), [(tuple(a.shape), a.dtype, a.device.type)
                                              for a in flat]):
@@ -176,7 +176,8 @@ def build(graph, args: tuple, options: dict, path: Path) -> None:
         def forward(self, *inputs):
             return graph(*inputs)
 
-    with torch.set_grad_enabled(torch.is_grad_enabled()):  # an export that fails may not restore it
+    # an export that fails may leave the grad mode changed: restored on the way out
+    with torch.set_grad_enabled(torch.is_grad_enabled()):
         program = torch.export.export(Chunk(), args, strict=True)
     specs = program.graph_signature.input_specs
     for i, spec in enumerate(specs):
@@ -196,13 +197,12 @@ def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=
              runners: int = 1):
     """``(run, path)``: ``graph`` built into a package (or found built) and loaded; or None.
 
-    The key is :func:`fingerprint` of ``sample(*sample_args)`` (a part of the
-    graph's work: one sample, one step) with the inductor ``options``, what
-    else ``key`` (a dict) names, and the shapes of ``args``, the graph's inputs. On CPU inductor's temporaries go on the
-    stack where it can (:mod:`torchadp._inductor`; built without if that
-    fails). None where packages are off (:func:`cache_dir`) or the graph
-    cannot be exported or built (with a warning): the caller compiles or
-    runs it otherwise.
+    The key is :func:`fingerprint` of ``sample(*sample_args)`` (a part of the graph's work: one
+    sample, one step) with the inductor ``options``, what else ``key`` (a dict) names, and the
+    shapes of ``args``, the graph's inputs. On CPU inductor's temporaries go on the stack where
+    it can (:mod:`torchadp._inductor`; built without if that fails). None where packages are off
+    (:func:`cache_dir`) or the graph cannot be exported or built (with a warning): the caller
+    compiles or runs it otherwise.
     """
     root = cache_dir()
     if root is None:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import types
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import torch
@@ -284,19 +283,20 @@ class CompiledChunk:
 
     The ``K`` samples run inside one graph (``torch._higher_order_ops.scan``;
     with ``stride > 1`` a scan over groups of ``stride`` samples, each a scan),
-    compiled at the first call; the state, the inputs (per width of the batch
-    dimension: shared by all runs or not) and the records each travel as one
-    flat tensor (:class:`Packing`), and on CPU the body's small temporaries
-    live on the C++ stack (:mod:`torchadp._inductor`): at one run that took
-    a sample of the paper's example from 35 to 3.5 us. Writing records for
-    only the samples the loop books saves their stores: at 1024 runs a
-    record of every sample cost a fifth of the chunk. Inductor's on-disk
-    cache makes a later process with the same shapes and settings skip the
-    C++ build.
+    built at the first call: on CPU into a package stored for later
+    processes (:mod:`torchadp.aot`; :attr:`packaged` is its path), else (or
+    with packages off, or where the export fails) by ``torch.compile``. The
+    state, the inputs (per width of the batch dimension: shared by all runs
+    or not) and the records each travel as one flat tensor
+    (:class:`Packing`), and on CPU the body's small temporaries live on the
+    C++ stack (:mod:`torchadp._inductor`): at one run that took a sample of
+    the paper's example from 35 to 3.5 us (2.3 us packaged). Writing records
+    for only the samples the loop books saves their stores: at 1024 runs a
+    record of every sample cost a fifth of the chunk.
 
     ``tiles > 1`` (a divisor of the batch) runs the batch as that many equal
     slices of the runs, each through the same single-threaded graph in its
-    own thread (the graph's C++ releases the GIL). The runs are independent,
+    own thread (the graph's C++ runs without the GIL). The runs are independent,
     so the numbers are the same; unlike OpenMP threads inside the kernels,
     which meet at a barrier after each of its ~80 loops, a tile whose thread
     loses its core delays only itself (at 1024 runs on 2 cores, one of them
@@ -339,7 +339,7 @@ class CompiledChunk:
                 with torch.set_grad_enabled(grad):  # thread-local, and a guard of the graph
                     return self._run(layouts, *part)
 
-            # the graph's C++ releases the GIL: the other tiles run in threads beside this one
+            # the graph's C++ runs without the GIL: the other tiles run in threads beside this one
             with ThreadPoolExecutor(self.tiles - 1) as pool:
                 rest = pool.map(run, parts[1:])
                 done = [first or self._run(layouts, *parts[0]), *rest]
@@ -381,12 +381,12 @@ class CompiledChunk:
         args = self._args(layouts, carried, groups)
         if self._compiled is None:
             self._compiled = self._build(layouts, args)
-            if self.packaged is not None:
-                return self._compiled(*args)
+        if self.packaged is not None:
+            return self._compiled(*args)
         try:
             return self._compiled(*args)
         except Exception:  # noqa: BLE001  (anything torch.compile may raise)
-            if self.packaged is not None or OPTION not in self.options:
+            if OPTION not in self.options:
                 raise
             # the stack allocation leans on inductor's internals: without it, once more
             self.options = {k: v for k, v in self.options.items() if k != OPTION}
@@ -394,7 +394,7 @@ class CompiledChunk:
             return self._compiled(*args)
 
     def _build(self, layouts, args):
-        """The chunk's callable: a stored package (CPU, :mod:`torchadp.aot`) or ``torch.compile``."""
+        """The chunk's callable: a package (CPU, :mod:`torchadp.aot`) or ``torch.compile``'s."""
         graph, sample = self._graph(*layouts)
         if self.device.type == "cpu":
             first = tuple(x[0, 0] if self.stride > 1 else x[0] for x in args[1])

@@ -75,30 +75,32 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False):
         Bn, l = W.shape
         n = e0.shape[-1]
         S = e0.shape[0] // Bn
-        M = torch.einsum("bk,kij->bij", W, T_sym)             # M + M^T per run
+        # M + M^T per run, and C_hat^T, as (B, 1, ., .) for the products with (B, S, ., .);
+        # copies, not views: the loop's inputs may not alias one another
+        M = torch.einsum("bk,kij->bij", W, T_sym).unsqueeze(1)
+        C_hat_T = C_hat.mT.unsqueeze(1).contiguous()
 
         def per_run(v):  # (B S, ...) -> (B, S, ...)
             return v.reshape(Bn, S, *v.shape[1:])
 
         def rate(x, Sx, xr, u_s):
+            # products of small blocks by torchadp._small: in the graph they fuse with the rest
             e = x - xr
-            dV = per_run(e).bmm(M).reshape(-1, n)            # M symmetric: e M = (M e)^T
+            dV = small.matmul(per_run(e).unsqueeze(2), M).reshape(-1, n)  # e M = (M e)^T
             ue = -small.linear(dV, G)
             # d(M e)/dW_k = (T_k + T_k^T) e + M Sx_k
-            dVdW = (torch.einsum("kij,bj->bik", T_sym, e)
-                    + torch.einsum("rij,rsjk->rsik", M, per_run(Sx)).reshape(-1, n, l))
-            duedW = -torch.einsum("mi,bik->bmk", G, dVdW)
+            dVdW = ((T_sym * e[:, None, None, :]).sum(-1).mT                 # (B S, n, l)
+                    + small.matmul(M, per_run(Sx)).reshape(-1, n, l))
+            duedW = -small.matmul(G, dVdW)                                    # (B S, m, l)
             f, Jf = regressor(x), regressor.jacobian(x)      # (B S, p), (B S, p, n)
-            x_dot = (small.linear(x, A)
-                     + torch.einsum("rsp,rpn->rsn", per_run(f), C_hat).reshape(-1, n)
+            x_dot = (small.linear(x, A) + small.matmul(per_run(f), C_hat).reshape(-1, n)
                      + small.linear(u_s + ue, Bm))
             # d x'/dx = A + C_hat^T df/dx
-            Jx = A + torch.einsum("rpn,rspj->rsnj", C_hat, per_run(Jf)).reshape(-1, n, n)
-            S_dot = Jx.bmm(Sx) + torch.einsum("nm,bmk->bnk", Bm, duedW)
+            Jx = A + small.matmul(C_hat_T, per_run(Jf)).reshape(-1, n, n)
+            S_dot = small.matmul(Jx, Sx) + small.matmul(Bm, duedW)
             Qe, Rue = small.linear(e, Q), small.linear(ue, R)
             running = (Qe * e).sum(-1) + (Rue * ue).sum(-1)
-            d_running = 2 * (torch.einsum("bn,bnk->bk", Qe, Sx)
-                             + torch.einsum("bm,bmk->bk", Rue, duedW))
+            d_running = 2 * ((Qe.unsqueeze(-1) * Sx).sum(1) + (Rue.unsqueeze(-1) * duedW).sum(1))
             return x_dot, S_dot, running, d_running
 
         def step(carry, tables):
@@ -135,7 +137,7 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False):
 
 
 def stage_tables(table: torch.Tensor) -> torch.Tensor:
-    """``(2 K + 1, ...)`` values at every half step -> ``(K, 3, ...)``: each step's three stage times."""
+    """``(2 K + 1, ...)`` values at every half step -> ``(K, 3, ...)``, each step's stage times."""
     K = (table.shape[0] - 1) // 2
     return torch.stack([table[0:-1:2], table[1::2], table[2::2]], 1)[:K]
 
