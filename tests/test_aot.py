@@ -99,8 +99,13 @@ def test_a_packaged_chunk_matches_eager_and_loads_in_a_fresh_process_without_dyn
     args = chunk._args(chunk._layouts_of(carried, groups)[0], carried, groups)
     assert type(chunk._compiled).__name__ == "_CModel"
     loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1, -1)
-    for ours, torchs in zip(chunk._compiled(*args), loader.run([args[0], *args[1]])):
-        assert torch.equal(ours, torchs)
+    ours = chunk._compiled(*args)
+    for mine, torchs in zip(ours, loader.run([args[0], *args[1]])):
+        assert torch.equal(mine, torchs)
+    # each call's outputs are its own: a later call with other inputs leaves them as they were
+    kept = [t.clone() for t in ours]
+    chunk._compiled(args[0] * 0.5, args[1])
+    assert all(torch.equal(a, b) for a, b in zip(ours, kept))
     # a later process with the same loop loads it: the same numbers, and no trace
     env = {**os.environ, "TORCHADP_CACHE_DIR": str(package_cache), "OMP_NUM_THREADS": "1",
            "PYTHONPATH": str(ROOT)}

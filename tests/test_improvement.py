@@ -117,6 +117,13 @@ def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cach
     for autograd, packaged in zip(*proposals):
         torch.testing.assert_close(packaged, autograd, rtol=1e-9, atol=1e-12)
     assert (proposals[0][1] < proposals[0][2]).all()  # it lowered J
+    # a call's results stay its own after the next call (the library reuses its buffers)
+    _, _, _, _, tables, _ = _sensitivity_inputs(batch=2, count=8)
+    run = next(iter(improvement._fast[1].built.values()))
+    first = run(W, *tables)
+    kept = [t.clone() for t in first]
+    run(W + 0.3, *tables)
+    assert all(torch.equal(a, b) for a, b in zip(first, kept))
 
 
 def test_true_linear_model_gives_the_lqr_gain():

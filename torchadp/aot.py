@@ -233,7 +233,10 @@ def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=
 def load(path: Path, runners: int = 1):
     """``run(*inputs) -> tuple`` of the package at ``path``, without importing inductor.
 
-    ``runners``: how many threads may call it at once. The package's model
+    ``runners``: how many threads may call it at once. The outputs are the
+    caller's: a model library hands out the same output buffers at every
+    call, so they are copied (found when a BFGS kept an earlier call's
+    value: it had changed under it). The package's model
     library is called through its C interface by :mod:`ctypes`, which
     releases the GIL, so tiles of a batch run in parallel threads (torch's
     loader, ``AOTIModelPackageLoader``, holds the GIL while it runs); a
@@ -243,7 +246,7 @@ def load(path: Path, runners: int = 1):
     library = _library(path)
     if library is None:
         loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, runners, -1)
-        return lambda *inputs: tuple(loader.run(_flat(inputs)))
+        return lambda *inputs: tuple(t.clone() for t in loader.run(_flat(inputs)))
     return _CModel(library, runners)
 
 
@@ -308,5 +311,5 @@ class _CModel:
             self.handle, (ctypes.c_void_p * len(handles))(*handles),
             ctypes.c_size_t(len(handles)), outputs, ctypes.c_size_t(self.outputs), None, None),
             "run")
-        return tuple(torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs(
+        return tuple(t.clone() for t in torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs(
             [self.capsule(h, None, None) for h in outputs]))
