@@ -87,7 +87,7 @@ def _reference_on(reference, regressor, ts, B, n, dtype, device):
 _SIGNALS = ("state", "measurement", "control", "C_hat", "W_hat")
 
 
-#: the compiled chunk writes its solves out elementwise: for p, l up to this
+#: the compiled chunk writes its solves out elementwise: for p, l, m up to this
 COMPILE_MAX_FEATURES = 16
 #: with compile='auto', runs shorter than this stay eager (a compile, even from
 #: the disk cache, costs seconds; an eager step 0.5 to 0.7 ms)
@@ -221,11 +221,14 @@ class OnlineLoop:
         recording, logging, excitation watch and checkpoints between chunks.
         The fault guard's flags are computed inside the chunk; on a fault the
         chunk is replayed eagerly from its start, so the fault is reported at
-        its exact step (once a run is masked, the loop goes on eagerly). The
-        first chunk compiles (about 7 s on a small CPU the first time;
-        inductor's disk cache serves later processes). Needs
-        ``p``, ``l`` at most :data:`COMPILE_MAX_FEATURES` (the chunk's solves
-        are written out) and a constant input matrix ``B``. ``'auto'``: compiled for runs of at least
+        its exact step (once a run is masked, the loop goes on eagerly). On
+        CPU the first chunk of a new shape is exported and built into a
+        package stored for later processes (:mod:`torchadp.aot`; about 15 s
+        for the paper's example), which load it in milliseconds; elsewhere,
+        or with packages off, it is compiled by ``torch.compile`` in each
+        process. Needs ``p``, ``l``, ``m`` at most
+        :data:`COMPILE_MAX_FEATURES` (the chunk's solves are written out; an
+        input gain ``g(x)`` too). ``'auto'``: compiled for runs of at least
         :data:`COMPILE_MIN_STEPS` steps where that is possible, else eager.
     chunk_steps : int, optional
         Samples per compiled chunk; default: up to 1000, fewer for large

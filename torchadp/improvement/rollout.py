@@ -195,9 +195,9 @@ def bfgs(fun, x0: torch.Tensor, iterations: int, tol: float = 1e-8, step: float 
 
     ``fun(x (R, l), rows (R,)) -> (R,)`` is the objective of the runs
     ``rows`` (indices into ``x0``'s batch) at ``x``, differentiated by
-    autograd; or ``-> (f (R,), gradient (R, l))``, its gradient given. Each run keeps its own
-    inverse-Hessian estimate and step; one iteration is one evaluation of
-    ``fun`` and its gradient (autograd) at the trial points of the runs not
+    autograd; or ``-> (f (R,), gradient (R, l))``, its gradient given. Each
+    run keeps its own inverse-Hessian estimate and step; one iteration is one
+    evaluation of ``fun`` and its gradient at the trial points of the runs not
     yet converged (a converged run costs nothing more). A trial is taken where it is finite and lowers ``fun`` by
     Armijo's rule, else the run's step shrinks by 4. The first step of a run
     moves ``step (1 + |x|)`` along the gradient, unless ``H0 (B, l, l)`` gives
@@ -278,10 +278,13 @@ class ModelPolicyImprovement(PolicyImprovement):
 
     Minimises :math:`\hat J(W)`, the closed loop's cost on the *identified*
     plant ``x' = A x + B u + C_hat^T f(x)`` (``g(x)`` for ``B`` where the
-    plant has one), by :func:`closed_loop_cost` (RK4, autograd through it)
-    and a batched BFGS (:func:`bfgs`), warm-started from the current
-    ``W_hat``; :class:`PolicyImprovement` decides when, and takes a result
-    only where :math:`\hat J` is finite and lower.
+    plant has one), by :func:`closed_loop_cost` (RK4, autograd through it;
+    for a quadratic critic and a constant ``B``, with packages on, the same
+    cost and gradient by forward sensitivities in one packaged graph:
+    :mod:`~torchadp.improvement.sensitivity`) and a batched BFGS
+    (:func:`bfgs`), warm-started from the current ``W_hat``;
+    :class:`PolicyImprovement` decides when, and takes a result only where
+    :math:`\hat J` is finite and lower.
 
     **Which starts define "best".** :math:`\hat J` averages
     ``int_0^H (e^T Q e + ue^T R ue) dt / |e0|^2`` over ``count`` starts
