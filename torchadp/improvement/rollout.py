@@ -405,21 +405,14 @@ class ModelPolicyImprovement(PolicyImprovement):
                                                           self.decay)
         return self._fast[1]
 
-    def _packaged_cost(self, packaged, controller, W, t, reference, scale, runs, width):
-        """``(J, dJ/dW)`` of :meth:`objective` through ``packaged``, or None (no package).
-
-        The runs are padded to ``width`` (with copies of the last): one shape, one package.
-        """
-        count = len(runs)
-        pad = torch.arange(width, device=runs.device).clamp(max=count - 1)
-        W, runs, scale = W.detach()[pad], runs[pad], scale[pad]
+    def _stage_tables(self, controller, t, reference, scale, runs) -> tuple:
+        """``(C_hat, e0, xd, us)`` of ``runs`` as :mod:`.sensitivity` takes them (free of ``W``)."""
         ident = controller.identifier
         C_hat = ident.C_hat.detach()[runs]
         e0, t0 = self.starts(ident.n, t, scale)
         e0, xd, us, _, _ = rollout_tables(controller, C_hat, e0, t0, reference, self.horizon,
                                           self.dt, runs)
-        out = packaged(W, C_hat, e0, sensitivity.stage_tables(xd), sensitivity.stage_tables(us))
-        return None if out is None else (out[0][:count], out[2][:count])
+        return C_hat, e0, sensitivity.stage_tables(xd), sensitivity.stage_tables(us)
 
     def propose(self, controller, W, t, reference, scale, runs):
         """BFGS from ``W``, with each run's inverse-Hessian estimate of its last improvement.
@@ -438,14 +431,26 @@ class ModelPolicyImprovement(PolicyImprovement):
             cold = ~torch.isfinite(H0).flatten(1).all(-1)
             H0[cold] = self.H[known].mean(0)
         group = max(1, ROLLOUTS // self.count)
-        packaged = self._packaged(controller)
+        packaged, width = self._packaged(controller), min(group, len(runs))
+        # the W-free tables of each set of runs evaluated, kept while the runs fit one group
+        # (they are a third of an evaluation's cost)
+        memo = {}
 
         def fun(w, rows):
             if packaged is not None:
-                out = self._packaged_cost(packaged, controller, w, t, reference, scale[rows],
-                                          runs[rows], min(group, len(runs)))
+                # padded to one width (copies of the last run): one shape, one package
+                count = len(rows)
+                pad = torch.arange(width, device=rows.device).clamp(max=count - 1)
+                key = tuple(rows.tolist())
+                tables = memo.get(key)
+                if tables is None:
+                    tables = self._stage_tables(controller, t, reference, scale[rows][pad],
+                                                runs[rows][pad])
+                    if len(runs) <= group:
+                        memo[key] = tables
+                out = packaged(w.detach()[pad], *tables)
                 if out is not None:
-                    return out
+                    return out[0][:count], out[2][:count]
             return self.objective(controller, w, t, reference, scale[rows], runs[rows])
 
         W, J, J0, converged, H = bfgs(fun, W, self.iterations, self.tol, H0=H0, group=group)
