@@ -103,16 +103,14 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False):
             d_running = 2 * ((Qe.unsqueeze(-1) * Sx).sum(1) + (Rue.unsqueeze(-1) * duedW).sum(1))
             return x_dot, S_dot, running, d_running
 
-        def step(carry, tables):
-            x, Sx, c, dc = carry
-            xr, u_s = tables
+        def step(carry, tables):  # carry: the state, its sensitivities, the cost and its own
+            (x, Sx), (xr, u_s) = carry[:2], tables
             k1 = rate(x, Sx, xr[0], u_s[0])
             k2 = rate(x + (0.5 * dt) * k1[0], Sx + (0.5 * dt) * k1[1], xr[1], u_s[1])
             k3 = rate(x + (0.5 * dt) * k2[0], Sx + (0.5 * dt) * k2[1], xr[1], u_s[1])
             k4 = rate(x + dt * k3[0], Sx + dt * k3[1], xr[2], u_s[2])
-            new = tuple(v + (dt / 6) * (a + 2 * (b + c_) + d)
-                        for v, a, b, c_, d in zip(carry, k1, k2, k3, k4))
-            return new
+            return tuple(v + (dt / 6) * (a + 2 * (b + c) + d)
+                         for v, a, b, c, d in zip(carry, k1, k2, k3, k4))
 
         carry = (xd[0, 0] + e0, e0.new_zeros(Bn * S, n, l), e0.new_zeros(Bn * S),
                  e0.new_zeros(Bn * S, l))
