@@ -15,7 +15,6 @@ A figure, not a test: the numbers depend on the machine and its load.
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 
@@ -24,12 +23,9 @@ from experiments import na2014
 
 def run(scenario: str, batch: int, critic: str, T: float) -> tuple[float, float]:
     """``(loop wall, improvement_s)`` of a fresh loop of the experiment."""
-    cli = ["--scenario", scenario, "--batch", str(batch), "--T", str(T)]
-    settings = na2014.settings_from_args(na2014.build_parser().parse_args(cli))
-    loop = na2014.build({**settings, "critic": critic})
-    started = time.perf_counter()
-    tr = loop.run()
-    return time.perf_counter() - started, tr.extra.get("improvement_s", 0.0)
+    _, _, tr, wall = na2014.run_flags(["--scenario", scenario, "--batch", str(batch), "--T", str(T),
+                                    "--critic", critic])
+    return wall, tr.extra.get("improvement_s", 0.0)
 
 
 def main(argv=None) -> int:

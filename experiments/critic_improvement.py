@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import torch
@@ -95,11 +94,7 @@ def main(argv=None) -> int:
     for scenario, box in SETTINGS:
         cli = ["--scenario", scenario, "--batch", str(args.batch), "--T", str(args.T)]
         cli += [] if box is None else ["--x0-box", str(box)]
-        settings = experiment.settings_from_args(experiment.build_parser().parse_args(cli))
-        loop = experiment.build(settings, guard=ta.FaultGuard(on_fault="mask"))
-        started = time.perf_counter()
-        tr = loop.run()
-        wall = time.perf_counter() - started
+        settings, loop, tr, wall = experiment.run_flags(cli, guard=ta.FaultGuard(on_fault="mask"))
         row = {"scenario": scenario, "x0_box": box, "batch": args.batch, "wall_s": wall,
                "improvement_s": tr.extra.get("improvement_s", 0.0),
                "masked": sorted(tr.extra["masked"]),

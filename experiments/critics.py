@@ -78,11 +78,7 @@ def paper(batch: int) -> list[dict]:
                     continue  # probing is its own, clean, scenario
                 cli = ["--scenario", scenario, "--batch", str(batch), *flags]
                 cli += [] if box is None else ["--x0-box", str(box)]
-                settings = na2014.settings_from_args(na2014.build_parser().parse_args(cli))
-                loop = na2014.build(settings, guard=ta.FaultGuard(on_fault="mask"))
-                started = time.perf_counter()
-                tr = loop.run()
-                wall = time.perf_counter() - started
+                settings, _, tr, wall = na2014.run_flags(cli, guard=ta.FaultGuard(on_fault="mask"))
                 judged = na2014.critic_cost(tr.W_hat[-1])
                 rows.append({"way": way, "x0": "0" if box is None else f"box {box}",
                              "scenario": settings["scenario"],

@@ -58,6 +58,7 @@ import argparse
 import json
 import math
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -327,6 +328,18 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
     return ta.OnlineLoop(model.dynamics, controller, id_law, critic_law, initial_states(s, like),
                          s["T"], s["dt"],
                          model.reference, **loop_options)
+
+
+def run_flags(flags, **options) -> tuple[dict, ta.OnlineLoop, ta.Trajectory, float]:
+    """``(settings, loop, trajectory, wall_s)``: a fresh loop of the command-line ``flags``, run.
+
+    For the studies that compare settings; ``options`` as for :func:`build`.
+    """
+    settings = settings_from_args(build_parser().parse_args(list(flags)))
+    loop = build(settings, **options)
+    started = time.perf_counter()
+    tr = loop.run()
+    return settings, loop, tr, time.perf_counter() - started
 
 
 def _bound(entries, unbounded):

@@ -343,7 +343,9 @@ class CompiledChunk:
             with ThreadPoolExecutor(self.tiles - 1) as pool:
                 rest = pool.map(run, parts[1:])
                 done = [first or self._run(layouts, *parts[0]), *rest]
-        flat_state, records = (torch.cat([d[i] for d in done], dim=-1) for i in (0, 1))
+        # one tile's outputs are the caller's already (a package's are copied: torchadp.aot.load)
+        flat_state, records = done[0][:2] if len(done) == 1 else (
+            torch.cat([d[i] for d in done], dim=-1) for i in (0, 1))
         new = layouts[0].unpack(flat_state)
         return {k: v for k, v in new.items() if k not in FLAGS}, layouts[2].unpack(records)
 
