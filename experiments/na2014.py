@@ -67,6 +67,7 @@ import torch
 import torchadp as ta
 from models import na2014 as model
 from torchadp import metrics
+from torchadp.charts import LOG10_FLOOR
 from torchadp.improvement import ModelPolicyImprovement
 
 from ._cli import Parser as _Parser, number_or_none, remove_new as _remove_new
@@ -626,7 +627,7 @@ def main(argv=None) -> int:
         before = set(out.rglob("*")) if out.exists() else None
         out.mkdir(parents=True, exist_ok=True)
         checkpoint = out / "checkpoint.pt"
-        logger = ta.TensorBoardLogger(out / "tb",
+        logger = ta.TensorBoardLogger(out / "tb", run="estimates",
                                       purge_step=None if state is None else state["step"] + 1)
         try:
             loop = build(settings, logger, checkpoint,
@@ -655,8 +656,9 @@ def main(argv=None) -> int:
             prefix = "run0/" if settings["batch"] > 1 else ""
             for step, J, r in zip(cost["step"], cost["J"], cost["regret"]):
                 if J is not None:  # not admissible: no point
-                    logger.log_metrics({f"{prefix}critic/J_W_hat": J,
-                                        f"{prefix}critic/regret": r}, step=step)
+                    logger.log_metrics({f"{prefix}critic/J_W_hat": J, f"{prefix}critic/regret": r,
+                                        f"{prefix}truth/log10_critic_regret":
+                                        math.log10(abs(r)) if r else LOG10_FLOOR}, step=step)
         finally:
             logger.finalize()
     except ValueError as err:

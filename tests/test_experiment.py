@@ -24,7 +24,8 @@ def test_summary_holds_every_figure_of_merit(tmp_path):
     assert summary["steps"] == 1000
     assert summary["settings"]["gamma1"] == 350.0 and summary["settings"]["noise"] == 0.0
     assert len(summary["C_hat"]) == 3 and len(summary["C_hat"][0]) == 2
-    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+    for run in ("estimates", "truth"):  # named runs in TensorBoard
+        assert list((tmp_path / "tb" / run).glob("events.out.tfevents.*"))
 
 
 def test_batch_gives_lists_per_run(tmp_path):

@@ -225,3 +225,31 @@ def test_progress_bar_counts_every_step(capsys, monkeypatch):
     with pytest.raises(ValueError, match="progress"):
         ta.OnlineLoop(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 0.5, 1e-3,
                       na2014.reference, progress="yes", carry_over=True)
+
+
+def test_the_truth_free_convergence_charts_read_the_laws_own_numbers():
+    controller, id_law, critic_law = paper_setup()
+    logger = ta.MemoryLogger()
+    C = torch.tensor(na2014.C_TRUE)
+    ta.simulate(na2014.dynamics, controller, id_law, critic_law, [[0.5, -0.3]], 0.5, 1e-3,
+                na2014.reference, logger=logger, log_every=50, truth={"C": C})
+    last = {tag: points[-1] for tag, points in logger.history.items()}
+    step = last["convergence/log10_identifier_error_bound"][0]
+    assert step == 500
+    assert last["convergence/log10_identifier_error_bound"][1] == pytest.approx(
+        math.log10(id_law.error_bound().item()), abs=1e-9)  # Remark 3's bound, as the law has it
+    C_hat = controller.identifier.C_hat.detach()[0]
+    sample = id_law.state[id_law.estimate]["sample"][0]
+    phi, y = sample[:3], sample[3:]
+    residual = (y - phi @ C_hat).norm() / (y.norm() + phi.norm() * C_hat.norm())
+    assert last["convergence/log10_identifier_residual"][1] == pytest.approx(
+        math.log10(residual), abs=1e-9)
+    assert last["truth/log10_relative_error_C"][1] == pytest.approx(
+        math.log10((C_hat - C).norm() / C.norm()), abs=1e-9)
+    hjb = [v for _, v in logger.history["convergence/log10_critic_hjb_residual"]]
+    mean = [v for _, v in logger.history["convergence/log10_critic_hjb_residual_mean"]]
+    window = [10 ** v for v in hjb[-20:]]  # 1 s of samples logged every 50 ms: all 11 of them
+    assert mean[-1] == pytest.approx(math.log10(sum(window) / len(window)), abs=1e-9)
+    assert all(-30 <= v <= 0 for v in hjb)  # relative residuals: at most 1
+    charts = logger.charts["convergence without a truth, log10 (falls and stays low: converged)"]
+    assert set(charts) <= set(logger.history)

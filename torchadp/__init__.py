@@ -14,6 +14,7 @@ from .guard import Divergence, ExcitationWarning, ExcitationWatch, FaultGuard
 from .loggers import Logger, MemoryLogger, NullLogger, TensorBoardLogger
 from .off_trajectory import OffTrajectorySamples
 from .loop import OnlineLoop, Trajectory, simulate
+from .sampled import Report, SampledController
 from .optim import (AdaptiveLaw, NormalisedGradient, ObserverGradient, ParameterEstimationError,
                     RecursiveLeastSquares)
 from .signals import HeldUniformNoise, SumOfSinusoids, VamvoudakisLewisProbe
@@ -25,6 +26,6 @@ __all__ = [
     "TensorBoardLogger", "Trajectory", "rk4_step", "simulate", "OnlineLoop", "FaultGuard",
     "ExcitationWatch", "ExcitationWarning", "Divergence", "save_atomic", "AdaptiveLaw",
     "ParameterEstimationError", "NormalisedGradient", "RecursiveLeastSquares", "ObserverGradient",
-    "OffTrajectorySamples", "HeldUniformNoise", "SumOfSinusoids", "VamvoudakisLewisProbe", "ControlSample", "TrackingController", "OnlineStep", "positive_float",
+    "OffTrajectorySamples", "SampledController", "Report", "HeldUniformNoise", "SumOfSinusoids", "VamvoudakisLewisProbe", "ControlSample", "TrackingController", "OnlineStep", "positive_float",
 ]
 __version__ = "0.1.0"

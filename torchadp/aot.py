@@ -288,6 +288,10 @@ class _CModel:
         self._check(self.lib.AOTInductorModelContainerGetNumOutputs(self.handle,
                                                                     ctypes.byref(count)), "ask")
         self.outputs = count.value
+        run = self.lib.AOTInductorModelContainerRun
+        run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p,
+                        ctypes.c_size_t, ctypes.c_void_p, ctypes.c_void_p]
+        self._run, self._arrays = run, {}  # the ctypes array types by length, made once
         api = ctypes.pythonapi
         self.pointer, self.capsule = api.PyCapsule_GetPointer, api.PyCapsule_New
         self.pointer.restype, self.pointer.argtypes = ctypes.c_void_p, [ctypes.py_object,
@@ -301,15 +305,20 @@ class _CModel:
         if code != 0:
             raise RuntimeError(f"AOTInductor model library: {what} failed (error {code})")
 
+    def _array(self, length):
+        if length not in self._arrays:
+            self._arrays[length] = self.ctypes.c_void_p * length
+        return self._arrays[length]
+
     def __call__(self, *inputs):
-        ctypes = self.ctypes
-        handles = [self.pointer(c, None) for c in
+        pointer, capsule = self.pointer, self.capsule
+        handles = [pointer(c, None) for c in
                    torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(_flat(inputs))]
-        outputs = (ctypes.c_void_p * self.outputs)()
+        outputs = self._array(self.outputs)()
         # the run takes the input handles and gives the caller the output handles
-        self._check(self.lib.AOTInductorModelContainerRun(
-            self.handle, (ctypes.c_void_p * len(handles))(*handles),
-            ctypes.c_size_t(len(handles)), outputs, ctypes.c_size_t(self.outputs), None, None),
-            "run")
+        code = self._run(self.handle, self._array(len(handles))(*handles), len(handles),
+                         outputs, self.outputs, None, None)
+        if code:
+            self._check(code, "run")
         return tuple(t.clone() for t in torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs(
-            [self.capsule(h, None, None) for h in outputs]))
+            [capsule(h, None, None) for h in outputs]))

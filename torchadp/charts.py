@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import collections
 import math
 
+#: the critic's HJB residual is also drawn as its mean over this many seconds
+WINDOW_S = 1.0
 #: log10 of a zero lambda_min is drawn at this floor (TensorBoard has no -inf)
 LOG10_FLOOR = -30.0
 
@@ -36,6 +39,36 @@ def _metrics(b, prefix, x, xd, u, C_hat, W_hat, ex1, ex2):
     return out
 
 
+def _relative_log10(estimate, truth) -> float:
+    """``log10(||estimate - truth|| / ||truth||)`` (the floor where they are equal)."""
+    size = float(truth.norm())
+    return _log10(float((estimate - truth.to(estimate)).norm()) / (size if size > 0 else 1.0))
+
+
+def _convergence(b, prefix, diagnostics, r, lam1, C_hat, W_hat, truth, window) -> dict:
+    """The truth-free convergence tags of run ``b`` at row ``r``, and the truth's where given.
+
+    ``window``: the run's recent critic residuals (a deque), for their mean.
+    """
+    out, tag = {}, f"{prefix}convergence/log10_"
+    if "identifier_M" in diagnostics:
+        M, lam = float(diagnostics["identifier_M"][r, b]), float(lam1[b])
+        if lam > 0:
+            out[tag + "identifier_error_bound"] = _log10(M / lam)
+    if "identifier_residual" in diagnostics:
+        out[tag + "identifier_residual"] = _log10(float(diagnostics["identifier_residual"][r, b]))
+    if "critic_residual" in diagnostics:
+        value = float(diagnostics["critic_residual"][r, b])
+        window.append(value)
+        out[tag + "critic_hjb_residual"] = _log10(value)
+        out[tag + "critic_hjb_residual_mean"] = _log10(sum(window) / len(window))
+    for key, estimate in (("C", C_hat), ("W", W_hat)):
+        if key in truth:
+            out[f"{prefix}truth/log10_relative_error_{key}"] = _relative_log10(estimate[b],
+                                                                              truth[key])
+    return out
+
+
 def _truth_metrics(prefix, truth, names=("C_true", "W_true")):
     """The true values, logged at every logged step: a flat line beside each estimate.
 
@@ -60,6 +93,95 @@ def _charts(prefix, p, n, l, truth):
         charts[f"{prefix}critic W[{i}] (W_true: the truth)"] = tags
     for i in range(n):
         charts[f"{prefix}tracking x{i}"] = [f"{prefix}signals/x{i}", f"{prefix}signals/xd{i}"]
+    tag = f"{prefix}convergence/log10_"
+    charts[f"{prefix}convergence without a truth, log10 (falls and stays low: converged)"] = [
+        tag + "identifier_error_bound", tag + "identifier_residual",
+        tag + "critic_hjb_residual", tag + "critic_hjb_residual_mean"]
+    if truth:
+        charts[f"{prefix}truth, log10 relative errors and regret"] = [
+            f"{prefix}truth/log10_relative_error_{key}" for key in ("C", "W") if key in truth] + [
+            f"{prefix}truth/log10_critic_regret"]
     charts[f"{prefix}excitation, log10 lambda_min (-30: zero)"] = [
         f"{prefix}excitation/log10_lambda_min_P1", f"{prefix}excitation/log10_lambda_min_P2"]
     return charts
+
+
+class RunLog:
+    """The logging role of a loop: which runs go to the logger, under which tags, and when.
+
+    Parameters
+    ----------
+    logger : Logger
+    log_runs : iterable of int
+        The runs logged (those past the batch are left out); tags carry a
+        ``run<b>/`` prefix when the batch has more than one run.
+    batch_size : int
+    truth : dict
+        ``{'C': (p, n), 'W': (l,)}`` true values (either may be absent).
+    every : int
+        Samples between logged samples.
+    dt : float
+
+    Besides the signals, the estimates and the excitation, each logged run
+    gets the charts that tell without a truth whether learning has converged
+    (``convergence/``, log10): the identifier's online error bound
+    ``||M1||_F / lambda_min(P1)`` (Remark 3), the relative residual of its
+    filtered regression (11), the critic's relative HJB residual (33) and its
+    mean over the last :data:`WINDOW_S` seconds; and where a truth is given
+    the log10 relative errors of ``C_hat`` and ``W_hat`` (``truth/``).
+    """
+
+    def __init__(self, logger, log_runs, batch_size: int, truth: dict, every: int, dt: float):
+        from .loggers import NullLogger
+
+        self.logger, self.every, self.dt, self.truth = logger, every, dt, truth
+        self.runs = [b for b in log_runs if b < batch_size]
+        self.prefixes = {b: (f"run{b}/" if batch_size > 1 else "") for b in self.runs}
+        self.active = bool(self.runs) and not isinstance(logger, NullLogger)
+        # the critic residuals of the last WINDOW_S seconds of logged samples, per run
+        self.windows = {b: collections.deque(maxlen=max(1, round(WINDOW_S / (every * dt))))
+                        for b in self.runs}
+        # the truths' tags do not change: formed once, logged at every logged step (as their
+        # own tags here, and under the estimates' tags for the logger's run beside this one)
+        self.truth_tags, self.truth_beside = {}, {}
+        for b in self.runs:
+            self.truth_tags.update(_truth_metrics(self.prefixes[b], truth))
+            self.truth_beside.update(_truth_metrics(self.prefixes[b], truth, ("C_hat", "W_hat")))
+
+    def start(self, p: int, n: int, l: int) -> None:
+        """Ask the logger for the charts of the logged runs."""
+        for b in self.runs:
+            self.logger.group(_charts(self.prefixes[b], p, n, l, self.truth))
+
+    def due(self, i: int) -> bool:
+        return self.active and i % self.every == 0
+
+    def log(self, steps, x, xd, u, C_hat, W_hat, lam, diagnostics) -> None:
+        """Log the due samples of ``steps`` (signals along the first dimension; ``xd`` the run's table).
+
+        ``diagnostics``: :meth:`OnlineStep.diagnostics <torchadp.OnlineStep.diagnostics>` at
+        those samples, ``(R, B)`` each.
+        """
+        for r, i in enumerate(steps):
+            if not self.due(i):
+                continue
+            metrics = dict(self.truth_tags)
+            for b in self.runs:
+                metrics.update(_metrics(b, self.prefixes[b], x[r], xd[i], u[r], C_hat[r],
+                                        W_hat[r], lam["P1"][r], lam["P2"][r]))
+                metrics.update(_convergence(b, self.prefixes[b], diagnostics, r, lam["P1"][r],
+                                            C_hat[r], W_hat[r], self.truth, self.windows[b]))
+            metrics["time_s"] = i * self.dt  # the step axis in seconds
+            self.logger.log_metrics(metrics, step=i)
+            if self.truth_beside:  # drawn in its own colour in the estimates' charts
+                self.logger.beside("truth").log_metrics(self.truth_beside, step=i)
+
+    def improvement(self, i: int, last: dict, taken) -> None:
+        """Log the policy improvement's record ``last`` after sample ``i``."""
+        metrics = {}
+        for b in self.runs:
+            J = last["J_new"][b] if last["taken"][b] else last["J_old"][b]
+            if last["ready"][b] and math.isfinite(J):
+                metrics[f"{self.prefixes[b]}critic/J_hat"] = J
+            metrics[f"{self.prefixes[b]}critic/improved"] = float(taken[b])
+        self.logger.log_metrics(metrics, step=i)

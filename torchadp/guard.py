@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import torch
+
 from . import _validation as check
+
+#: the signals the guard checks, in the order of their bounds
+SIGNALS = ("state", "measurement", "control", "C_hat", "W_hat")
 
 
 @dataclass(frozen=True)
@@ -37,6 +43,12 @@ class FaultGuard:
         if self.on_fault not in ("raise", "mask"):
             raise ValueError(f"on_fault must be 'raise' or 'mask', got {self.on_fault!r}")
 
+    def bounds(self, widths: dict, like: torch.Tensor) -> torch.Tensor:
+        """One bound per entry of the signals ``widths`` (``{name: entries}``, in order)."""
+        return torch.tensor([self.weight_bound if name in ("C_hat", "W_hat")
+                             else self.state_bound for name, width in widths.items()
+                             for _ in range(width)], dtype=like.dtype, device=like.device)
+
 
 @dataclass(frozen=True)
 class ExcitationWatch:
@@ -65,6 +77,106 @@ class ExcitationWatch:
         check.positive_float("window", self.window)
         if not isinstance(self.relative, bool):
             raise ValueError(f"relative must be True or False, got {self.relative!r}")
+
+
+
+def find_faults(parts: dict, bounds: torch.Tensor, among: torch.Tensor, step: int,
+                t: float) -> dict:
+    """``{run: (signal, description)}`` of the runs ``among`` with an entry out of ``bounds``.
+
+    ``parts``: ``{signal: (B, ...)}`` in the order of ``bounds``' entries; a
+    run's first bad entry names its signal (NaN counts as bad).
+    """
+    B = among.shape[0]
+    z = torch.cat([s.reshape(B, -1) for s in parts.values()], dim=1)
+    bad_entries = ~(z.abs() <= bounds)
+    bad = bad_entries.any(dim=1) & among
+    if not bool(bad.any()):
+        return {}
+    edges = torch.tensor([s[0].numel() for s in parts.values()]).cumsum(0).tolist()
+    faults = {}
+    for b in torch.nonzero(bad).flatten().tolist():
+        col = bad_entries[b].nonzero().flatten()[0].item()
+        signal = next(name for name, edge in zip(parts, edges) if col < edge)
+        value = z[b, col].item()
+        kind = "non-finite" if not math.isfinite(value) else "out-of-bound"
+        faults[b] = (signal, f"{kind} {signal} ({value:.6g}) at t = {t:.6g} s, step {step}, "
+                             f"run {b}")
+    return faults
+
+
+class ExcitationMonitor:
+    """An :class:`ExcitationWatch` kept over a run: how long each run's ``P`` has been low.
+
+    :meth:`update` takes the excitation of some samples and returns the
+    reports due (one per episode, run and matrix); the caller warns, logs or
+    keeps them. Its state (:meth:`state_dict`) goes into checkpoints.
+    """
+
+    def __init__(self, watch: ExcitationWatch, batch_size: int, like: torch.Tensor):
+        self.watch = watch
+        self.low_since = {"P1": [None] * batch_size, "P2": [None] * batch_size}
+        self.reported = {"P1": [False] * batch_size, "P2": [False] * batch_size}
+        self.peak = {"P1": like.new_zeros(batch_size), "P2": like.new_zeros(batch_size)}
+
+    def update(self, steps, dt: float, ranges: dict, learning=None) -> list:
+        """``[(name, step, runs, text)]``: the loss-of-excitation reports due at ``steps``.
+
+        ``ranges[name]``: ``(lambda_min, lambda_max)`` of ``P1`` or ``P2`` at
+        the samples ``steps``, each ``(R, B)``, or None without that law;
+        ``learning``: the gate's mask ``(R, B)`` (a gated critic learns nothing).
+        """
+        reports, watch = [], self.watch
+        for name, law_range in ranges.items():
+            if law_range is None:
+                continue
+            lam, top = law_range
+            since, reported = self.low_since[name], self.reported[name]
+            if watch.relative:
+                peak = torch.cummax(torch.cat([self.peak[name][None], top]), 0)[0]
+                self.peak[name] = peak[-1]
+                peak = peak[1:]
+                lam = torch.where(peak > 0, lam / peak.clamp(min=torch.finfo(peak.dtype).tiny),
+                                  torch.zeros_like(lam))
+            low = lam < watch.threshold
+            if name == "P2" and learning is not None:
+                low = low & learning
+            if not any(v is not None for v in since) and not bool(low.any()):
+                continue  # the common case: nothing low, nothing pending
+            for i, row in zip(steps, low.tolist()):
+                t, newly = i * dt, []
+                for b, is_low in enumerate(row):
+                    if not is_low:
+                        since[b], reported[b] = None, False
+                        continue
+                    since[b] = t if since[b] is None else since[b]
+                    if not reported[b] and t - since[b] >= watch.window:
+                        reported[b] = True
+                        newly.append(b)
+                if newly:
+                    reports.append((name, i, newly, self._text(name, i * dt, newly)))
+        return reports
+
+    def _text(self, name, t, newly) -> str:
+        who, what = (("identifier", "C_hat") if name == "P1" else ("critic", "W_hat"))
+        watch = self.watch
+        measure = (f"lambda_min({name}) / (its largest lambda_max so far)"
+                   if watch.relative else f"lambda_min({name})")
+        runs = (str(newly) if len(newly) <= 8
+                else f"{newly[:8]}".rstrip("]") + f", ...] ({len(newly)} runs)")
+        return (f"loss of excitation: {measure} of the {who} below {watch.threshold:g} for "
+                f"{watch.window:g} s or more at t = {t:.3f} s, runs {runs}. The law no longer "
+                f"corrects {what} along its least excited direction: if {what} had converged "
+                f"it stays there and this can be ignored; if not, add excitation (probing, a "
+                f"richer reference)")
+
+    def state_dict(self) -> dict:
+        return {"low_since": self.low_since, "reported": self.reported,
+                "excitation_peak": self.peak}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.low_since, self.reported = state["low_since"], state["reported"]
+        self.peak = dict(state["excitation_peak"])
 
 
 class ExcitationWarning(UserWarning):

@@ -107,14 +107,24 @@ class TensorBoardLogger(Logger):
         When resuming a run from a checkpoint taken at step ``s``, pass
         ``s + 1``: events at that step and later, written before the
         interruption, are hidden, so the curves continue without duplicates.
+    run : str, optional
+        This run's name: its events go to ``log_dir/run`` and those of a run
+        :meth:`beside` it to ``log_dir/<name>``, so TensorBoard lists both by
+        name (e.g. ``estimates`` and ``truth``). By default they go to
+        ``log_dir`` itself, which TensorBoard lists as ``.``.
     """
 
-    def __init__(self, log_dir: str, purge_step: int | None = None):
+    def __init__(self, log_dir: str, purge_step: int | None = None, run: str | None = None):
+        from pathlib import Path
+
         from torch.utils.tensorboard import SummaryWriter
 
+        if run is not None and (not isinstance(run, str) or not run or "/" in run):
+            raise ValueError(f"run must be a non-empty name without '/', got {run!r}")
+        own = Path(log_dir) if run is None else Path(log_dir) / run
         if purge_step is not None:
-            _wait_for_a_later_second(log_dir)
-        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step)
+            _wait_for_a_later_second(own)
+        self.writer = SummaryWriter(log_dir=str(own), purge_step=purge_step)
         self.log_dir, self.purge_step, self.besides = log_dir, purge_step, {}
 
     def log_metrics(self, metrics, step):

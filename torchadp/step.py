@@ -27,6 +27,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
+from . import _small as small
 from . import aot
 from ._inductor import OPTION, stack_allocation_options
 from .optim.base import regression_sample
@@ -40,6 +41,17 @@ def rk4_step(dynamics, x, u, dt):
     k4 = dynamics(torch.add(x, k3, alpha=dt), u)
     return (torch.add(x, k1, alpha=dt / 6).add_(k2, alpha=dt / 3).add_(k3, alpha=dt / 3)
             .add_(k4, alpha=dt / 6))
+
+
+def out_of_bounds(signals, bounds):
+    """``(B,)``: whether any entry of the ``(B, ...)`` signals is non-finite or above its bound.
+
+    ``bounds`` holds one bound per entry of the signals flattened per run and
+    put side by side.
+    """
+    B = signals[0].shape[0]
+    z = torch.cat([s.reshape(B, -1) for s in signals], dim=1)
+    return ~(z.abs() <= bounds).all(dim=1)  # NaN compares False: counted as bad
 
 
 class OnlineStep:
@@ -81,18 +93,31 @@ class OnlineStep:
                                                                                       unrolled)
 
     def __call__(self, state: dict, ref, feedforward, noise=None, probe=None):
-        """``(state, out)`` one sample later.
+        """``(state, out)`` one sample later: the plant moves, then the controller samples it.
 
         ``ref`` and ``feedforward`` are ``(xd, xd', f(xd))`` at the new sample
         and at the middle of the coming hold interval; ``noise (B, n)`` and
         ``probe (B, m)`` may be None. ``out`` holds the measurement ``xm``, the
         gate's ``learning`` mask (or None) and the fault flags ``bad`` (or None).
         """
+        x = rk4_step(self.plant, state["x"], state["u"], self.dt)
+        xm = x if noise is None else x + noise
+        new, out = self.sample(state, xm, ref, feedforward, probe)
+        new["x"] = x
+        out["bad"] = None if self.bounds is None else out_of_bounds(
+            (x, xm, new["u"], new["C_hat"], new["W_hat"]), self.bounds)
+        return new, out
+
+    def sample(self, state: dict, xm, ref, feedforward, probe=None):
+        """``(state, out)``: the controller's part of the sample, at the measurement ``xm``.
+
+        What a sampled-data controller does at each sample (:class:`~torchadp.SampledController`):
+        the filters, the identifier law, the critic law and the control to hold.
+        ``state`` needs no plant state ``x``; ``out`` holds ``xm`` and ``learning``.
+        """
         ctrl, dt = self.controller, self.dt
         ident = ctrl.identifier
         new = dict(state)
-        x = rk4_step(self.plant, state["x"], state["u"], dt)
-        xm = x if noise is None else x + noise
         filters = ident.filter_step(tuple(state[f"identifier.{k}"] for k in ident.STATE), xm,
                                     state["u"], dt)
         new.update({f"identifier.{k}": v for k, v in zip(ident.STATE, filters)})
@@ -140,17 +165,45 @@ class OnlineStep:
                 law_state = self.critic_law.restart_state(law_state, ~learning)
             new.update({f"critic_law.{k}": v for k, v in law_state.items()})
         u = cs.u if probe is None else cs.u + probe
-        new.update(x=x, u=u, C_hat=C_hat, W_hat=W_hat)
-        bad = None
-        if self.bounds is not None:
-            B = x.shape[0]
-            z = torch.cat([s.reshape(B, -1) for s in (x, xm, u, C_hat, W_hat)], dim=1)
-            bad = ~(z.abs() <= self.bounds).all(dim=1)  # NaN compares False: counted as bad
-        return new, {"xm": xm, "learning": learning, "bad": bad}
+        new.update(u=u, C_hat=C_hat, W_hat=W_hat)
+        return new, {"xm": xm, "learning": learning}
 
     def law_state(self, state: dict, name: str) -> dict:
         """The state of the law ``name`` (``'identifier_law'``, ``'critic_law'``) in ``state``."""
         return {k: state[f"{name}.{k}"] for k in getattr(self, name).STATE}
+
+    def diagnostics(self, state: dict) -> dict:
+        """What tells without a truth whether learning converges, ``(B,)`` each, for the laws there are.
+
+        ``identifier_M``: ``||P1 C_hat - Q1||_F`` (a parameter-estimation-error
+        identifier law; over ``lambda_min(P1)`` it is the error bound of Remark 3).
+        ``identifier_residual``, ``critic_residual``: the relative residual of
+        each law's latest sample ``[phi; y]``, ``|y - theta^T phi| / (|y| +
+        |phi| |theta|)``, between 0 (the estimate explains the sample) and 1:
+        of the filtered regression (11) for the identifier, of the HJB
+        relation (33) for the critic.
+        """
+        out = {}
+        for key, name, estimate in (("identifier", "identifier_law", "C_hat"),
+                                    ("critic", "critic_law", "W_hat")):
+            law = getattr(self, name)
+            if law is None:
+                continue
+            theta = state[estimate]
+            theta = theta.unsqueeze(-1) if theta.ndim == 2 else theta  # (B, p, q)
+            p, q = theta.shape[1:]
+            if f"{name}.sample" not in state or law.target_width() != q:
+                continue  # before a sample; or a law whose sample is not [phi; y] (an observer)
+            sample = state[f"{name}.sample"]
+            phi, y = sample[:, :p], sample[:, p:]
+            r = y - small.matmul(phi.unsqueeze(1), theta).squeeze(1)
+            scale = y.norm(dim=1) + phi.norm(dim=1) * theta.flatten(1).norm(dim=1)
+            out[f"{key}_residual"] = r.norm(dim=1) / scale.clamp(min=torch.finfo(y.dtype).tiny)
+            if key == "identifier" and f"{name}.PQ" in state and hasattr(law, "error_bound"):
+                PQ = state[f"{name}.PQ"]
+                out["identifier_M"] = (small.matmul(PQ[..., :p], theta) - PQ[..., p:]).flatten(
+                    1).norm(dim=1)
+        return out
 
     def excitation_matrices(self, state: dict) -> dict:
         """``{'P1': ..., 'P2': ...}``: each law's :meth:`~torchadp.optim.AdaptiveLaw.excitation_matrix`.
@@ -263,6 +316,7 @@ def _record(step: OnlineStep, state: dict) -> dict:
     """What a chunk records of a sample: the state's signals, the laws' excitation, the flags."""
     record = {k: state[k] for k in ("x", "u", "C_hat", "W_hat")}
     record.update(step.excitation_matrices(state))
+    record.update(step.diagnostics(state))
     record.update({k: state[k] for k in FLAGS if k in state})
     return record
 

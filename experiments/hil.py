@@ -1,0 +1,227 @@
+"""Hardware in the loop: the paper's plant in another process, in real time, the controller over a socket.
+
+``python -m experiments.hil [--T 60] [--eager] [experiment flags]``
+
+The plant (42) runs in a separate process (numpy only, no torch) that keeps
+real time: at every sample ``t_i = i dt`` of its own clock it sends the
+measured state over a UDP socket on 127.0.0.1 and waits for the control;
+the control is applied from the moment it arrives (before it, the previous
+one is held, as on a rig), and one that has not arrived by the next sample
+is a deadline miss (the previous control is held over the whole interval).
+This process runs :class:`torchadp.SampledController`, built from the
+experiment's modules and laws (``python -m experiments.na2014``'s flags;
+the critic law, since a policy improvement is not a per-sample step).
+
+Printed at the end: deadline misses, the controller's latency distribution
+(receive to send, this process) and the round trip (the plant's), and the
+tracking and identifier figures beside those of the simulated run of the
+same settings (:class:`torchadp.OnlineLoop`, the same horizon).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+#: the plant's messages: sample index, time, state (2); the controller's: index, control
+MEASUREMENT = struct.Struct("<qd2d")
+CONTROL = struct.Struct("<qd")
+#: the plant sleeps until this long before a sample, then spins (sleep is coarse)
+SPIN_S = 300e-6
+
+
+def plant_rhs(x, u):
+    """The paper's plant (42) in numpy: ``x = (x1, x2)``, ``u`` a float."""
+    c = np.cos(2 * x[0])
+    return np.array([x[1] - x[0],
+                     -0.5 * x[0] + 0.5 * x[1] * ((c + 2) ** 2 - 1) + c + 2 * u])
+
+
+def rk4(x, u, h):
+    k1 = plant_rhs(x, u)
+    k2 = plant_rhs(x + 0.5 * h * k1, u)
+    k3 = plant_rhs(x + 0.5 * h * k2, u)
+    k4 = plant_rhs(x + h * k3, u)
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def run_plant(port: int, samples: int, dt: float, x0, out: str) -> None:
+    """The plant's process: real time, one measurement a sample, the control applied on arrival."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.connect(("127.0.0.1", port))
+    x, u = np.array(x0, dtype=np.float64), 0.0
+    xs = np.empty((samples + 1, 2))
+    round_trip = np.full(samples + 1, np.nan)
+    misses = []
+    # the clock starts once the controller has answered the first sample (it may build its graph)
+    sock.sendto(MEASUREMENT.pack(0, 0.0, *x), ("127.0.0.1", port))
+    sock.settimeout(600.0)
+    u = CONTROL.unpack(sock.recv(64))[1]
+    xs[0] = x
+    start = time.perf_counter()
+    for i in range(samples):
+        # the control of sample i, held until its successor arrives
+        next_at = start + (i + 1) * dt
+        x = rk4(x, u, dt) if i == 0 else x
+        now = time.perf_counter()
+        if now < next_at - SPIN_S:
+            time.sleep(next_at - SPIN_S - now)
+        while time.perf_counter() < next_at:
+            pass
+        xs[i + 1] = x
+        sent = time.perf_counter()
+        sock.sendto(MEASUREMENT.pack(i + 1, (i + 1) * dt, *x), ("127.0.0.1", port))
+        deadline = next_at + dt
+        got = None
+        while got is None:
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                break
+            sock.settimeout(left)
+            try:
+                index, value = CONTROL.unpack(sock.recv(64))
+            except socket.timeout:
+                break
+            if index == i + 1:
+                got = value
+        arrived = time.perf_counter()
+        if got is None:
+            misses.append(i + 1)
+            x = rk4(x, u, dt)  # the previous control over the whole interval
+            continue
+        round_trip[i + 1] = arrived - sent
+        # before the control arrived the previous one was held; then the new one to the sample
+        early = min(max(arrived - next_at, 0.0), dt)
+        x = rk4(x, u, early) if early > 0 else x
+        u = got
+        x = rk4(x, u, dt - early)
+    sock.sendto(MEASUREMENT.pack(-1, 0.0, 0.0, 0.0), ("127.0.0.1", port))
+    np.savez(out, x=xs, round_trip=round_trip, misses=np.array(misses, dtype=np.int64))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.hil",
+                                description=__doc__.splitlines()[0])
+    p.add_argument("--T", type=float, default=60.0, help="real seconds to run")
+    p.add_argument("--eager", action="store_true", help="the eager sample, not the compiled one")
+    p.add_argument("--json", type=Path, help="write the summary here")
+    p.add_argument("--plant", nargs=5, metavar=("PORT", "SAMPLES", "DT", "X0", "OUT"),
+                   help=argparse.SUPPRESS)  # the plant's process
+    return p
+
+
+def controller_of(settings: dict, compile: bool):
+    """The experiment's modules and laws as a :class:`torchadp.SampledController`."""
+    import torchadp as ta
+    from experiments import na2014
+
+    loop = na2014.build(settings, guard=None)
+    return ta.SampledController(loop.controller, loop.identifier_law, loop.critic_law,
+                                settings["dt"], loop.reference, probing=loop.probing,
+                                critic_gate=loop.critic_gate, compile=compile)
+
+
+def figures(x, t, C_hat, W_hat, settings) -> dict:
+    """Tracking (RMS error over the last half) and identifier (relative error of C_hat) figures."""
+    import torch
+
+    from models import na2014 as model
+
+    xd = model.reference(torch.as_tensor(t, dtype=torch.float64))[0].numpy()
+    e = np.asarray(x) - xd
+    half = len(t) // 2
+    C = np.array(model.C_TRUE)
+    return {"tracking_rms_last_half": float(np.sqrt((e[half:] ** 2).sum(1).mean())),
+            "identifier_rel_error": float(np.linalg.norm(np.asarray(C_hat) - C)
+                                          / np.linalg.norm(C)),
+            "W_hat": [float(w) for w in np.asarray(W_hat).ravel()]}
+
+
+def main(argv=None) -> int:
+    args, rest = build_parser().parse_known_args(argv)
+    if args.plant:
+        port, samples, dt, x0, out = args.plant
+        run_plant(int(port), int(samples), float(dt), json.loads(x0), out)
+        return 0
+    import torch
+
+    import torchadp as ta
+    from experiments import na2014
+
+    torch.set_num_threads(1)
+    flags = ["--critic", "law", "--T", str(args.T), "--no-figures", *rest]
+    settings = na2014.settings_from_args(na2014.build_parser().parse_args(flags))
+    if settings["batch"] != 1 or settings.get("noise", 0) > 0:
+        print("error: the hardware-in-the-loop run is of one noise-free plant (--batch 1)",
+              file=sys.stderr)
+        return 2
+    dt = settings["dt"]
+    samples = int(round(args.T / dt))
+    controller = controller_of(settings, compile=not args.eager)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    out = Path(f"/tmp/torchadp-hil-{sock.getsockname()[1]}.npz")
+    plant = subprocess.Popen([sys.executable, "-m", "experiments.hil", "--plant",
+                              str(sock.getsockname()[1]), str(samples), repr(dt),
+                              json.dumps(settings["x0"]), str(out)])
+    latency = np.full(samples + 1, np.nan)
+    clock = time.perf_counter_ns
+    try:
+        while True:
+            data, where = sock.recvfrom(64)
+            got = clock()
+            i, t, *y = MEASUREMENT.unpack(data)
+            if i < 0:
+                break
+            u = controller(t, np.array(y))
+            sock.sendto(CONTROL.pack(i, float(u[0, 0])), where)
+            latency[i] = (clock() - got) * 1e-3
+    finally:
+        plant.wait(timeout=60)
+    record = np.load(out)
+    out.unlink()
+    misses, round_trip = record["misses"], record["round_trip"][1:] * 1e6
+    lat = latency[1:][np.isfinite(latency[1:])]
+    t = np.arange(samples + 1) * dt
+    hil = figures(record["x"], t, controller.C_hat[0].numpy(), controller.W_hat[0].numpy(),
+                  settings)
+    _, loop, tr, _ = na2014.run_flags(flags, guard=None, compile="auto")
+    sim = figures(tr.x[:, 0].numpy(), tr.t.numpy(), tr.C_hat[-1, 0].numpy(),
+                  tr.W_hat[-1, 0].numpy(), settings)
+    q = np.percentile(lat, [50, 99])
+    summary = {
+        "samples": samples, "dt": dt, "deadline_misses": int(len(misses)),
+        "first_misses": misses[:10].tolist(),
+        "latency_us": {"median": float(q[0]), "p99": float(q[1]), "max": float(lat.max())},
+        "round_trip_us": {"median": float(np.nanmedian(round_trip)),
+                          "p99": float(np.nanpercentile(round_trip, 99)),
+                          "max": float(np.nanmax(round_trip))},
+        "reports": dict(controller.counts), "hil": hil, "simulated": sim,
+        "relative_difference": {k: abs(hil[k] - sim[k]) / abs(sim[k])
+                                for k in ("tracking_rms_last_half", "identifier_rel_error")},
+    }
+    print(f"hardware in the loop: {samples} samples at {1 / dt:.0f} Hz, plant in process "
+          f"{plant.pid}; deadline misses: {len(misses)}")
+    print(f"controller latency us: median {q[0]:.1f}, p99 {q[1]:.1f}, max {lat.max():.1f}; "
+          f"round trip us: median {summary['round_trip_us']['median']:.1f}, p99 "
+          f"{summary['round_trip_us']['p99']:.1f}, max {summary['round_trip_us']['max']:.1f}")
+    for key in ("tracking_rms_last_half", "identifier_rel_error"):
+        print(f"{key}: hil {hil[key]:.4g}, simulated {sim[key]:.4g} "
+              f"({100 * summary['relative_difference'][key]:.2f}% apart)")
+    print(f"W_hat: hil {np.round(hil['W_hat'], 4).tolist()}, simulated "
+          f"{np.round(sim['W_hat'], 4).tolist()}; reports {dict(controller.counts)}")
+    if args.json:
+        args.json.write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

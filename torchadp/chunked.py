@@ -1,0 +1,100 @@
+"""The simulated loop's compiled chunks: how long each is, where it ends, and running one."""
+
+from __future__ import annotations
+
+import warnings
+
+from .step import CompiledChunk
+
+#: a chunk's records are kept under this many numbers
+_CHUNK_RECORD_NUMBERS = 4_000_000
+
+
+def chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps, N,
+                record_stride=1) -> int:
+    """Samples per chunk: as given, or the default of :class:`~torchadp.OnlineLoop`'s ``chunk_steps``."""
+    if chunk_steps is not None:
+        if isinstance(chunk_steps, bool) or not isinstance(chunk_steps, int) or chunk_steps < 1:
+            raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
+        return chunk_steps
+    n, m, p, l = ident.n, ident.m, ident.p, critic.l
+    per_record = B * (n + m + p * n + l + p * p + l * l + 2)  # every record_stride-th sample
+    steps = max(1, min(1000, _CHUNK_RECORD_NUMBERS * record_stride // per_record))
+    steps = max(record_every, steps // record_every * record_every)
+    if checkpoint_steps:  # whole chunks between checkpoints: the faster, unmasked graph
+        fits = [k for k in range(steps, 0, -1)
+                if checkpoint_steps % k == 0 and k % record_every == 0]
+        if fits:
+            return fits[0]
+    # and over the run, where a chunk not much shorter does it: one that ends early
+    # needs a second graph, so a second compile
+    fits = [k for k in range(steps, steps // 2, -1) if N % k == 0 and k % record_every == 0]
+    return fits[0] if fits else steps
+
+
+class ChunkRunner:
+    """Runs a simulated loop's samples in compiled chunks of ``K`` (:class:`~torchadp.step.CompiledChunk`).
+
+    Chunks are aligned to the run (resuming mid-chunk gives the same
+    arithmetic) and end at every multiple of the ``periods`` (checkpoints,
+    improvements). A whole chunk runs the unmasked graph; one that ends early
+    a masked graph, built when first needed.
+
+    Parameters
+    ----------
+    step : OnlineStep
+        The unrolled step (``unrolled=True``).
+    K, N : int
+        Samples per chunk, and in the run.
+    periods : list of int
+        Sample periods at which chunks end.
+    tiles, stride : int
+        As for :class:`~torchadp.step.CompiledChunk`.
+    fall_back : bool
+        On an error building or running a graph, warn and go eager
+        (``compile='auto'``) instead of raising.
+    """
+
+    def __init__(self, step, device, K: int, N: int, periods, tiles: int, stride: int,
+                 fall_back: bool):
+        self.step, self.device, self.K, self.N = step, device, K, N
+        self.periods, self.tiles, self.fall_back = list(periods), tiles, fall_back
+        self.chunk = CompiledChunk(step, device, tiles=tiles, stride=stride)
+        self.part = None  # the masked chunk, for chunks that end early
+
+    def end(self, i: int):
+        """The last sample of the chunk that starts at ``i``; None where there is no chunk."""
+        if self.chunk is None:
+            return None
+        last = min(self.N, (i - 1) // self.K * self.K + self.K)
+        for period in self.periods:
+            last = min(last, -(-i // period) * period)
+        return last
+
+    def run(self, first: int, last: int, state: dict, inputs: dict):
+        """``(state, records)`` after samples ``first .. last``; None on a fault or a failure.
+
+        ``inputs``: :meth:`~torchadp.simulator.SimulatedPlant.chunk_inputs`, padded to ``K``.
+        On a failure with ``fall_back`` the runner goes (:attr:`chunk` None).
+        """
+        count = last - first + 1
+        if count == self.K:
+            inputs = {k: v for k, v in inputs.items() if k != "active"}
+            chunk = self.chunk
+        else:
+            if self.part is None:
+                self.part = CompiledChunk(self.step, self.device, masked=True, tiles=self.tiles)
+            chunk = self.part
+        try:
+            new, ys = chunk(state, inputs)
+        except Exception as err:  # noqa: BLE001  (anything torch.compile may raise)
+            if not self.fall_back:
+                raise
+            warnings.warn(f"compile='auto': the loop could not be compiled ({type(err).__name__}: "
+                          f"{str(err).splitlines()[0][:200]}); running eagerly", RuntimeWarning,
+                          stacklevel=5)
+            self.chunk = None
+            return None
+        if "bad" in ys and bool(ys["bad"].any()):  # any fault up to each recorded sample
+            return None
+        return new, ys

@@ -1,0 +1,105 @@
+"""The recorder: what the online loop keeps of a run, every ``record_every`` samples."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class Trajectory:
+    """Signals recorded every ``record_every`` steps (time first, then batch).
+
+    ``t (K,)``, ``x``, ``xd``, ``e`` ``(K, B, n)`` (true state, not the
+    measurement), ``u (K, B, m)``, ``C_hat (K, B, p, n)``, ``W_hat (K, B, l)``,
+    ``excitation_identifier``, ``excitation_critic`` ``(K, B)`` (``lambda_min``
+    of ``P1``, ``P2``), plus ``steps`` and ``wall_s`` of the run; ``extra``
+    holds ``'masked'`` (run -> (step, time, signal)) and ``'first_step_s'``.
+    """
+
+    t: torch.Tensor
+    x: torch.Tensor
+    xd: torch.Tensor
+    u: torch.Tensor
+    C_hat: torch.Tensor
+    W_hat: torch.Tensor
+    excitation_identifier: torch.Tensor
+    excitation_critic: torch.Tensor
+    steps: int = 0
+    wall_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def e(self) -> torch.Tensor:
+        """The tracking error ``x - xd``, ``(K, B, n)``."""
+        return self.x - self.xd
+
+    def trimmed(self, samples: int) -> "Trajectory":
+        """A copy holding the first ``samples`` recorded samples only."""
+        cut = {name: value[:samples].clone() for name, value in vars(self).items()
+               if isinstance(value, torch.Tensor)}
+        return Trajectory(**cut, steps=self.steps, wall_s=self.wall_s, extra=dict(self.extra))
+
+
+class Recorder:
+    """Keeps every ``every``-th sample of a run in a :class:`Trajectory` allocated for all of it.
+
+    Parameters
+    ----------
+    ts : Tensor (N + 1,)
+        The sample times of the run.
+    every : int
+        Samples between records.
+    shapes : dict
+        ``{'B', 'n', 'm', 'p', 'l'}``; ``like`` gives dtype and device.
+    track_error : bool
+        Keep :attr:`error_scale`, the largest recorded ``|e|`` of each run (the
+        policy improvement's reach).
+    """
+
+    def __init__(self, ts, every: int, shapes: dict, like: torch.Tensor, track_error: bool):
+        B, n, m, p, l = (shapes[k] for k in "Bnmpl")
+        K = (ts.shape[0] - 1) // every + 1
+        new = like.new_empty
+        self.every, self.track_error = every, track_error
+        self.trajectory = Trajectory(
+            t=ts[::every][:K].to(dtype=like.dtype, device=like.device),
+            x=new(K, B, n), xd=new(K, B, n), u=new(K, B, m),
+            C_hat=new(K, B, p, n), W_hat=new(K, B, l),
+            excitation_identifier=new(K, B), excitation_critic=new(K, B))
+        self.error_scale = like.new_zeros(B)
+
+    def rows(self, steps) -> list:
+        """Which of the samples ``steps`` are recorded: their positions in ``steps``."""
+        return [r for r, i in enumerate(steps) if i % self.every == 0]
+
+    def book(self, steps, rows, x, xd, u, C_hat, W_hat, lam) -> None:
+        """Record the samples ``steps[r]`` for ``r`` in ``rows``.
+
+        ``x``, ``u``, ``C_hat``, ``W_hat`` hold all of ``steps`` along their
+        first dimension, ``xd`` the reference table of the run; ``lam`` is
+        ``{'P1': ..., 'P2': ...}`` of ``lambda_min`` there, ``(R, B)`` each.
+        """
+        rec = self.trajectory
+        ks = [steps[r] // self.every for r in rows]
+        idx = torch.tensor(rows, device=x.device)
+        ref_idx = torch.tensor([steps[r] for r in rows], device=x.device)
+        rec.x[ks], rec.xd[ks], rec.u[ks] = x[idx], xd[ref_idx], u[idx]
+        rec.C_hat[ks], rec.W_hat[ks] = C_hat[idx], W_hat[idx]
+        rec.excitation_identifier[ks] = lam["P1"][idx]
+        rec.excitation_critic[ks] = lam["P2"][idx]
+        if self.track_error:
+            e = x[idx] - xd[ref_idx]
+            self.error_scale = torch.maximum(self.error_scale, e.norm(dim=-1).amax(0))
+
+    def state_dict(self) -> dict:
+        return {k: v for k, v in vars(self.trajectory).items() if isinstance(v, torch.Tensor)}
+
+    def load_state_dict(self, tensors: dict) -> None:
+        if tensors["x"].shape != self.trajectory.x.shape:
+            raise ValueError(f"checkpoint holds a run of shape {tuple(tensors['x'].shape)} but "
+                             f"this loop records {tuple(self.trajectory.x.shape)}: build the "
+                             f"loop with the checkpoint's settings")
+        for key, value in tensors.items():
+            getattr(self.trajectory, key).copy_(value)
