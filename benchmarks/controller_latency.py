@@ -1,8 +1,9 @@
 """The sampled controller's latency on the paper's plant: one call per sample, B = 1.
 
 ``python -m benchmarks.controller_latency [--samples 100000] [--eager]``: the
-plant is integrated beside the controller (numpy RK4 with the control held,
-outside the timed call), and every call ``u = controller(t, y)`` is timed.
+plant (42) is integrated beside the controller (the hardware-in-the-loop
+demonstration's numpy RK4, the control held; outside the timed call), and
+every call ``u = controller(t, y)`` is timed.
 Prints the median, p90, p99, p99.9 and maximum in microseconds, and where
 the slowest calls fell.
 """
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 
 import torchadp as ta
+from experiments.hil import rk4
 from models import na2014
 
 
@@ -29,17 +31,6 @@ def build(compile: bool, dt: float = 1e-3, gamma1: float = 350.0, gamma2: float 
                                 na2014.reference, compile=compile)
 
 
-def plant_step(x, u, dt):
-    """One RK4 step of the paper's plant (42) in numpy, ``u`` held."""
-    def f(x):
-        return na2014.dynamics(torch.from_numpy(x)[None], torch.from_numpy(u)[None])[0].numpy()
-    k1 = f(x)
-    k2 = f(x + 0.5 * dt * k1)
-    k3 = f(x + 0.5 * dt * k2)
-    k4 = f(x + dt * k3)
-    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-
 def measure(controller, samples: int, dt: float = 1e-3, x0=(0.5, -0.3)):
     """``(latencies_us, x_final)``: each call's wall time, in microseconds."""
     x = np.array(x0, dtype=np.float64)
@@ -49,7 +40,7 @@ def measure(controller, samples: int, dt: float = 1e-3, x0=(0.5, -0.3)):
         start = clock()
         u = controller(i * dt, x)
         took[i] = (clock() - start) * 1e-3
-        x = plant_step(x, u[0].numpy(), dt)
+        x = rk4(x, float(u[0, 0]), dt)
     return took, x
 
 

@@ -21,12 +21,16 @@ same settings (:class:`torchadp.OnlineLoop`, the same horizon).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
+import math
+import os
 import socket
 import struct
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +38,12 @@ import numpy as np
 #: the plant's messages: sample index, time, state (2); the controller's: index, control
 MEASUREMENT = struct.Struct("<qd2d")
 CONTROL = struct.Struct("<qd")
+#: the figures compared with the simulated run's
+FIGURES = ("tracking_rms", "tracking_rms_last_half", "identifier_settle_s", "identifier_rel_error")
+#: samples between the estimates this process keeps (after the control is sent)
+RECORD_EVERY = 10
+#: the identifier has settled when its relative error stays below this
+SETTLED = 0.05
 #: the plant sleeps until this long before a sample, then spins (sleep is coarse)
 SPIN_S = 300e-6
 
@@ -53,14 +63,34 @@ def rk4(x, u, h):
     return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def run_plant(port: int, samples: int, dt: float, x0, out: str) -> None:
-    """The plant's process: real time, one measurement a sample, the control applied on arrival."""
+def _realtime_priority() -> bool:
+    """Ask for the real-time scheduler (``SCHED_FIFO``) for this process; False where refused.
+
+    A process that sleeps between samples may then preempt ordinary ones when it wakes; a
+    busy-polling one must not have it (it would keep a core from everything else).
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+def run_plant(port: int, samples: int, dt: float, x0, out: str, at_sample: bool) -> None:
+    """The plant's process: real time, one measurement a sample, the control applied on arrival.
+
+    ``at_sample``: the control is applied over the whole interval from its sample instead
+    (the computational delay left out, as in the simulated loop).
+    """
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.connect(("127.0.0.1", port))
     x, u = np.array(x0, dtype=np.float64), 0.0
     xs = np.empty((samples + 1, 2))
     round_trip = np.full(samples + 1, np.nan)
     misses = []
+    late = np.zeros(samples + 1)
+    gc.disable()  # (as the controller's: no collection inside the real-time loop)
+    realtime = _realtime_priority()
     # the clock starts once the controller has answered the first sample (it may build its graph)
     sock.sendto(MEASUREMENT.pack(0, 0.0, *x), ("127.0.0.1", port))
     sock.settimeout(600.0)
@@ -78,6 +108,7 @@ def run_plant(port: int, samples: int, dt: float, x0, out: str) -> None:
             pass
         xs[i + 1] = x
         sent = time.perf_counter()
+        late[i + 1] = sent - next_at
         sock.sendto(MEASUREMENT.pack(i + 1, (i + 1) * dt, *x), ("127.0.0.1", port))
         deadline = next_at + dt
         got = None
@@ -99,12 +130,13 @@ def run_plant(port: int, samples: int, dt: float, x0, out: str) -> None:
             continue
         round_trip[i + 1] = arrived - sent
         # before the control arrived the previous one was held; then the new one to the sample
-        early = min(max(arrived - next_at, 0.0), dt)
+        early = 0.0 if at_sample else min(max(arrived - next_at, 0.0), dt)
         x = rk4(x, u, early) if early > 0 else x
         u = got
         x = rk4(x, u, dt - early)
     sock.sendto(MEASUREMENT.pack(-1, 0.0, 0.0, 0.0), ("127.0.0.1", port))
-    np.savez(out, x=xs, round_trip=round_trip, misses=np.array(misses, dtype=np.int64))
+    np.savez(out, x=xs, round_trip=round_trip, misses=np.array(misses, dtype=np.int64),
+             late=late, realtime=realtime)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,8 +144,16 @@ def build_parser() -> argparse.ArgumentParser:
                                 description=__doc__.splitlines()[0])
     p.add_argument("--T", type=float, default=60.0, help="real seconds to run")
     p.add_argument("--eager", action="store_true", help="the eager sample, not the compiled one")
+    p.add_argument("--block", action="store_true",
+                   help="wait for a measurement in a blocking receive instead of busy-polling "
+                        "the socket (a core that sleeps between samples wakes with cold caches: "
+                        "measured here, more latency and more misses)")
     p.add_argument("--json", type=Path, help="write the summary here")
-    p.add_argument("--plant", nargs=5, metavar=("PORT", "SAMPLES", "DT", "X0", "OUT"),
+    p.add_argument("--apply", choices=["arrival", "sample"], default="arrival",
+                   help="when the plant applies a control: when it arrives (the previous one "
+                        "held until then, as on a rig), or from its sample on (the "
+                        "computational delay left out, as in the simulated loop)")
+    p.add_argument("--plant", nargs=6, metavar=("PORT", "SAMPLES", "DT", "X0", "OUT", "APPLY"),
                    help=argparse.SUPPRESS)  # the plant's process
     return p
 
@@ -129,8 +169,12 @@ def controller_of(settings: dict, compile: bool):
                                 critic_gate=loop.critic_gate, compile=compile)
 
 
-def figures(x, t, C_hat, W_hat, settings) -> dict:
-    """Tracking (RMS error over the last half) and identifier (relative error of C_hat) figures."""
+def figures(x, t, C_hats, t_C, W_hat) -> dict:
+    """Tracking (RMS error, over the run and its last half) and identifier figures.
+
+    The identifier's: the time its relative error ``||C_hat - C|| / ||C||``
+    last rose above :data:`SETTLED`, and that error at the end.
+    """
     import torch
 
     from models import na2014 as model
@@ -139,7 +183,12 @@ def figures(x, t, C_hat, W_hat, settings) -> dict:
     e = np.asarray(x) - xd
     half = len(t) // 2
     C = np.array(model.C_TRUE)
-    return {"tracking_rms_last_half": float(np.sqrt((e[half:] ** 2).sum(1).mean())),
+    errors = np.linalg.norm(np.asarray(C_hats) - C, axis=(1, 2)) / np.linalg.norm(C)
+    above = np.nonzero(~(errors < SETTLED))[0]
+    C_hat = C_hats[-1]
+    return {"identifier_settle_s": float(t_C[above[-1] + 1]) if len(above) and
+            above[-1] + 1 < len(t_C) else (0.0 if not len(above) else math.inf),"tracking_rms": float(np.sqrt((e ** 2).sum(1).mean())),
+            "tracking_rms_last_half": float(np.sqrt((e[half:] ** 2).sum(1).mean())),
             "identifier_rel_error": float(np.linalg.norm(np.asarray(C_hat) - C)
                                           / np.linalg.norm(C)),
             "W_hat": [float(w) for w in np.asarray(W_hat).ravel()]}
@@ -148,8 +197,8 @@ def figures(x, t, C_hat, W_hat, settings) -> dict:
 def main(argv=None) -> int:
     args, rest = build_parser().parse_known_args(argv)
     if args.plant:
-        port, samples, dt, x0, out = args.plant
-        run_plant(int(port), int(samples), float(dt), json.loads(x0), out)
+        port, samples, dt, x0, out, apply = args.plant
+        run_plant(int(port), int(samples), float(dt), json.loads(x0), out, apply == "sample")
         return 0
     import torch
 
@@ -171,49 +220,84 @@ def main(argv=None) -> int:
     out = Path(f"/tmp/torchadp-hil-{sock.getsockname()[1]}.npz")
     plant = subprocess.Popen([sys.executable, "-m", "experiments.hil", "--plant",
                               str(sock.getsockname()[1]), str(samples), repr(dt),
-                              json.dumps(settings["x0"]), str(out)])
+                              json.dumps(settings["x0"]), str(out), args.apply])
     latency = np.full(samples + 1, np.nan)
+    calls = np.full(samples + 1, np.nan)
+    C_hats = np.full((samples // RECORD_EVERY + 1, 3, 2), np.nan)
     clock = time.perf_counter_ns
+    sock.setblocking(args.block)
+    receive, spins = sock.recvfrom, 0
+    # no garbage collection inside the real-time loop: a full collection of this process's
+    # heap (torch's modules) takes milliseconds; the loop makes no reference cycles
+    gc.freeze()
+    gc.disable()
+    realtime = args.block and _realtime_priority()
     try:
         while True:
-            data, where = sock.recvfrom(64)
+            try:  # (busy-polling with --poll)
+                data, where = receive(64)
+            except BlockingIOError:
+                spins += 1
+                if spins % 100_000 == 0 and plant.poll() is not None:
+                    raise RuntimeError(f"the plant process stopped (exit {plant.returncode})")
+                continue
             got = clock()
             i, t, *y = MEASUREMENT.unpack(data)
             if i < 0:
                 break
             u = controller(t, np.array(y))
+            called = clock()
             sock.sendto(CONTROL.pack(i, float(u[0, 0])), where)
             latency[i] = (clock() - got) * 1e-3
+            calls[i] = (called - got) * 1e-3
+            controller.housekeeping()  # after the control is sent: off its deadline
+            if i % RECORD_EVERY == 0:
+                C_hats[i // RECORD_EVERY] = controller.C_hat[0].numpy()
     finally:
+        gc.enable()
         plant.wait(timeout=60)
     record = np.load(out)
     out.unlink()
     misses, round_trip = record["misses"], record["round_trip"][1:] * 1e6
     lat = latency[1:][np.isfinite(latency[1:])]
     t = np.arange(samples + 1) * dt
-    hil = figures(record["x"], t, controller.C_hat[0].numpy(), controller.W_hat[0].numpy(),
-                  settings)
-    _, loop, tr, _ = na2014.run_flags(flags, guard=None, compile="auto")
-    sim = figures(tr.x[:, 0].numpy(), tr.t.numpy(), tr.C_hat[-1, 0].numpy(),
-                  tr.W_hat[-1, 0].numpy(), settings)
+    C_hats[-1] = controller.C_hat[0].numpy()
+    hil = figures(record["x"], t, C_hats, t[::RECORD_EVERY], controller.W_hat[0].numpy())
+    with warnings.catch_warnings():  # (its excitation report is the controller's too)
+        warnings.simplefilter("ignore", ta.ExcitationWarning)
+        _, loop, tr, _ = na2014.run_flags(flags, guard=None, compile="auto")
+    sim = figures(tr.x[:, 0].numpy(), tr.t.numpy(), tr.C_hat[:, 0].numpy(), tr.t.numpy(),
+                  tr.W_hat[-1, 0].numpy())
     q = np.percentile(lat, [50, 99])
+    call = calls[1:][np.isfinite(calls[1:])]
     summary = {
+        "plant_realtime_scheduler": bool(record["realtime"]), "controller_polls": not args.block,
+        "plant_send_late_us": {"median": float(np.median(record["late"][1:]) * 1e6),
+                               "p99": float(np.percentile(record["late"][1:], 99) * 1e6),
+                               "max": float(record["late"].max() * 1e6)},
+        "controller_call_us": {"median": float(np.median(call)),
+                               "p99": float(np.percentile(call, 99)), "max": float(call.max())},
         "samples": samples, "dt": dt, "deadline_misses": int(len(misses)),
         "first_misses": misses[:10].tolist(),
         "latency_us": {"median": float(q[0]), "p99": float(q[1]), "max": float(lat.max())},
         "round_trip_us": {"median": float(np.nanmedian(round_trip)),
                           "p99": float(np.nanpercentile(round_trip, 99)),
                           "max": float(np.nanmax(round_trip))},
-        "reports": dict(controller.counts), "hil": hil, "simulated": sim,
-        "relative_difference": {k: abs(hil[k] - sim[k]) / abs(sim[k])
-                                for k in ("tracking_rms_last_half", "identifier_rel_error")},
+        "apply": args.apply, "reports": dict(controller.counts), "hil": hil, "simulated": sim,
+        "relative_difference": {k: abs(hil[k] - sim[k]) / abs(sim[k]) if sim[k] else math.inf
+                                for k in FIGURES},
     }
     print(f"hardware in the loop: {samples} samples at {1 / dt:.0f} Hz, plant in process "
-          f"{plant.pid}; deadline misses: {len(misses)}")
-    print(f"controller latency us: median {q[0]:.1f}, p99 {q[1]:.1f}, max {lat.max():.1f}; "
-          f"round trip us: median {summary['round_trip_us']['median']:.1f}, p99 "
-          f"{summary['round_trip_us']['p99']:.1f}, max {summary['round_trip_us']['max']:.1f}")
-    for key in ("tracking_rms_last_half", "identifier_rel_error"):
+          f"{plant.pid} ({'real-time' if record['realtime'] else 'ordinary'} scheduler), "
+          f"controller {'blocking' if args.block else 'busy-polling'}; deadline misses: "
+          f"{len(misses)}" + (f" (first at samples {misses[:10].tolist()})" if len(misses) else ""))
+    for name, key in (("controller call (the sample)", "controller_call_us"),
+                      ("controller receive to send", "latency_us"),
+                      ("round trip at the plant", "round_trip_us"),
+                      ("plant's send after its sample time", "plant_send_late_us")):
+        f = summary[key]
+        print(f"{name}, us: median {f['median']:.1f}, p99 {f['p99']:.1f}, max {f['max']:.1f}")
+    for key in FIGURES:
         print(f"{key}: hil {hil[key]:.4g}, simulated {sim[key]:.4g} "
               f"({100 * summary['relative_difference'][key]:.2f}% apart)")
     print(f"W_hat: hil {np.round(hil['W_hat'], 4).tolist()}, simulated "

@@ -322,3 +322,56 @@ class _CModel:
             self._check(code, "run")
         return tuple(t.clone() for t in torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs(
             [capsule(h, None, None) for h in outputs]))
+
+
+class Bound:
+    """A packaged model run on fixed input and output tensors, called without torch's Python.
+
+    ``run()`` runs the model on the current values of ``inputs`` and copies
+    its outputs into ``outputs`` (in place; the tensors must keep their
+    storage), through ``ctypes`` calls into the model library and torch's C
+    shim alone: a call of the sampled controller's small graph costs a few
+    microseconds over the model's own time, where :class:`_CModel`'s
+    tensors made and copied from Python cost as much again. None of the
+    outputs may share memory with an input.
+    """
+
+    def __init__(self, model: "_CModel", inputs: list, outputs: list):
+        import ctypes
+
+        shim = ctypes.PyDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"))
+        self._new, self._copy = shim.aoti_torch_new_tensor_handle, shim.aoti_torch_copy_
+        self._delete = shim.aoti_torch_delete_tensor_object
+        for f, args in ((self._new, [ctypes.c_void_p, ctypes.c_void_p]),
+                        (self._copy, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int32]),
+                        (self._delete, [ctypes.c_void_p])):
+            f.argtypes, f.restype = args, ctypes.c_int32
+        self.model, self._tensors = model, list(inputs) + list(outputs)  # kept alive
+        handles = [model.pointer(c, None) for c in
+                   torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(self._tensors)]
+        self._masters_in, self._masters_out = handles[:len(inputs)], handles[len(inputs):]
+        size = ctypes.sizeof(ctypes.c_void_p)
+        self._ins = (ctypes.c_void_p * len(inputs))()
+        self._outs = (ctypes.c_void_p * len(outputs))()
+        self._in_slots = [(m, ctypes.byref(self._ins, k * size))
+                          for k, m in enumerate(self._masters_in)]
+        self._counts = (len(inputs), len(outputs))
+        weakref.finalize(self, _delete_all, self._delete, handles)
+
+    def run(self) -> None:
+        new, copy, delete, outs = self._new, self._copy, self._delete, self._outs
+        for master, slot in self._in_slots:  # the run takes (and frees) its input handles
+            new(master, slot)
+        model = self.model
+        code = model._run(model.handle, self._ins, self._counts[0], outs, self._counts[1], None,
+                          None)
+        if code:
+            model._check(code, "run")
+        for master, out in zip(self._masters_out, outs):
+            copy(master, out, 0)
+            delete(out)
+
+
+def _delete_all(delete, handles):
+    for handle in handles:
+        delete(handle)

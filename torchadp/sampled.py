@@ -98,6 +98,8 @@ class SampledController(ControllerState):
                  excitation_watch: ExcitationWatch | None = ExcitationWatch(),
                  watch_every: int = 1000, lookahead: int = 1000, logger: Logger | None = None,
                  on_report: Callable | None = None, carry_over: bool = False):
+        self._gated = critic_law is not None and critic_gate is not None
+        self._synced = True
         super().__init__(controller, identifier_law, critic_law, dt, critic_gate)
         for name, value in (("max_gap", max_gap), ("watch_every", watch_every),
                             ("lookahead", lookahead)):
@@ -134,32 +136,40 @@ class SampledController(ControllerState):
             guard.bounds({"control": self.m, "C_hat": ident.p * self.n,
                           "W_hat": controller.critic.l}, like))
         self.index = None  # the grid sample last taken
+        self._next = None  # the sample the common path expects
         self.counts = collections.Counter()
         self.reports = collections.deque(maxlen=1000)
-        self._dropped = 0  # dropouts reported since the last sample taken
-        self._flat = self._packing = self._graph = self._graph_layout = None
+        self._dropped = 0  # samples not taken since the last one taken
         self.packaged = None  # the compiled sample's package, where it runs from one
-        self._block, self._table, self._rows = None, None, None
+        self._packing = self._rows = self._buffer = self._run = None
+        self._inputs_numpy = self._table = self._ahead = None
+        self._checked, self._housekeeper, self._watched = guard is not None, False, 0
 
     # -- the real-time call ----------------------------------------------------
     def __call__(self, t: float, y) -> torch.Tensor:
         """The control ``(B, m)`` to hold from ``t`` to the next sample, given the measurement ``y``."""
         i = round(t / self.dt)
-        if y is None or self.index is None or i != self.index + 1:
+        inputs = self._inputs_numpy
+        if i != self._next or inputs is None or y is None or isinstance(y, torch.Tensor):
             return self._special(i, t, y)
-        flat, out = self._graph(self._flat, self._measurement(y), self._row(i))
-        return self._answer(i, t, flat, out)
+        # the common path, kept to a few Python operations: a sample costs microseconds
+        j = i - self._block_start
+        if j >= self.lookahead:
+            j = self._load_block(i)
+        inputs[:, :self.n] = y
+        inputs[:, self.n] = j
+        self._run()
+        return self._answer(i, t)
 
-    def _answer(self, i, t, flat, out):
-        m = self.m
-        if self._bounds is not None and any(r[m] or r[m + 1] for r in out.tolist()):
-            return self._faulty(i, t, flat, out)
-        self._flat, self.index, self._dropped = flat, i, 0
-        if self._gated:
-            self.learning = out[:, -1] > 0
-        if self.watch is not None and i % self.watch_every == 0:
+    def _answer(self, i, t):
+        """The control of the sample just run (into the buffer): checked, booked, returned."""
+        if self._checked and self._any_flag():
+            return self._faulty(i, t)
+        self.index, self._next, self._dropped, self._synced = i, i + 1, 0, False
+        if i - self._watched >= self.watch_every and not self._housekeeper and \
+                self.watch is not None:
             self._watch_excitation(i)
-        return out[:, :self.m]
+        return self._control()
 
     def _special(self, i, t, y):
         """A call off the common path: the first sample, a dropout, a late or stale sample."""
@@ -167,46 +177,60 @@ class SampledController(ControllerState):
             self._dropped += 1
             self._report(i, t, "dropout", "no measurement (dropout): the safe control")
             return self._safe(t)
-        y = self._measurement(y)
         if self.index is None or i - self.index > self.max_gap:
-            if self._bounds is not None and bool(out_of_bounds((y,), self._bounds[0]).any()):
-                self._report(i, t, "measurement", "a measurement non-finite or out of bounds "
-                             "before the filters (re)start: the safe control")
-                return self._safe(t)
-            if self.index is not None:
-                self._report(i, t, "gap", f"{i - self.index} samples since the last one taken "
-                             f"(more than max_gap = {self.max_gap}): the filters restart")
-            before = None if self._flat is None else self._flat
-            self.sync()
-            self.start(y, *self._ref_parts(i))
-            flat = self._pack()
-            if self._bounds is not None and before is not None and bool(out_of_bounds(
-                    (self.u, *(self.inplace[k] for k in ("C_hat", "W_hat"))),
-                    self._bounds[1]).any()):
-                self._flat = before
-                self._synced = False
-                self.sync()
-                self._report(i, t, "fault", "the restart would give a non-finite or "
-                             "out-of-bound control or estimate: the state kept, the safe control")
-                return self._safe(t)
-            self._flat, self.index, self._dropped = flat, i, 0
-            self._build()
-            return self.u
+            return self._start(i, t, self._measurement(y))
         gap = i - self.index
         if gap <= 0:
             self._report(i, t, "stale", f"a sample at t = {t:.6g} s (grid sample {i}) not "
                          f"after the last one taken ({self.index}): the held control")
             return self._held()
+        j = i - self._block_start
+        if not 0 <= j < self.lookahead:
+            j = self._load_block(i)
+        self._set_inputs(y, j)
+        if gap == 1:  # the next sample, from a tensor (or off the CPU)
+            self._run()
+            return self._answer(i, t)
         if gap > self._dropped + 1:
             self._report(i, t, "late", f"a sample {gap} sample intervals after the last one "
                          f"taken: taken over that interval")
+        function = self._function(self.step_over(gap))
         with torch.no_grad():
-            flat, out = self._function(self.step_over(gap), False)(self._flat, y, self._row(i))
-        return self._answer(i, t, flat, out)
+            self._buffer.copy_(function(self._state, self._inputs, self._table))
+        return self._answer(i, t)
 
-    def _faulty(self, i, t, flat, out):
-        """Runs with a bad measurement or step keep their state; they get the safe control."""
-        bad_y, bad_step = (out[:, self.m + k] > 0 for k in (0, 1))
+    def _start(self, i, t, y):
+        """The first sample, or a restart after a gap: the filters start at ``y``."""
+        if self._bounds is not None and bool(out_of_bounds((y,), self._bounds[0]).any()):
+            self._dropped += 1
+            self._report(i, t, "measurement", "a measurement non-finite or out of bounds "
+                         "before the filters (re)start: the safe control")
+            return self._safe(t)
+        if self.index is not None:
+            self._report(i, t, "gap", f"{i - self.index} samples since the last one taken "
+                         f"(more than max_gap = {self.max_gap}): the filters restart")
+        self.sync()
+        kept = {k: v.clone() for k, v in ControllerState.live(self).items()
+                if isinstance(v, torch.Tensor)} if self.index is not None else None
+        self._load_block(i)
+        parts = {k: v[0] for k, v in self._rows.unpack(self._table[i - self._block_start][None])
+                 .items()}
+        self.start(y, tuple(parts[f"ref.{k}"] for k in range(3)),
+                   tuple(parts[f"feedforward.{k}"] for k in range(3)), parts.get("probe"))
+        if kept is not None and self._bounds is not None and bool(out_of_bounds(
+                (self.u, self.inplace["C_hat"], self.inplace["W_hat"]), self._bounds[1]).any()):
+            self.put(kept)
+            self._report(i, t, "fault", "the restart would give a non-finite or out-of-bound "
+                         "control or estimate: the state kept, the safe control")
+            return self._safe(t)
+        self._pack()
+        self.index, self._next, self._dropped = i, i + 1, 0
+        return self._control()
+
+    def _faulty(self, i, t):
+        """Runs with a bad measurement or step kept their state (in the graph): the safe control."""
+        flags = self._buffer[self._width + self.m:]
+        bad_y, bad_step = flags[0] > 0, flags[1] > 0
         for kind, bad, text in (("measurement", bad_y, "a non-finite or out-of-bound "
                                  "measurement: nothing taken, the safe control"),
                                 ("fault", bad_step & ~bad_y, "the sample would give a "
@@ -215,25 +239,36 @@ class SampledController(ControllerState):
             if bool(bad.any()):
                 self._report(i, t, kind, text, runs=torch.nonzero(bad).flatten().tolist())
         good = ~(bad_y | bad_step)
-        if bool(good.any()):  # the others go on (the graph kept the bad runs' state)
-            self._flat, self.index, self._dropped = flat, i, 0
+        if bool(good.any()):  # the others go on
+            self.index, self._next, self._dropped, self._synced = i, i + 1, 0, False
         else:  # like a dropout: the next sample closes the longer interval
             self._dropped += 1
-        safe = self._safe(t)
-        return torch.where(good[:, None], out[:, :self.m], safe)
+            self._next = None
+        return torch.where(good[:, None], self._control(), self._safe(t))
 
     def _safe(self, t):
         """The fallback policy's control at the last measurement taken, else the held control."""
         if self.fallback is None:
             return self._held()
         last = (torch.zeros(self.B, self.n, dtype=self.dtype, device=self.device)
-                if self._flat is None else self._packing.unpack(self._flat)["identifier.x"])
+                if self.index is None else self._packing.unpack(self._state)["identifier.x"])
         return self.fallback(t, last)
 
     def _held(self):
         if self.index is None:
             return torch.zeros(self.B, self.m, dtype=self.dtype, device=self.device)
-        return self._packing.unpack(self._flat)["u"]
+        return self._control()
+
+    def _control(self):
+        """The control in the buffer, as the caller's own ``(B, m)`` tensor."""
+        if self._numpy is not None:
+            return torch.from_numpy(self._control_numpy.copy())
+        return self._buffer[self._width:self._width + self.m].T.clone()
+
+    def _any_flag(self) -> bool:
+        if self._numpy is not None and self.B == 1:
+            return bool(self._numpy[self._flag_row, 0] or self._numpy[self._flag_row + 1, 0])
+        return bool(self._buffer[self._flag_row:self._flag_row + 2].any())
 
     # -- reports ---------------------------------------------------------------
     def _report(self, i, t, kind, text, runs=None):
@@ -246,6 +281,7 @@ class SampledController(ControllerState):
             self.on_report(report)
 
     def _watch_excitation(self, i):
+        self._watched = i
         self.sync()
         ranges = {name: None if law is None or law.eigenvalue_range() is None
                   else tuple(v[None] for v in law.eigenvalue_range())
@@ -255,32 +291,27 @@ class SampledController(ControllerState):
             self._report(step, step * self.dt, "excitation", text, runs=runs)
 
     # -- the state ---------------------------------------------------------------
-    @property
-    def _gated(self):
-        return self.critic_law is not None and self.critic_gate is not None
-
-    def _pack(self):
-        """The modules' and laws' state packed into one tensor (the state between samples)."""
-        live = ControllerState.live(self)
-        self._packing = Packing(live, 1)
-        return self._packing.pack(live, self.dtype)
-
     def live(self) -> dict:
         self.sync()
         return super().live()
 
     @property
-    def _flat(self):
-        return self._packed
+    def learning(self):
+        """The gate's mask at the last sample taken, ``(B,)`` (gated critic), else None."""
+        if self._gated and not self._synced:  # read from the buffer only when asked
+            return self._buffer[-1] > 0
+        return self._learning
 
-    @_flat.setter
-    def _flat(self, flat):
-        self._packed, self._synced = flat, flat is None
+    @learning.setter
+    def learning(self, mask):
+        self._learning = mask
 
     def sync(self) -> None:
         """Write the packed state into the modules and laws (kept packed between samples)."""
         if not self._synced:
-            self.put(self._packing.unpack(self._packed))
+            if self._gated:
+                self._learning = self._buffer[-1] > 0
+            self.put({k: v.clone() for k, v in self._packing.unpack(self._state).items()})
             self._synced = True
 
     @property
@@ -306,105 +337,172 @@ class SampledController(ControllerState):
         self.index, self._dropped = state["index"], state["dropped"]
         self.counts = collections.Counter(state["counts"])
         self.monitor.load_state_dict(state)
-        self._flat = None if self.index is None else self._pack()
+        self._next = None if self.index is None else self.index + 1
         if self.index is not None:
+            self._load_block(self.index + 1)
+            self._pack()
+
+    # -- the buffers: state, inputs, reference ---------------------------------
+    def _pack(self):
+        """The modules' and laws' state packed into the buffer, and the sample's graph for it.
+
+        The buffer ``(width + m + flags, B)`` holds the state, then the control
+        and the flags of the last sample; a sample's graph writes all of it.
+        """
+        live = ControllerState.live(self)
+        packing = Packing(live, 1)
+        layout_changed = self._packing is None or packing.slices != self._packing.slices
+        self._packing, self._width = packing, packing.width
+        flags = (2 if self._bounds is not None else 0) + (1 if self._gated else 0)
+        if layout_changed:
+            B, like = self.B, dict(dtype=self.dtype, device=self.device)
+            self._buffer = torch.zeros(self._width + self.m + flags, B, **like)
+            self._state = self._buffer[:self._width]
+            self._inputs = torch.zeros(B, self.n + 1, **like)  # the measurement and the row
+            self._numpy = self._buffer.numpy() if self.device.type == "cpu" else None
+            self._inputs_numpy = self._inputs.numpy() if self.device.type == "cpu" else None
+            self._flag_row = self._width + self.m
+            self._control_numpy = (None if self._numpy is None
+                                   else self._numpy[self._width:self._flag_row].T)
+        self._state.copy_(packing.pack(live, self.dtype))
+        self._buffer[self._width:self._width + self.m] = self.u.T
+        self._buffer[self._width + self.m:] = 0
+        if self._gated and self._learning is not None:
+            self._buffer[-1] = self._learning.to(self.dtype)
+        self._synced = True
+        if layout_changed:
             self._build()
 
-    # -- inputs --------------------------------------------------------------
     def _measurement(self, y) -> torch.Tensor:
         """``y`` as a ``(B, n)`` tensor of the controller's dtype and device."""
-        if type(y) is np.ndarray and y.dtype == self._numpy_dtype:  # no copy: the common case
-            y = torch.from_numpy(y)
+        y = torch.as_tensor(y, dtype=self.dtype, device=self.device)
+        return y.reshape(self.B, self.n)
+
+    def _set_inputs(self, y, j):
+        """The measurement and the reference's row ``j`` into the graph's input."""
+        inputs = self._inputs_numpy
+        if inputs is not None and not isinstance(y, torch.Tensor):
+            inputs[:, :self.n] = y  # numpy: no torch call on the common path
+            inputs[:, self.n] = j
         else:
-            y = torch.as_tensor(y, dtype=self.dtype, device=self.device)
-        return y if y.shape == self._shape else y.view(self._shape) if y.numel() == \
-            self.B * self.n and y.is_contiguous() else y.reshape(self._shape)
+            self._inputs[:, :self.n] = self._measurement(y)
+            self._inputs[:, self.n] = j
 
-    def _row(self, i):
-        """The reference, feed-forward and probing of sample ``i``: one ``(width, B)`` row."""
-        block = i // self.lookahead
-        if block != self._block:
-            L = self.lookahead
-            ts = torch.arange(block * L, (block + 1) * L, dtype=torch.float64) * self.dt
-            ident = self.controller.identifier
-            tables = {}
-            for name, times in (("ref", ts), ("feedforward", ts + 0.5 * self.dt)):
-                parts = on_grid(self.reference, ident.regressor, times, self.B, self.n,
-                                self.dtype, self.device)
-                tables.update({f"{name}.{k}": v for k, v in enumerate(parts)})
-            if self.probing is not None:
-                tables["probe"] = on_times(self.probing, ts + 0.5 * self.dt)
+    def housekeeping(self) -> None:
+        """Work that need not delay a control: call it after sending each control, when idle.
+
+        It evaluates the reference's next block before it is needed and runs
+        the excitation watch when due. Once it has been called, the
+        controller leaves the watch to it; the next block it leaves to it
+        while it is ready in time (otherwise a call evaluates it: a latency of
+        about a millisecond at the paper's example).
+        """
+        self._housekeeper = True
+        if self.index is None:
+            return
+        if self.index - self._watched >= self.watch_every and self.watch is not None:
+            self._watch_excitation(self.index)
+        start = self._block_start + self.lookahead
+        if self._ahead is None and self.index >= start - self.lookahead // 4:
+            self._ahead = (start, self._block_tables(start))
+
+    def _load_block(self, i) -> int:
+        """The reference's table for the block of ``lookahead`` samples holding ``i``; ``i``'s row."""
+        start = i // self.lookahead * self.lookahead
+        ahead, self._ahead = self._ahead, None
+        packed = ahead[1] if ahead is not None and ahead[0] == start else \
+            self._block_tables(start)
+        if self._table is None:
+            self._table = packed
+        else:  # in place: a compiled sample is bound to this tensor
+            self._table.copy_(packed)
+        self._block_start = start
+        return i - start
+
+    def _block_tables(self, start):
+        """The packed table of the reference, feed-forward and probing from sample ``start``."""
+        L = self.lookahead
+        ts = torch.arange(start, start + L, dtype=torch.float64) * self.dt
+        ident = self.controller.identifier
+        tables = {}
+        for name, times in (("ref", ts), ("feedforward", ts + 0.5 * self.dt)):
+            parts = on_grid(self.reference, ident.regressor, times, self.B, self.n,
+                            self.dtype, self.device)
+            tables.update({f"{name}.{k}": v for k, v in enumerate(parts)})
+        if self.probing is not None:
+            tables["probe"] = on_times(self.probing, ts + 0.5 * self.dt)
+        if self._rows is None:
             self._rows = Packing(tables, 2)
-            self._table, self._block = self._rows.pack(tables, self.dtype), block
-        return self._table[i - block * self.lookahead]
-
-    def _ref_parts(self, i):
-        row = self._row(i)  # (first: it makes the block's packing)
-        parts = {k: v[0] for k, v in self._rows.unpack(row[None]).items()}
-        return (tuple(parts[f"ref.{k}"] for k in range(3)),
-                tuple(parts[f"feedforward.{k}"] for k in range(3)), parts.get("probe"))
+        return self._rows.pack(tables, self.dtype)
 
     # -- the sample as one function ------------------------------------------
-    def _function(self, step, unrolled):
-        """``sample(flat_state, y (B, n), row (width, B)) -> (flat_state, out (B, m + flags))``."""
-        packing, rows, bounds, gated = self._packing, self._rows, self._bounds, self._gated
+    def _function(self, step):
+        """``sample(state (width, B), inputs (B, n + 1), table) -> (width + m + flags, B)``."""
+        packing, rows, bounds, gated, n = self._packing, self._rows, self._bounds, self._gated, \
+            self.n
 
-        def sample(flat, y, row):
-            state, inputs = packing.unpack(flat), rows.unpack(row[None])
-            inputs = {k: v[0] for k, v in inputs.items()}
-            ref = tuple(inputs[f"ref.{k}"] for k in range(3))
-            feedforward = tuple(inputs[f"feedforward.{k}"] for k in range(3))
-            new, out = step.sample(state, y, ref, feedforward, inputs.get("probe"))
+        def sample(flat, inputs, table):
+            y = inputs[:, :n]
+            row = table.index_select(0, inputs[:1, n].long())
+            parts = {k: v[0] for k, v in rows.unpack(row).items()}
+            ref = tuple(parts[f"ref.{k}"] for k in range(3))
+            feedforward = tuple(parts[f"feedforward.{k}"] for k in range(3))
+            state = packing.unpack(flat)
+            new, out = step.sample(state, y, ref, feedforward, parts.get("probe"))
             flags = []
             if bounds is not None:
                 bad_y = out_of_bounds((y,), bounds[0])
                 bad_step = out_of_bounds((new["u"], new["C_hat"], new["W_hat"]), bounds[1])
-                keep = (bad_y | bad_step)[:, None]
+                keep = bad_y | bad_step
                 new = {k: torch.where(keep.view(-1, *([1] * (v.ndim - 1))), state[k], v)
                        for k, v in new.items()}
                 flags = [bad_y, bad_step]
             if gated:
                 flags.append(out["learning"])
-            columns = [new["u"]] + [f.to(y.dtype)[:, None] for f in flags]
-            return packing.pack(new, flat.dtype), torch.cat(columns, dim=1)
+            rest = [new["u"].T] + [f.to(flat.dtype)[None] for f in flags]
+            return torch.cat([packing.pack(new, flat.dtype)] + rest, dim=0)
 
         return sample
 
     def _build(self):
-        """The sample's graph for the packed state: compiled (``compile=True``) or eager."""
-        if self._graph is not None and self._graph_layout == self._packing.slices:
-            return
-        self._graph_layout = self._packing.slices
-        row = self._row(self.index + 1).clone()  # (first: it makes the block's packing)
-        eager = self._function(self.step_over(1), False)
+        """The sample's graph for the buffers: compiled (``compile=True``) or eager."""
+        args = (self._state, self._inputs, self._table)
         if not self.compile:
-            def graph(*args):
-                with torch.no_grad():
-                    return eager(*args)
-            self._graph = graph
-            return
+            function = self._function(self.step_over(1))
+        else:
+            function = self._compiled(args)
+            if function is None:
+                return  # packaged and bound: _run is set
+        buffer = self._buffer
+
+        def run():
+            with torch.no_grad():
+                buffer.copy_(function(*args))
+
+        self._run = run
+
+    def _compiled(self, args):
+        """The compiled sample; None where it is packaged and bound to the buffers (``_run``)."""
         from . import aot
         from .step import OnlineStep
 
         step = OnlineStep(None, self.controller, self.identifier_law, self.critic_law, self.dt,
                           self.critic_gate, unrolled=True)
-        function = self._function(step, True)
-        args = (self._flat, torch.zeros(self.B, self.n, dtype=self.dtype, device=self.device),
-                row)
-        built = None
+        function = self._function(step)
         if self.device.type == "cpu":
-            built = aot.packaged(function, function, args, args, AOT_OPTIONS,
+            sample = tuple(a.clone() for a in args)
+            sample[1][:, self.n] = self._inputs[:, self.n]
+            built = aot.packaged(function, function, sample, sample, AOT_OPTIONS,
                                  key={"sampled": 1})
-        if built is not None:
-            self._graph, self.packaged = built
-        else:
-            options = INDUCTOR_OPTIONS if self.device.type == "cpu" else {}
-            compiled = torch.compile(function, fullgraph=True, dynamic=False,
-                                     options={k: v for k, v in options.items()
-                                              if k != "unsafe_marked_cacheable_functions"})
-
-            def graph(*args):
-                with torch.no_grad():
-                    return compiled(*args)
-            self._graph = graph
-
+            if built is not None:
+                run, self.packaged = built
+                if isinstance(run, aot._CModel):
+                    self._run = aot.Bound(run, list(args), [self._buffer]).run
+                    return None
+                buffer = self._buffer
+                self._run = lambda: buffer.copy_(run(*args)[0])
+                return None
+        options = INDUCTOR_OPTIONS if self.device.type == "cpu" else {}
+        return torch.compile(function, fullgraph=True, dynamic=False,
+                             options={k: v for k, v in options.items()
+                                      if k != "unsafe_marked_cacheable_functions"})
