@@ -202,10 +202,19 @@ def main(argv=None) -> int:
         return 0
     import torch
 
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a sample is a few hundred small operations
+    try:
+        return _run(args, rest)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(args, rest) -> int:
+    """The controller's side: the plant started, the samples answered, the figures compared."""
     import torchadp as ta
     from experiments import na2014
 
-    torch.set_num_threads(1)
     flags = ["--critic", "law", "--T", str(args.T), "--no-figures", *rest]
     settings = na2014.settings_from_args(na2014.build_parser().parse_args(flags))
     if settings["batch"] != 1 or settings.get("noise", 0) > 0:
@@ -255,6 +264,7 @@ def main(argv=None) -> int:
                 C_hats[i // RECORD_EVERY] = controller.C_hat[0].numpy()
     finally:
         gc.enable()
+        gc.unfreeze()
         plant.wait(timeout=60)
     record = np.load(out)
     out.unlink()
@@ -272,6 +282,7 @@ def main(argv=None) -> int:
     call = calls[1:][np.isfinite(calls[1:])]
     summary = {
         "plant_realtime_scheduler": bool(record["realtime"]), "controller_polls": not args.block,
+        "controller_realtime_scheduler": realtime,
         "plant_send_late_us": {"median": float(np.median(record["late"][1:]) * 1e6),
                                "p99": float(np.percentile(record["late"][1:], 99) * 1e6),
                                "max": float(record["late"].max() * 1e6)},

@@ -1,5 +1,6 @@
 """The sampled controller of a real plant: the simulated loop's numbers, its timing rules, its faults."""
 
+import json
 import math
 
 import pytest
@@ -139,3 +140,16 @@ def test_state_dict_continues_exactly(run):
 def test_bad_settings_name_the_argument(options, match):
     with pytest.raises(ValueError, match=match):
         sampled(**options)
+
+
+def test_hardware_in_the_loop_runs_the_plant_in_another_process(tmp_path):
+    from experiments import hil
+
+    out = tmp_path / "hil.json"
+    assert hil.main(["--T", "0.4", "--eager", "--apply", "sample", "--json", str(out)]) == 0
+    summary = json.loads(out.read_text())
+    assert summary["samples"] == 400 and summary["latency_us"]["median"] > 0
+    assert not {"fault", "measurement", "gap"} & set(summary["reports"])
+    # the same plant and controller as the simulated run: a missed deadline (an eager
+    # sample, a loaded machine) holds a control one interval longer, no more
+    assert summary["relative_difference"]["tracking_rms"] < 0.1

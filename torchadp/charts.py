@@ -82,7 +82,14 @@ def _truth_metrics(prefix, truth, names=("C_true", "W_true")):
     return out
 
 
-def _charts(prefix, p, n, l, truth):
+#: the convergence tags each diagnostic of :meth:`OnlineStep.diagnostics` gives
+_CONVERGENCE = {"identifier_M": ["identifier_error_bound"],
+                "identifier_residual": ["identifier_residual"],
+                "critic_residual": ["critic_hjb_residual", "critic_hjb_residual_mean"]}
+
+
+def _charts(prefix, p, n, l, truth, convergence=()):
+    """The charts of one run; ``convergence``: the ``convergence/log10_`` tags it logs."""
     charts = {}
     for i in range(p):
         for j in range(n):
@@ -93,10 +100,9 @@ def _charts(prefix, p, n, l, truth):
         charts[f"{prefix}critic W[{i}] (W_true: the truth)"] = tags
     for i in range(n):
         charts[f"{prefix}tracking x{i}"] = [f"{prefix}signals/x{i}", f"{prefix}signals/xd{i}"]
-    tag = f"{prefix}convergence/log10_"
-    charts[f"{prefix}convergence without a truth, log10 (falls and stays low: converged)"] = [
-        tag + "identifier_error_bound", tag + "identifier_residual",
-        tag + "critic_hjb_residual", tag + "critic_hjb_residual_mean"]
+    if convergence:
+        charts[f"{prefix}convergence without a truth, log10 (falls and stays low: converged)"] = [
+            f"{prefix}convergence/log10_{name}" for name in convergence]
     if truth:
         charts[f"{prefix}truth, log10 relative errors and regret"] = [
             f"{prefix}truth/log10_relative_error_{key}" for key in ("C", "W") if key in truth] + [
@@ -127,7 +133,9 @@ class RunLog:
     (``convergence/``, log10): the identifier's online error bound
     ``||M1||_F / lambda_min(P1)`` (Remark 3), the relative residual of its
     filtered regression (11), the critic's relative HJB residual (33) and its
-    mean over the last :data:`WINDOW_S` seconds; and where a truth is given
+    mean over the last :data:`WINDOW_S` seconds (a critic law), the relative
+    cost reduction of each policy improvement (-30: none left to make); and
+    where a truth is given
     the log10 relative errors of ``C_hat`` and ``W_hat`` (``truth/``).
     """
 
@@ -148,10 +156,17 @@ class RunLog:
             self.truth_tags.update(_truth_metrics(self.prefixes[b], truth))
             self.truth_beside.update(_truth_metrics(self.prefixes[b], truth, ("C_hat", "W_hat")))
 
-    def start(self, p: int, n: int, l: int) -> None:
-        """Ask the logger for the charts of the logged runs."""
+    def start(self, p: int, n: int, l: int, diagnostics=(), improvement: bool = False) -> None:
+        """Ask the logger for the charts of the logged runs.
+
+        ``diagnostics``: the names :meth:`OnlineStep.diagnostics
+        <torchadp.OnlineStep.diagnostics>` gives; ``improvement``: a policy
+        improvement's gains are logged.
+        """
+        convergence = [t for k in _CONVERGENCE if k in diagnostics for t in _CONVERGENCE[k]]
+        convergence += ["critic_improvement"] if improvement else []
         for b in self.runs:
-            self.logger.group(_charts(self.prefixes[b], p, n, l, self.truth))
+            self.logger.group(_charts(self.prefixes[b], p, n, l, self.truth, convergence))
 
     def due(self, i: int) -> bool:
         return self.active and i % self.every == 0
@@ -183,5 +198,8 @@ class RunLog:
             J = last["J_new"][b] if last["taken"][b] else last["J_old"][b]
             if last["ready"][b] and math.isfinite(J):
                 metrics[f"{self.prefixes[b]}critic/J_hat"] = J
+                # what the improvement gained, relative: it falls to nothing as the policy converges
+                gain = (last["J_old"][b] - J) / last["J_old"][b] if last["J_old"][b] > 0 else 0.0
+                metrics[f"{self.prefixes[b]}convergence/log10_critic_improvement"] = _log10(gain)
             metrics[f"{self.prefixes[b]}critic/improved"] = float(taken[b])
         self.logger.log_metrics(metrics, step=i)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 
 from .step import CompiledChunk
@@ -61,6 +62,20 @@ class ChunkRunner:
         self.periods, self.tiles, self.fall_back = list(periods), tiles, fall_back
         self.chunk = CompiledChunk(step, device, tiles=tiles, stride=stride)
         self.part = None  # the masked chunk, for chunks that end early
+
+    @classmethod
+    def of_loop(cls, step, length, periods, N, log_every, record_every, tiles,
+                fall_back) -> "ChunkRunner":
+        """The runner of a loop's options: the chunk length, and records of the booked samples only.
+
+        ``length``: the loop's ``chunk_steps``; ``log_every``: 0 or False where nothing is logged.
+        """
+        ident, critic = step.controller.identifier, step.controller.critic
+        # the samples the loop books are multiples of this: the chunk records only those
+        booked = math.gcd(record_every, log_every or 0)
+        K = chunk_steps(length, ident.batch_size, ident, critic, record_every,
+                           math.gcd(*periods) if periods else None, N, booked)
+        return cls(step, ident.A.device, K, N, periods, tiles, math.gcd(K, booked), fall_back)
 
     def end(self, i: int):
         """The last sample of the chunk that starts at ``i``; None where there is no chunk."""

@@ -10,7 +10,6 @@ compiled chunk runs. :class:`~torchadp.SampledController` (a real plant) and
 from __future__ import annotations
 
 import warnings
-from typing import Callable
 
 import torch
 

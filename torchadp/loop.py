@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import contextlib
-import math
 import time
-import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -13,17 +11,18 @@ import torch
 
 from . import _threads
 from . import _validation as check
+from .bookkeeping import Bookkeeping
 from .charts import RunLog
-from .checkpoint import save_atomic
 from .chunked import ChunkRunner
-from .chunked import chunk_steps as _chunk_steps
+from .chunked import chunk_steps as _chunk_steps  # noqa: F401  (tests reach it here)
 from .controller_state import ControllerState
-from .guard import (SIGNALS, Divergence, ExcitationMonitor, ExcitationWarning, ExcitationWatch,
-                    FaultGuard, find_faults)
+from .fault_handling import FaultHandling
+from .guard import SIGNALS, ExcitationMonitor, ExcitationWatch, FaultGuard
 from .improvement import PolicyImprovement
 from .loggers import Logger, NullLogger
-from .optim import AdaptiveLaw, ParameterEstimationError
+from .optim import AdaptiveLaw
 from .optim.base import eigenvalue_range
+from .loop_state import CheckpointState
 from .recorder import Recorder, Trajectory
 from .simulator import SimulatedPlant
 from .step import OnlineStep, out_of_bounds
@@ -53,7 +52,7 @@ def _wants_compile(compile, steps, p, l, m=1, off_trajectory=None) -> bool:
     return compile is True or (compile == "auto" and small and steps >= COMPILE_MIN_STEPS)
 
 
-class OnlineLoop:
+class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
     """Plant, identifier, critic and control learning together, from ``t = 0`` to ``T``.
 
     The controller is sampled every ``dt``: at each sample the (noisy)
@@ -70,9 +69,11 @@ class OnlineLoop:
     ``dt/2``). All ``B`` runs go together along the batch dimension.
 
     The loop composes its roles: the plant's integration and the signals on
-    the grid (:class:`~torchadp.simulator.SimulatedPlant`), the controller
-    (:class:`~torchadp.SampledController`, the object a real plant uses, so
-    the simulated and the real loop take samples through the same code), the
+    the grid (:class:`~torchadp.simulator.SimulatedPlant`), the controller's
+    state and samples (:class:`~torchadp.controller_state.ControllerState`,
+    which :class:`~torchadp.SampledController`, the object a real plant uses,
+    is built on: the simulated and the real loop take samples through the
+    same code), the
     compiled chunks (:class:`~torchadp.chunked.ChunkRunner`), the recorder
     (:class:`~torchadp.recorder.Recorder`), the fault guard and the
     excitation watch (:mod:`torchadp.guard`) and the logging
@@ -203,33 +204,10 @@ class OnlineLoop:
         ident, critic = controller.identifier, controller.critic
         self.T = check.positive_float("T", T)
         self.dt = dt
-        for name, every in (("log_every", log_every), ("record_every", record_every)):
-            if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-                raise ValueError(f"{name} must be a positive integer, got {every!r}")
-        if policy_improvement is not None and not isinstance(policy_improvement,
-                                                             PolicyImprovement):
-            raise ValueError(f"policy_improvement must be a PolicyImprovement "
-                             f"(torchadp.improvement) or None, got "
-                             f"{type(policy_improvement).__name__}")
-        if policy_improvement is not None and policy_improvement.gate is not None and not \
-                isinstance(identifier_law, ParameterEstimationError):
-            raise ValueError("a policy_improvement with a gate needs a ParameterEstimationError "
-                             "identifier_law (it gates on that law's online error bound); give "
-                             "it gate=None to improve without one")
-        if dt > 2 * ident.k:
-            warnings.warn(f"dt = {dt} is more than twice the filter constant k = {ident.k}: the "
-                          f"filters (4) are then shorter than a sample and smooth nothing",
-                          stacklevel=2)
-        if checkpoint_every is not None:
-            check.positive_float("checkpoint_every", checkpoint_every)
-            if checkpoint_path is None:
-                raise ValueError("checkpoint_every needs a checkpoint_path")
-        for name, value in (("guard", guard), ("excitation_watch", excitation_watch)):
-            want = FaultGuard if name == "guard" else ExcitationWatch
-            if value is not None and not isinstance(value, want):
-                raise ValueError(f"{name} must be a {want.__name__} or None, got {value!r}")
-        if not isinstance(progress, bool):
-            raise ValueError(f"progress must be True or False, got {progress!r}")
+        check.loop_options(ident, identifier_law, dt, log_every=log_every,
+                           record_every=record_every, policy_improvement=policy_improvement,
+                           checkpoint_every=checkpoint_every, checkpoint_path=checkpoint_path,
+                           guard=guard, excitation_watch=excitation_watch, progress=progress)
         B, n, m, p, l = ident.batch_size, ident.n, ident.m, ident.p, critic.l
         self.threads, self.tiles = _threads.choose(threads, B), 1
         if not carry_over:
@@ -267,19 +245,16 @@ class OnlineLoop:
         self._bounds = None if guard is None else guard.bounds(widths, self.sim.x)
         self.runner = self._chunk_step = None
         if _wants_compile(compile, N, p, l, m, getattr(critic_law, "off_trajectory", None)):
-            # the samples the loop books are multiples of this: the chunk records only those
-            booked = math.gcd(record_every, log_every if self.log.active else 0)
-            periods = [k for k in (self.checkpoint_steps, self.improve_steps) if k]
-            K = _chunk_steps(chunk_steps, B, ident, critic, record_every,
-                             math.gcd(*periods) if periods else None, N, booked)
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._bounds, unrolled=True)
             if device.type == "cpu":
                 self.tiles = _threads.tiles(threads, B)
                 if threads is not None:  # the tiles' threads, not OpenMP's inside the kernels
                     self.threads = 1
-            self.runner = ChunkRunner(self._chunk_step, device, K, N, periods, self.tiles,
-                                      math.gcd(K, booked), fall_back=compile == "auto")
+            periods = [k for k in (self.checkpoint_steps, self.improve_steps) if k]
+            self.runner = ChunkRunner.of_loop(self._chunk_step, chunk_steps, periods, N,
+                                              self.log.active and log_every, record_every,
+                                              self.tiles, fall_back=compile == "auto")
         self.progress, self._bar = progress, None
 
     # -- the roles' state, as the loop's ------------------------------------
@@ -306,175 +281,11 @@ class OnlineLoop:
     def _chunk_inputs(self, first, count):
         return self.sim.chunk_inputs(first, count, self.runner.K)
 
-    # -- the online state ------------------------------------------------------
-    def _live(self) -> dict:
-        """References to every tensor that changes from step to step: the plant's and the controller's."""
-        return {"x": self.sim.x, **self.sampled.live()}
-
-    def _keep_good(self):
-        """Remember the state as the last good one.
-
-        ``x``, ``u`` and the law states are replaced, not changed in place, at
-        each step, so references keep them; the estimates and the identifier's
-        filters change in place and are copied, in one batched copy.
-        """
-        torch._foreach_copy_(list(self._good_copies.values()),
-                             list(self.sampled.inplace.values()))
-        good = self._live()
-        good.update(self._good_copies)
-        self._good, self._good_step = good, self.step
-
-    def _put(self, values: dict, rows=None):
-        """Write ``values`` back into the online state (only ``rows`` if given)."""
-        values = dict(values)
-        x = values.pop("x", None)
-        if x is not None:
-            self.sim.x = x if rows is None else torch.where(rows.view(-1, 1), x, self.sim.x)
-        self.sampled.put(values, rows)
-
-    def state_dict(self) -> dict:
-        """Everything needed to continue this run exactly (see the class docstring)."""
-        noise = self.measurement_noise
-        return {
-            "metadata": self.metadata, "step": self.step, "x": self.x, "wall_s": self._wall(),
-            **self.sampled.state_dict(),
-            "noise": noise.state_dict() if hasattr(noise, "state_dict") else None,
-            "trajectory": self.recorder.state_dict(),
-            "masked": dict(self.masked), "alive": self.alive,
-            **self.monitor.state_dict(), "error_scale": self.error_scale,
-            "improvement": None if self.improvement is None else self.improvement.state_dict(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        """Continue from :meth:`state_dict` of a loop built with the same arguments."""
-        self.recorder.load_state_dict(state["trajectory"])
-        self.step, self.wall_s = state["step"], state["wall_s"]
-        self.sim.x = state["x"]
-        self.sampled.load_state_dict(state)
-        if state["noise"] is not None:
-            self.measurement_noise.load_state_dict(state["noise"])
-        self.masked, self.alive = dict(state["masked"]), state["alive"]
-        self._all_alive = bool(self.alive.all())
-        self.monitor.load_state_dict(state)
-        # (checkpoints from before the policy improvement hold neither)
-        self.recorder.error_scale = state.get("error_scale", self.recorder.error_scale)
-        if self.improvement is not None and state.get("improvement") is not None:
-            self.improvement.load_state_dict(state["improvement"])
-        self._keep_good()
-
-    def _wall(self) -> float:
-        return self.wall_s + (time.perf_counter() - self._started if self._started else 0)
-
-    def save_checkpoint(self, path=None) -> Path:
-        """Write :meth:`state_dict` atomically to ``path`` (default: ``checkpoint_path``)."""
-        path = path or self.checkpoint_path
-        if path is None:
-            raise ValueError("save_checkpoint needs a path (or a checkpoint_path for the loop)")
-        return save_atomic(self.state_dict(), path)
-
-    # -- bookkeeping -----------------------------------------------------------
-    def _book(self, steps, x, u, C_hat, W_hat, ranges, learning, diagnostics):
-        """Record, watch and log the samples ``steps`` (a list, ascending).
-
-        ``x``, ``u``, ``C_hat``, ``W_hat`` hold those samples along a leading
-        dimension; ``ranges[name]`` is ``(lambda_min, lambda_max)`` of ``P1`` or
-        ``P2`` there (each ``(R, B)``, or None without that law); ``learning``
-        the gate's mask ``(R, B)`` or None; ``diagnostics`` those of
-        :meth:`OnlineStep.diagnostics <torchadp.OnlineStep.diagnostics>`, ``(R, B)``.
-        """
-        zero = x.new_zeros(x.shape[:2])
-        lam = {name: zero if r is None else r[0] for name, r in ranges.items()}
-        rows = self.recorder.rows(steps)
-        xd = self.sim.ref[0]
-        if rows:
-            self.recorder.book(steps, rows, x, xd, u, C_hat, W_hat, lam)
-            if self.watch is not None:
-                idx = torch.tensor(rows, device=x.device)
-                reports = self.monitor.update([steps[r] for r in rows], self.dt, {
-                    name: None if r is None else (r[0][idx], r[1][idx])
-                    for name, r in ranges.items()}, None if learning is None else learning[idx])
-                for name, i, _, text in reports:
-                    warnings.warn(text, ExcitationWarning, stacklevel=5)
-                    self.logger.log_event(f"events/loss_of_excitation_{name}", text, step=i)
-        if self.log.active:
-            self.log.log(steps, x, xd, u, C_hat, W_hat, lam, diagnostics)
-
-    def _book_current(self, i):
-        """:meth:`_book` of the current sample ``i`` (the eager loop)."""
-        if i % self.record_every and not self.log.due(i):
-            return
-        ident, critic = self.controller.identifier, self.controller.critic
-        ranges = {name: None if law is None or law.eigenvalue_range() is None
-                  else tuple(v[None] for v in law.eigenvalue_range())
-                  for name, law in (("P1", self.identifier_law), ("P2", self.critic_law))}
-        learning = self.sampled.learning
-        diagnostics = {} if not self.log.due(i) else {
-            k: v[None] for k, v in self.sampled.step_over(1).diagnostics(self._live()).items()}
-        self._book([i], self.x[None], self.u[None], ident.C_hat[None], critic.W_hat[None],
-                   ranges, None if learning is None else learning[None], diagnostics)
-
-    def _faults(self, i, xm, bad) -> dict:
-        """Fault checks on the sample just taken: ``{run: (signal, description)}``.
-
-        ``bad`` is the step's own flag per run (or None): where no run is bad
-        and none is masked, nothing more is computed.
-        """
-        if bad is not None and self._all_alive and not bool(bad.any()):
-            return {}
-        ident, critic = self.controller.identifier, self.controller.critic
-        parts = dict(zip(SIGNALS, (self.x, xm, self.u, ident.C_hat, critic.W_hat)))
-        return find_faults(parts, self._bounds, self.alive, i, i * self.dt)
-
-    def _mask(self, i, faults):
-        rows = torch.zeros_like(self.alive)
-        rows[list(faults)] = True
-        self._put(self._good, rows=rows)
-        self.alive = self.alive & ~rows
-        self._all_alive = False
-        for b, (signal, text) in faults.items():
-            self.masked[b] = (i, round(i * self.dt, 9), signal)
-            warnings.warn(f"masked: {text}", RuntimeWarning, stacklevel=4)
-            self.logger.log_event("events/masked_run", f"masked: {text}", step=i)
-
-    def _stop(self, i, faults):
-        """Put back the last good state, checkpoint it, flush the logger, raise."""
-        run, (signal, text) = next(iter(faults.items()))
-        path = None
-        if self._good is not None:
-            self._put(self._good)
-            self.step = self._good_step
-            if self.checkpoint_path is not None:
-                path = self.save_checkpoint()
-        self.logger.flush()
-        where = f"; the last good state (step {self.step}) is in {path}" if path else ""
-        recorded = self.rec.trimmed(self.step // self.record_every + 1 if self.step >= 0 else 0)
-        recorded.steps, recorded.wall_s = self.step, self._wall()
-        recorded.extra["masked"] = dict(self.masked)
-        raise Divergence(f"run stopped: {text}{where}", i, i * self.dt, run, signal, path,
-                         recorded)
-
     # -- the loop --------------------------------------------------------------
     def run(self) -> Trajectory:
         """Run from where the loop is to ``T``; returns the recorded :class:`Trajectory`."""
-        if self.step < 0:
-            ident = self.controller.identifier
-            self.log.start(ident.p, ident.n, self.controller.critic.l)
-        with _threads.intra_op(self.threads), self._progress_bar():
+        with _threads.intra_op(self.threads), _progress_bar(self):
             return self._run()
-
-    @contextlib.contextmanager
-    def _progress_bar(self):
-        if not self.progress:
-            yield
-            return
-        from tqdm import tqdm
-
-        with tqdm(total=self.N, initial=max(self.step, 0), unit="step", delay=2.0, leave=False,
-                  desc="torchadp", mininterval=0.5) as self._bar:
-            try:
-                yield
-            finally:
-                self._bar = None
 
     def _run(self) -> Trajectory:
         start = self._started = time.perf_counter()
@@ -486,6 +297,10 @@ class OnlineLoop:
                     noise, probe, ref, ff = self.sim.inputs(0)
                     xm = self.x if noise is None else self.x + noise
                     self.sampled.start(xm, ref, ff, probe)
+                    ident = self.controller.identifier
+                    self.log.start(ident.p, ident.n, self.controller.critic.l,  # (now: the
+                                   self.sampled.step_over(1).diagnostics(self._live()),  # laws
+                                   self.improvement is not None)  # have their first samples)
                     self._after_step(0, xm, None)
                 i = self.step + 1
                 while i <= self.N:
@@ -556,30 +371,9 @@ class OnlineLoop:
         self._done_through(last)
         return True
 
-    def _leave_inference(self):
-        """Swap the tensors made under ``inference_mode`` for ordinary ones.
-
-        The loop runs in inference mode (cheaper per operation than
-        ``no_grad``); what it leaves behind must stay usable by ordinary code,
-        in-place operations and autograd included.
-        """
-        for key, value in self._live().items():
-            if isinstance(value, torch.Tensor) and torch.is_inference(value):
-                self._put({key: value.clone()})
-        self.monitor.peak = {k: v.clone() for k, v in self.monitor.peak.items()}
-        self._keep_good()
-
     def _after_step(self, i, xm, bad):
         if self.guard is not None:
-            if not self._all_alive:
-                self._put(self._good, rows=~self.alive)  # masked runs stay frozen
-            faults = self._faults(i, xm, bad)
-            if faults:
-                if self.guard.on_fault == "raise" or self._good is None:
-                    self._stop(i, faults)
-                self._mask(i, faults)
-                if not self.alive.any():
-                    self._stop(i, faults)
+            self._guard(i, xm, bad)
         self._book_current(i)
         self._done_through(i)
 
@@ -607,6 +401,21 @@ class OnlineLoop:
                                                + time.perf_counter() - started)
             if self.log.active and len(improvement.history) > calls:
                 self.log.improvement(i, improvement.history[-1], taken)
+
+
+@contextlib.contextmanager
+def _progress_bar(loop):
+    if not loop.progress:
+        yield
+        return
+    from tqdm import tqdm
+
+    with tqdm(total=loop.N, initial=max(loop.step, 0), unit="step", delay=2.0, leave=False,
+              desc="torchadp", mininterval=0.5) as loop._bar:
+        try:
+            yield
+        finally:
+            loop._bar = None
 
 
 def simulate(plant: Callable, controller: TrackingController,

@@ -45,3 +45,65 @@ def on_times(signal, ts: torch.Tensor) -> torch.Tensor:
     if hasattr(signal, "on_grid"):
         return signal.on_grid(ts)
     return torch.stack([signal(t) for t in ts.tolist()])
+
+
+class ReferenceBlocks:
+    """The reference, the feed-forward and the probing ahead of a real-time controller, in blocks.
+
+    A block holds ``lookahead`` grid samples ``i dt`` from a multiple of
+    ``lookahead`` on, packed as one ``(lookahead, width, B)`` :attr:`table`
+    (the same tensor from block to block: a compiled sample is bound to it);
+    :meth:`prepare` evaluates the next block ahead of need.
+    """
+
+    def __init__(self, reference, probing, regressor, dt, B, n, dtype, device, lookahead):
+        self.reference, self.probing, self.regressor = reference, probing, regressor
+        self.dt, self.B, self.n, self.dtype, self.device = dt, B, n, dtype, device
+        self.lookahead = lookahead
+        self.table = self.rows = self._ahead = None
+        self.start = None  # the first sample of the block in the table
+
+    def row(self, i: int) -> int:
+        """The row of sample ``i`` in :attr:`table`, its block loaded where needed."""
+        j = i - self.start if self.start is not None else -1
+        return j if 0 <= j < self.lookahead else self.load(i)
+
+    def load(self, i: int) -> int:
+        """Load the block holding sample ``i``; ``i``'s row."""
+        start = i // self.lookahead * self.lookahead
+        ahead, self._ahead = self._ahead, None
+        packed = ahead[1] if ahead is not None and ahead[0] == start else self._tables(start)
+        if self.table is None:
+            self.table = packed
+        else:
+            self.table.copy_(packed)
+        self.start = start
+        return i - start
+
+    def prepare(self, index: int) -> None:
+        """Evaluate the block after this one once sample ``index`` is in its last quarter."""
+        following = self.start + self.lookahead
+        if self._ahead is None and index >= following - self.lookahead // 4:
+            self._ahead = (following, self._tables(following))
+
+    def parts(self, i: int) -> tuple:
+        """``(ref, feedforward, probe)`` of sample ``i``, as :class:`~torchadp.OnlineStep` takes them."""
+        j = self.row(i)
+        parts = {k: v[0] for k, v in self.rows.unpack(self.table[j][None]).items()}
+        return (tuple(parts[f"ref.{k}"] for k in range(3)),
+                tuple(parts[f"feedforward.{k}"] for k in range(3)), parts.get("probe"))
+
+    def _tables(self, start):
+        from .step import Packing
+
+        ts = torch.arange(start, start + self.lookahead, dtype=torch.float64) * self.dt
+        tables = {}
+        for name, times in (("ref", ts), ("feedforward", ts + 0.5 * self.dt)):
+            parts = on_grid(self.reference, self.regressor, times, self.B, self.n, self.dtype,
+                            self.device)
+            tables.update({f"{name}.{k}": v for k, v in enumerate(parts)})
+        if self.probing is not None:
+            tables["probe"] = on_times(self.probing, ts + 0.5 * self.dt)
+        if self.rows is None:
+            self.rows = Packing(tables, 2)
+        return self.rows.pack(tables, self.dtype)

@@ -5,14 +5,14 @@ from __future__ import annotations
 import collections
 from typing import Callable, NamedTuple
 
-import numpy as np
 import torch
 
 from .controller_state import ControllerState
 from .guard import ExcitationMonitor, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
-from .reference import check_signal, on_grid, on_times
-from .step import AOT_OPTIONS, INDUCTOR_OPTIONS, Packing, out_of_bounds
+from .reference import ReferenceBlocks, check_signal
+from .sample_graph import compiled_run, sample_function
+from .step import OnlineStep, Packing, out_of_bounds
 
 
 class Report(NamedTuple):
@@ -127,6 +127,8 @@ class SampledController(ControllerState):
         self.reference, self.probing, self.guard, self.fallback = reference, probing, guard, \
             fallback
         self.max_gap, self.watch_every, self.lookahead = max_gap, watch_every, lookahead
+        self._blocks = ReferenceBlocks(reference, probing, ident.regressor, dt, self.B, self.n,
+                                       self.dtype, self.device, lookahead)
         self.compile, self.logger, self.on_report = compile, logger or NullLogger(), on_report
         self.watch = excitation_watch
         self.monitor = ExcitationMonitor(excitation_watch, self.B, ident.A)
@@ -141,8 +143,7 @@ class SampledController(ControllerState):
         self.reports = collections.deque(maxlen=1000)
         self._dropped = 0  # samples not taken since the last one taken
         self.packaged = None  # the compiled sample's package, where it runs from one
-        self._packing = self._rows = self._buffer = self._run = None
-        self._inputs_numpy = self._table = self._ahead = None
+        self._packing = self._buffer = self._run = self._inputs_numpy = None
         self._checked, self._housekeeper, self._watched = guard is not None, False, 0
 
     # -- the real-time call ----------------------------------------------------
@@ -153,9 +154,10 @@ class SampledController(ControllerState):
         if i != self._next or inputs is None or y is None or isinstance(y, torch.Tensor):
             return self._special(i, t, y)
         # the common path, kept to a few Python operations: a sample costs microseconds
-        j = i - self._block_start
+        blocks = self._blocks
+        j = i - blocks.start
         if j >= self.lookahead:
-            j = self._load_block(i)
+            j = blocks.load(i)
         inputs[:, :self.n] = y
         inputs[:, self.n] = j
         self._run()
@@ -184,10 +186,7 @@ class SampledController(ControllerState):
             self._report(i, t, "stale", f"a sample at t = {t:.6g} s (grid sample {i}) not "
                          f"after the last one taken ({self.index}): the held control")
             return self._held()
-        j = i - self._block_start
-        if not 0 <= j < self.lookahead:
-            j = self._load_block(i)
-        self._set_inputs(y, j)
+        self._set_inputs(y, self._blocks.row(i))
         if gap == 1:  # the next sample, from a tensor (or off the CPU)
             self._run()
             return self._answer(i, t)
@@ -196,7 +195,7 @@ class SampledController(ControllerState):
                          f"taken: taken over that interval")
         function = self._function(self.step_over(gap))
         with torch.no_grad():
-            self._buffer.copy_(function(self._state, self._inputs, self._table))
+            self._buffer.copy_(function(self._state, self._inputs, self._blocks.table))
         return self._answer(i, t)
 
     def _start(self, i, t, y):
@@ -212,11 +211,7 @@ class SampledController(ControllerState):
         self.sync()
         kept = {k: v.clone() for k, v in ControllerState.live(self).items()
                 if isinstance(v, torch.Tensor)} if self.index is not None else None
-        self._load_block(i)
-        parts = {k: v[0] for k, v in self._rows.unpack(self._table[i - self._block_start][None])
-                 .items()}
-        self.start(y, tuple(parts[f"ref.{k}"] for k in range(3)),
-                   tuple(parts[f"feedforward.{k}"] for k in range(3)), parts.get("probe"))
+        self.start(y, *self._blocks.parts(i))
         if kept is not None and self._bounds is not None and bool(out_of_bounds(
                 (self.u, self.inplace["C_hat"], self.inplace["W_hat"]), self._bounds[1]).any()):
             self.put(kept)
@@ -339,7 +334,7 @@ class SampledController(ControllerState):
         self.monitor.load_state_dict(state)
         self._next = None if self.index is None else self.index + 1
         if self.index is not None:
-            self._load_block(self.index + 1)
+            self._blocks.row(self.index + 1)
             self._pack()
 
     # -- the buffers: state, inputs, reference ---------------------------------
@@ -402,107 +397,25 @@ class SampledController(ControllerState):
             return
         if self.index - self._watched >= self.watch_every and self.watch is not None:
             self._watch_excitation(self.index)
-        start = self._block_start + self.lookahead
-        if self._ahead is None and self.index >= start - self.lookahead // 4:
-            self._ahead = (start, self._block_tables(start))
+        self._blocks.prepare(self.index)
 
-    def _load_block(self, i) -> int:
-        """The reference's table for the block of ``lookahead`` samples holding ``i``; ``i``'s row."""
-        start = i // self.lookahead * self.lookahead
-        ahead, self._ahead = self._ahead, None
-        packed = ahead[1] if ahead is not None and ahead[0] == start else \
-            self._block_tables(start)
-        if self._table is None:
-            self._table = packed
-        else:  # in place: a compiled sample is bound to this tensor
-            self._table.copy_(packed)
-        self._block_start = start
-        return i - start
-
-    def _block_tables(self, start):
-        """The packed table of the reference, feed-forward and probing from sample ``start``."""
-        L = self.lookahead
-        ts = torch.arange(start, start + L, dtype=torch.float64) * self.dt
-        ident = self.controller.identifier
-        tables = {}
-        for name, times in (("ref", ts), ("feedforward", ts + 0.5 * self.dt)):
-            parts = on_grid(self.reference, ident.regressor, times, self.B, self.n,
-                            self.dtype, self.device)
-            tables.update({f"{name}.{k}": v for k, v in enumerate(parts)})
-        if self.probing is not None:
-            tables["probe"] = on_times(self.probing, ts + 0.5 * self.dt)
-        if self._rows is None:
-            self._rows = Packing(tables, 2)
-        return self._rows.pack(tables, self.dtype)
-
-    # -- the sample as one function ------------------------------------------
+    # -- the sample as one graph ---------------------------------------------
     def _function(self, step):
-        """``sample(state (width, B), inputs (B, n + 1), table) -> (width + m + flags, B)``."""
-        packing, rows, bounds, gated, n = self._packing, self._rows, self._bounds, self._gated, \
-            self.n
-
-        def sample(flat, inputs, table):
-            y = inputs[:, :n]
-            row = table.index_select(0, inputs[:1, n].long())
-            parts = {k: v[0] for k, v in rows.unpack(row).items()}
-            ref = tuple(parts[f"ref.{k}"] for k in range(3))
-            feedforward = tuple(parts[f"feedforward.{k}"] for k in range(3))
-            state = packing.unpack(flat)
-            new, out = step.sample(state, y, ref, feedforward, parts.get("probe"))
-            flags = []
-            if bounds is not None:
-                bad_y = out_of_bounds((y,), bounds[0])
-                bad_step = out_of_bounds((new["u"], new["C_hat"], new["W_hat"]), bounds[1])
-                keep = bad_y | bad_step
-                new = {k: torch.where(keep.view(-1, *([1] * (v.ndim - 1))), state[k], v)
-                       for k, v in new.items()}
-                flags = [bad_y, bad_step]
-            if gated:
-                flags.append(out["learning"])
-            rest = [new["u"].T] + [f.to(flat.dtype)[None] for f in flags]
-            return torch.cat([packing.pack(new, flat.dtype)] + rest, dim=0)
-
-        return sample
+        return sample_function(step, self._packing, self._blocks.rows, self._bounds,
+                               self._gated, self.n)
 
     def _build(self):
-        """The sample's graph for the buffers: compiled (``compile=True``) or eager."""
-        args = (self._state, self._inputs, self._table)
-        if not self.compile:
-            function = self._function(self.step_over(1))
-        else:
-            function = self._compiled(args)
-            if function is None:
-                return  # packaged and bound: _run is set
-        buffer = self._buffer
+        """The sample's run on the buffers: compiled (``compile=True``) or eager."""
+        args = (self._state, self._inputs, self._blocks.table)
+        if self.compile:
+            step = OnlineStep(None, self.controller, self.identifier_law, self.critic_law,
+                              self.dt, self.critic_gate, unrolled=True)
+            self._run, self.packaged = compiled_run(self._function(step), args, self._buffer)
+            return
+        function, buffer = self._function(self.step_over(1)), self._buffer
 
         def run():
             with torch.no_grad():
                 buffer.copy_(function(*args))
 
         self._run = run
-
-    def _compiled(self, args):
-        """The compiled sample; None where it is packaged and bound to the buffers (``_run``)."""
-        from . import aot
-        from .step import OnlineStep
-
-        step = OnlineStep(None, self.controller, self.identifier_law, self.critic_law, self.dt,
-                          self.critic_gate, unrolled=True)
-        function = self._function(step)
-        if self.device.type == "cpu":
-            sample = tuple(a.clone() for a in args)
-            sample[1][:, self.n] = self._inputs[:, self.n]
-            built = aot.packaged(function, function, sample, sample, AOT_OPTIONS,
-                                 key={"sampled": 1})
-            if built is not None:
-                run, self.packaged = built
-                if isinstance(run, aot._CModel):
-                    self._run = aot.Bound(run, list(args), [self._buffer]).run
-                    return None
-                buffer = self._buffer
-                self._run = lambda: buffer.copy_(run(*args)[0])
-                return None
-        options = INDUCTOR_OPTIONS if self.device.type == "cpu" else {}
-        return torch.compile(function, fullgraph=True, dynamic=False,
-                             options={k: v for k, v in options.items()
-                                      if k != "unsafe_marked_cacheable_functions"})
