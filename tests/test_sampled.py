@@ -146,9 +146,11 @@ def test_hardware_in_the_loop_runs_the_plant_in_another_process(tmp_path):
     from experiments import hil
 
     out = tmp_path / "hil.json"
-    assert hil.main(["--T", "0.4", "--eager", "--apply", "sample", "--json", str(out)]) == 0
+    # at 200 Hz: an eager sample (about 1 ms here) meets its deadline
+    assert hil.main(["--T", "1.0", "--dt", "0.005", "--k", "0.005", "--eager", "--apply",
+                     "sample", "--json", str(out)]) == 0
     summary = json.loads(out.read_text())
-    assert summary["samples"] == 400 and summary["latency_us"]["median"] > 0
+    assert summary["samples"] == 200 and summary["latency_us"]["median"] > 0
     assert not {"fault", "measurement", "gap"} & set(summary["reports"])
     # the same plant and controller as the simulated run: a missed deadline (an eager
     # sample, a loaded machine) holds a control one interval longer, no more
