@@ -251,5 +251,6 @@ def test_the_truth_free_convergence_charts_read_the_laws_own_numbers():
     window = [10 ** v for v in hjb[-20:]]  # 1 s of samples logged every 50 ms: all 11 of them
     assert mean[-1] == pytest.approx(math.log10(sum(window) / len(window)), abs=1e-9)
     assert all(-30 <= v <= 0 for v in hjb)  # relative residuals: at most 1
-    charts = logger.charts["convergence without a truth, log10 (falls and stays low: converged)"]
-    assert set(charts) <= set(logger.history)
+    charted = {tag for title, tags in logger.charts.items() if title.startswith("convergence")
+               for tag in tags}
+    assert charted == {t for t in logger.history if t.startswith("convergence/")}

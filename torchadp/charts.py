@@ -7,6 +7,8 @@ import math
 
 #: the critic's HJB residual is also drawn as its mean over this many seconds
 WINDOW_S = 1.0
+#: a policy improvement's relative gain below this (float64's resolution) is drawn at it
+GAIN_FLOOR = 1e-16
 #: log10 of a zero lambda_min is drawn at this floor (TensorBoard has no -inf)
 LOG10_FLOOR = -30.0
 
@@ -88,6 +90,20 @@ _CONVERGENCE = {"identifier_M": ["identifier_error_bound"],
                 "critic_residual": ["critic_hjb_residual", "critic_hjb_residual_mean"]}
 
 
+#: what each convergence chart shows, and what converged looks like there
+CONVERGENCE_TITLES = {
+    "identifier_error_bound": "log10 identifier error bound ||M1|| / lambda_min(P1) (Remark 3): "
+                              "falls by orders and stays low",
+    "identifier_residual": "log10 relative residual of the filtered regression (11): falls to "
+                           "the noise level and stays",
+    "critic_hjb_residual": "log10 relative HJB residual (33) of the critic's sample",
+    "critic_hjb_residual_mean": "log10 relative HJB residual, mean over 1 s: falls and stays "
+                                "low (a floor: the basis cannot hold V)",
+    "critic_improvement": "log10 relative cost the last policy improvement gained: falls and "
+                          "stays low (-16: nothing left to gain)",
+}
+
+
 def _charts(prefix, p, n, l, truth, convergence=()):
     """The charts of one run; ``convergence``: the ``convergence/log10_`` tags it logs."""
     charts = {}
@@ -100,12 +116,15 @@ def _charts(prefix, p, n, l, truth, convergence=()):
         charts[f"{prefix}critic W[{i}] (W_true: the truth)"] = tags
     for i in range(n):
         charts[f"{prefix}tracking x{i}"] = [f"{prefix}signals/x{i}", f"{prefix}signals/xd{i}"]
-    if convergence:
-        charts[f"{prefix}convergence without a truth, log10 (falls and stays low: converged)"] = [
-            f"{prefix}convergence/log10_{name}" for name in convergence]
+    for name in convergence:  # one chart each: a line of its own, titled by what it means
+        charts[f"{prefix}convergence: {CONVERGENCE_TITLES[name]}"] = [
+            f"{prefix}convergence/log10_{name}"]
     if truth:
-        charts[f"{prefix}truth, log10 relative errors and regret"] = [
-            f"{prefix}truth/log10_relative_error_{key}" for key in ("C", "W") if key in truth] + [
+        for key in ("C", "W"):
+            if key in truth:
+                charts[f"{prefix}truth: log10 ||{key}_hat - {key}|| / ||{key}||"] = [
+                    f"{prefix}truth/log10_relative_error_{key}"]
+        charts[f"{prefix}truth: log10 critic regret (J(W_hat) - J_best) / J_best"] = [
             f"{prefix}truth/log10_critic_regret"]
     charts[f"{prefix}excitation, log10 lambda_min (-30: zero)"] = [
         f"{prefix}excitation/log10_lambda_min_P1", f"{prefix}excitation/log10_lambda_min_P2"]
@@ -134,7 +153,7 @@ class RunLog:
     ``||M1||_F / lambda_min(P1)`` (Remark 3), the relative residual of its
     filtered regression (11), the critic's relative HJB residual (33) and its
     mean over the last :data:`WINDOW_S` seconds (a critic law), the relative
-    cost reduction of each policy improvement (-30: none left to make); and
+    cost reduction of each policy improvement (-16: none left to make); and
     where a truth is given
     the log10 relative errors of ``C_hat`` and ``W_hat`` (``truth/``).
     """
@@ -149,6 +168,7 @@ class RunLog:
         # the critic residuals of the last WINDOW_S seconds of logged samples, per run
         self.windows = {b: collections.deque(maxlen=max(1, round(WINDOW_S / (every * dt))))
                         for b in self.runs}
+        self.gains = {}  # run -> log10 of what its last policy improvement gained
         # the truths' tags do not change: formed once, logged at every logged step (as their
         # own tags here, and under the estimates' tags for the logger's run beside this one)
         self.truth_tags, self.truth_beside = {}, {}
@@ -186,6 +206,9 @@ class RunLog:
                                         W_hat[r], lam["P1"][r], lam["P2"][r]))
                 metrics.update(_convergence(b, self.prefixes[b], diagnostics, r, lam["P1"][r],
                                             C_hat[r], W_hat[r], self.truth, self.windows[b]))
+                if b in self.gains:
+                    metrics[f"{self.prefixes[b]}convergence/log10_critic_improvement"] = \
+                        self.gains[b]
             metrics["time_s"] = i * self.dt  # the step axis in seconds
             self.logger.log_metrics(metrics, step=i)
             if self.truth_beside:  # drawn in its own colour in the estimates' charts
@@ -199,7 +222,8 @@ class RunLog:
             if last["ready"][b] and math.isfinite(J):
                 metrics[f"{self.prefixes[b]}critic/J_hat"] = J
                 # what the improvement gained, relative: it falls to nothing as the policy converges
+                # what it gained, relative; drawn at every logged sample from here on
                 gain = (last["J_old"][b] - J) / last["J_old"][b] if last["J_old"][b] > 0 else 0.0
-                metrics[f"{self.prefixes[b]}convergence/log10_critic_improvement"] = _log10(gain)
+                self.gains[b] = math.log10(max(gain, GAIN_FLOOR))
             metrics[f"{self.prefixes[b]}critic/improved"] = float(taken[b])
         self.logger.log_metrics(metrics, step=i)

@@ -148,7 +148,12 @@ class TensorBoardLogger(Logger):
             self.writer.add_scalar(tag, float(value))
 
     def group(self, charts):
-        layout = {"torchadp": {title: ["Multiline", tags] for title, tags in charts.items()}}
+        import re
+
+        # a chart's tags are regular expressions to TensorBoard: anchored, so that a tag
+        # does not also draw the tags it is a prefix of
+        layout = {"torchadp": {title: ["Multiline", [f"^{re.escape(t)}$" for t in tags]]
+                               for title, tags in charts.items()}}
         self.writer.add_custom_scalars(layout)
 
     def log_event(self, tag, text, step):
