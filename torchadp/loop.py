@@ -246,7 +246,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         self.runner = self._chunk_step = None
         if _wants_compile(compile, N, p, l, m, getattr(critic_law, "off_trajectory", None)):
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
-                                          critic_gate, bounds=self._bounds, unrolled=True)
+                                          critic_gate, bounds=self._bounds, unrolled=True,
+                                          diagnose=self.log.active)
             if device.type == "cpu":
                 self.tiles = _threads.tiles(threads, B)
                 if threads is not None:  # the tiles' threads, not OpenMP's inside the kernels

@@ -73,6 +73,8 @@ class OnlineStep:
     bounds : Tensor or None
         Entry bounds of ``[x, measurement, u, C_hat, W_hat]`` flattened per
         run; None: no fault flags.
+    diagnose : bool
+        A compiled chunk records :meth:`diagnostics` too (for the logger).
     unrolled : bool
         Small solves and the gate's definiteness test written out elementwise
         (for a compiled graph) instead of ``torch.linalg`` calls. Without it the
@@ -82,8 +84,8 @@ class OnlineStep:
     """
 
     def __init__(self, plant, controller, identifier_law, critic_law, dt, critic_gate=None,
-                 bounds=None, unrolled=False):
-        self.plant, self.controller = plant, controller
+                 bounds=None, unrolled=False, diagnose=False):
+        self.plant, self.controller, self.diagnose = plant, controller, diagnose
         self.identifier_law, self.critic_law = identifier_law, critic_law
         self.dt, self.critic_gate, self.bounds, self.unrolled = dt, critic_gate, bounds, unrolled
         self._laws = {name: None if law is None else law.interval_function(dt, unrolled)
@@ -316,7 +318,8 @@ def _record(step: OnlineStep, state: dict) -> dict:
     """What a chunk records of a sample: the state's signals, the laws' excitation, the flags."""
     record = {k: state[k] for k in ("x", "u", "C_hat", "W_hat")}
     record.update(step.excitation_matrices(state))
-    record.update(step.diagnostics(state))
+    if step.diagnose:  # only where they are logged: at one run they cost 6% of a sample
+        record.update(step.diagnostics(state))
     record.update({k: state[k] for k in FLAGS if k in state})
     return record
 
