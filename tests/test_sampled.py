@@ -132,6 +132,15 @@ def test_state_dict_continues_exactly(run):
     assert torch.equal(first.W_hat, second.W_hat)
 
 
+def test_a_measurement_of_the_wrong_shape_names_the_shape_expected(run):
+    sc = sampled()
+    run_to(sc, 3, run)
+    for y in ([0.1, 0.2, 0.3], torch.zeros(3)):
+        with pytest.raises(ValueError, match=r"y must be a measurement of shape \(1, 2\)"):
+            sc(3 * DT, y)
+    assert sc.index == 2 and torch.isfinite(sc(3 * DT, run.x[3, 0])).all()
+
+
 @pytest.mark.parametrize("options, match", [
     ({"max_gap": 0}, "max_gap"), ({"compile": "auto"}, "compile"),
     ({"fallback": 3}, "fallback"), ({"guard": 1.0}, "guard"),

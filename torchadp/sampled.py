@@ -62,9 +62,12 @@ class SampledController(ControllerState):
     its state from before it (``'fault'``); both get the *safe control*: the
     control held until then, or ``fallback(t, y_last)`` where given
     (``y_last``: the last measurement taken, ``(B, n)``; before any, zeros).
-    Nothing raises inside a call once the controller is built: every report
-    is a :class:`Report` in :attr:`reports` (the latest 1000), counted in
-    :attr:`counts`, sent to the logger as an event and to ``on_report``.
+    Nothing the plant does makes a call raise (a measurement of the wrong
+    shape is the caller's error: ``ValueError``): every report is a
+    :class:`Report` in :attr:`reports` (the latest 1000), counted in
+    :attr:`counts`, sent to the logger as an event and to ``on_report``. In a
+    batch the runs share the clock: a run that took nothing at a sample the
+    others took goes on with the next one.
 
     Parameters
     ----------
@@ -117,9 +120,6 @@ class SampledController(ControllerState):
         ident = controller.identifier
         self.B, self.n, self.m = ident.batch_size, ident.n, ident.m
         self.dtype, self.device = ident.A.dtype, ident.A.device
-        self._shape = (self.B, self.n)
-        self._numpy_dtype = (torch.empty(0, dtype=self.dtype).numpy().dtype
-                             if self.device.type == "cpu" else None)
         if probing is not None:
             check_signal("probing", probing, self.B, self.m, self.dtype, self.device)
         if not carry_over:
@@ -158,7 +158,11 @@ class SampledController(ControllerState):
         j = i - blocks.start
         if j >= self.lookahead:
             j = blocks.load(i)
-        inputs[:, :self.n] = y
+        try:
+            inputs[:, :self.n] = y
+        except ValueError:  # (a shape numpy cannot broadcast: the caller's error)
+            self._measurement(y)
+            raise
         inputs[:, self.n] = j
         self._run()
         return self._answer(i, t)
@@ -371,6 +375,10 @@ class SampledController(ControllerState):
     def _measurement(self, y) -> torch.Tensor:
         """``y`` as a ``(B, n)`` tensor of the controller's dtype and device."""
         y = torch.as_tensor(y, dtype=self.dtype, device=self.device)
+        if y.numel() != self.B * self.n or y.ndim > 2:
+            raise ValueError(f"y must be a measurement of shape ({self.B}, {self.n})"
+                             f"{f' or ({self.n},)' if self.B == 1 else ''}, got "
+                             f"{tuple(y.shape)}")
         return y.reshape(self.B, self.n)
 
     def _set_inputs(self, y, j):
