@@ -98,8 +98,9 @@ def run_plant(port: int, samples: int, dt: float, x0, out: str, at_sample: bool)
     xs[0] = x
     start = time.perf_counter()
     for i in range(samples):
-        # the control of sample i, held until its successor arrives
         next_at = start + (i + 1) * dt
+        # x at sample i + 1: the first interval is integrated here, each later one as soon
+        # as its control has arrived (end of the pass before)
         x = rk4(x, u, dt) if i == 0 else x
         now = time.perf_counter()
         if now < next_at - SPIN_S:
