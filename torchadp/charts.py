@@ -124,6 +124,7 @@ def _charts(prefix, p, n, l, truth, convergence=()):
             if key in truth:
                 charts[f"{prefix}truth: log10 ||{key}_hat - {key}|| / ||{key}||"] = [
                     f"{prefix}truth/log10_relative_error_{key}"]
+    if "W" in truth:  # (logged by an experiment that computes its policy's cost: na2014)
         charts[f"{prefix}truth: log10 critic regret (J(W_hat) - J_best) / J_best"] = [
             f"{prefix}truth/log10_critic_regret"]
     charts[f"{prefix}excitation, log10 lambda_min (-30: zero)"] = [

@@ -203,7 +203,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         self.sampled = ControllerState(controller, identifier_law, critic_law, dt, critic_gate)
         ident, critic = controller.identifier, controller.critic
         self.T = check.positive_float("T", T)
-        self.dt = dt
+        self.dt = dt = self.sampled.dt
         check.loop_options(ident, identifier_law, dt, log_every=log_every,
                            record_every=record_every, policy_improvement=policy_improvement,
                            checkpoint_every=checkpoint_every, checkpoint_path=checkpoint_path,

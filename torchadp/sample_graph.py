@@ -60,7 +60,10 @@ def compiled_run(function, args: tuple, buffer: torch.Tensor):
         if built is not None:
             run, path = built
             if isinstance(run, aot._CModel):
-                return aot.Bound(run, list(args), [buffer]).run, path
+                try:
+                    return aot.Bound(run, list(args), [buffer]).run, path
+                except (OSError, AttributeError):  # no libtorch_cpu.so's C shim by that name
+                    pass
             return (lambda: buffer.copy_(run(*args)[0])), path
     options = INDUCTOR_OPTIONS if buffer.device.type == "cpu" else {}
     compiled = torch.compile(function, fullgraph=True, dynamic=False,
