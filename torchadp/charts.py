@@ -98,7 +98,7 @@ CONVERGENCE_TITLES = {
                            "the noise level and stays",
     "critic_hjb_residual": "log10 relative HJB residual (33) of the critic's sample",
     "critic_hjb_residual_mean": "log10 relative HJB residual, mean over 1 s: falls and stays "
-                                "low (a floor: the basis cannot hold V)",
+                                "low (stuck near 0: the critic is not learning)",
     "critic_improvement": "log10 relative cost the last policy improvement gained: falls and "
                           "stays low (-16: nothing left to gain)",
 }
