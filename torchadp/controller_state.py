@@ -105,13 +105,9 @@ class ControllerState:
                              if isinstance(v, torch.Tensor) and k not in EIGENVALUE_KEYS})
         return live
 
-    def put(self, values: dict, rows=None, current: dict | None = None) -> None:
-        """Write ``values`` (keys of :meth:`live`) back into the state (only ``rows`` if given).
-
-        ``current``: the values ``rows`` leave as they are (default: :meth:`live`).
-        """
-        if rows is not None and current is None:
-            current = ControllerState.live(self)
+    def put(self, values: dict, rows=None) -> None:
+        """Write ``values`` (keys of :meth:`live`) back into the state (only ``rows`` if given)."""
+        current = None if rows is None else ControllerState.live(self)
         targets, sources = [], []
         for key, value in values.items():
             if rows is not None:
@@ -148,9 +144,9 @@ class ControllerState:
                 self.critic_law.restart(~self.learning)
         self.u = cs.u if probe is None else cs.u + probe
 
-    def take(self, xm, ref, feedforward, probe=None, multiple: int = 1) -> dict:
-        """A later sample at the measurement ``xm``, ``multiple * dt`` after the last; its ``out``."""
-        new, out = self.step_over(multiple).sample(self.live(), xm, ref, feedforward, probe)
+    def take(self, xm, ref, feedforward, probe=None) -> dict:
+        """The next sample, at the measurement ``xm``; its ``out``."""
+        new, out = self.step_over(1).sample(self.live(), xm, ref, feedforward, probe)
         self.put(new)
         self.learning = out["learning"]
         return out

@@ -124,8 +124,7 @@ class SampledController(ControllerState):
             check_signal("probing", probing, self.B, self.m, self.dtype, self.device)
         if not carry_over:
             self.warn_on_carry_over()
-        self.reference, self.probing, self.guard, self.fallback = reference, probing, guard, \
-            fallback
+        self.fallback = fallback
         self.max_gap, self.watch_every, self.lookahead = max_gap, watch_every, lookahead
         self._blocks = ReferenceBlocks(reference, probing, ident.regressor, dt, self.B, self.n,
                                        self.dtype, self.device, lookahead)
