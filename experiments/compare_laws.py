@@ -70,6 +70,7 @@ from models import linear, na2014, vl2010
 from torchadp import metrics
 
 from . import na2014 as na2014_experiment
+from . import _trial
 from ._cli import Parser, optional_figure, remove_new, save_figure
 
 BENCHMARKS = ("vl2010", "linear", "na2014")
@@ -147,8 +148,11 @@ def grid(law: str, benchmark: str, batch: int):
     return np.repeat(g1.ravel(), batch), np.repeat(g2.ravel(), batch)
 
 
-def build(benchmark: str, law: str, settings: dict, T: float, **options):
+def build(benchmark: str, law: str, settings: dict, T: float, gains=None, **options):
     """``(loop, truth)`` of one law's whole sweep on ``benchmark``.
+
+    ``gains``: one pair ``(identifier, critic)`` (the identifier's None on
+    ``vl2010``) over the ``batch`` seeds in place of the sweep's grid.
 
     ``truth`` holds ``C`` (or None), ``W`` (the critic's reference weights),
     the gains per run and what the cost needs. ``options`` override
@@ -156,7 +160,11 @@ def build(benchmark: str, law: str, settings: dict, T: float, **options):
     """
     f64 = {"dtype": torch.float64}
     S, seed = settings["batch"], settings["seed"]
-    g1, g2 = grid(law, benchmark, S)
+    if gains is None:
+        g1, g2 = grid(law, benchmark, S)
+    else:
+        g1 = None if benchmark == "vl2010" else np.repeat([float(gains[0])], S)
+        g2 = np.repeat([float(gains[1])], S)
     R = len(g2)
     G = R // S
     gen = torch.Generator().manual_seed(seed)
@@ -426,6 +434,91 @@ def figure(curves: dict, out: Path) -> Path:
             ax.axhline(0.01, color="grey", lw=0.6, ls=":")
             ax.legend()
     return save_figure(fig, out / "error_curves.png", dpi=100)
+
+
+def trial_parser() -> argparse.ArgumentParser:
+    """A trial's parameters (:mod:`experiments._trial`): one law's gains on one benchmark."""
+    p = Parser(prog="experiments.compare_laws trial")
+    p.add_argument("--benchmark", choices=BENCHMARKS, default="na2014")
+    p.add_argument("--law", choices=LAWS, default="pee")
+    p.add_argument("--identifier-gain", type=float, default=None,
+                   help="the identifier law's gain (none on vl2010)")
+    p.add_argument("--critic-gain", type=float, default=None, help="the critic law's gain")
+    p.add_argument("--batch", type=int, default=DEFAULTS["batch"], help="seeds (runs)")
+    p.add_argument("--T", type=float, default=None, help="horizon in s (default per benchmark)")
+    p.add_argument("--seed", type=int, default=DEFAULTS["seed"], help="first seed")
+    return p
+
+
+def trial_settings(config: dict) -> tuple:
+    """``(benchmark, law, gains, T, settings)`` of a trial's ``config``; ``ValueError`` names a bad one."""
+    args = _trial.parse(trial_parser(), config)
+    if args.batch < 1:
+        raise ValueError(f"batch must be a positive integer, got {args.batch}")
+    if args.T is not None:
+        ta.positive_float("T", args.T)
+    needed = ("critic_gain",) if args.benchmark == "vl2010" else ("identifier_gain", "critic_gain")
+    for name in needed:
+        if getattr(args, name) is None:
+            raise ValueError(f"{name} must be given (a gain > 0) on the {args.benchmark} benchmark")
+        ta.positive_float(name, getattr(args, name))
+    settings = {**DEFAULTS, "batch": args.batch, "seed": args.seed, "T": args.T}
+    return (args.benchmark, args.law, (args.identifier_gain, args.critic_gain),
+            args.T or HORIZON[args.benchmark], settings)
+
+
+def _flat(tree, prefix=""):
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}_"))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def trial(config: dict, report, log_dir=None) -> dict:
+    """One law's gain pair on one benchmark over ``batch`` seeds, as a trial of a sweep.
+
+    Reports ``time_s`` and the median relative errors ``c_rel_err_median``
+    (not on ``vl2010``), ``w_rel_err_median`` every simulated second; returns
+    the figures of the module docstring flat (``identifier_t_1pct_s_median``,
+    ``critic_final_worst``, ``cost_median``, ``diverged_runs``, ...; on
+    ``na2014`` ``critic_regret_median``), with ``diverged`` (every run) and
+    ``diverged_at_s``. With ``log_dir``, the median curves go there.
+    """
+    benchmark, law, gains, T, settings = trial_settings(config)
+
+    def progress(loop):
+        if loop.step < loop.N:
+            now = {"time_s": loop.time}
+            for key, estimate in (("c_rel_err_median", loop.controller.identifier.C_hat),
+                                  ("w_rel_err_median", loop.controller.critic.W_hat)):
+                part = "C" if key[0] == "c" else "W"
+                if truth[part] is not None:
+                    err = metrics.relative_error(estimate[None], truth[part])[0]
+                    now[key] = float(err[loop.alive].median()) if loop.alive.any() else None
+            report(now)
+
+    loop, truth = build(benchmark, law, settings, T, gains=gains, callback=progress)
+    with warnings.catch_warnings():  # a diverged run is masked and counted
+        warnings.filterwarnings("ignore", message="masked: ", category=RuntimeWarning)
+        try:
+            tr = loop.run()
+        except ta.Divergence as err:  # every run diverged
+            return {"diverged": True, "diverged_at_s": err.time, "time_s": err.time,
+                    "diverged_runs": settings["batch"], "wall_s": loop.wall_s}
+    figures = per_run(tr, truth, benchmark)
+    if log_dir is not None:
+        idx = torch.arange(tr.x.shape[1])
+        c = figures["c_err_curve"]
+        _log(Path(log_dir), tr.t, None if c is None else c[:, idx].median(1).values,
+             figures["w_err_curve"][:, idx].median(1).values)
+    summary = summarize(figures, {"identifier_gain": gains[0], "critic_gain": gains[1],
+                                  "rows": list(range(tr.x.shape[1]))})
+    flat = _flat({k: v for k, v in summary.items() if k not in ("diverged", "runs")})
+    return {**flat, "diverged_runs": summary["diverged"], "diverged": False,
+            "diverged_at_s": None, "time_s": T, "wall_s": tr.wall_s}
 
 
 def main(argv=None) -> int:

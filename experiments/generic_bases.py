@@ -66,6 +66,7 @@ from models import na2014 as model
 from torchadp import metrics
 from torchadp.bases import Custom, GaussianRBF, Polynomial, RandomFourier
 
+from . import _trial
 from ._cli import Parser, optional_figure, remove_new, save_figure
 
 FAMILIES = ("exact", "poly", "rbf", "rff", "poly+rbf")
@@ -80,6 +81,18 @@ EXCITED = 1e-8
 POLY_SIZES = {math.comb(d + 2, 2): d for d in range(1, 9)}  # features -> degree (2 states)
 
 
+def _run_flags(p):
+    """The flags of a row's run, the command's and a trial's."""
+    p.add_argument("--T", type=float, default=DEFAULTS["T"], help="horizon in s")
+    p.add_argument("--ell", type=float, default=DEFAULTS["ell"],
+                   help="forgetting rate of the identifier's filtered matrices (5)")
+    p.add_argument("--heldout-T", type=float, default=DEFAULTS["heldout_T"],
+                   help="length of the held-out run in s")
+    p.add_argument("--seed", type=int, default=DEFAULTS["seed"],
+                   help="seed of the random features and the probing phases")
+    return p
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="python -m experiments.generic_bases", description=__doc__.split("\n")[0],
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -89,16 +102,75 @@ def build_parser() -> argparse.ArgumentParser:
                    help="its size (poly: 10, 15, 21, 28, ...; rbf: a square; rff: any)")
     p.add_argument("--critic", nargs="*", choices=CRITICS, default=None,
                    help="critic bases to judge (default: all with the table, none with --basis)")
-    p.add_argument("--T", type=float, default=DEFAULTS["T"], help="horizon in s")
-    p.add_argument("--ell", type=float, default=DEFAULTS["ell"],
-                   help="forgetting rate of the identifier's filtered matrices (5)")
-    p.add_argument("--heldout-T", type=float, default=DEFAULTS["heldout_T"],
-                   help="length of the held-out run in s")
-    p.add_argument("--seed", type=int, default=DEFAULTS["seed"],
-                   help="seed of the random features and the probing phases")
+    _run_flags(p)
     p.add_argument("--out", default="runs/generic", help="output directory")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figure")
     return p
+
+
+def trial_parser() -> argparse.ArgumentParser:
+    """A trial's parameters (:mod:`experiments._trial`): one row, of the table or of the critics."""
+    p = Parser(prog="experiments.generic_bases trial")
+    p.add_argument("--basis", choices=FAMILIES, default="exact", help="regressor family")
+    p.add_argument("--features", type=int, default=None, help="its size (exact: 3)")
+    p.add_argument("--critic", choices=CRITICS, default=None,
+                   help="a critic row in this basis instead of a regressor row")
+    return _run_flags(p)
+
+
+def _settings(T, ell, heldout_T, seed) -> dict:
+    for flag, value in (("--T", T), ("--ell", ell), ("--heldout-T", heldout_T)):
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{flag} must be a finite number > 0, got {value}")
+    return {**DEFAULTS, "T": T, "ell": ell, "seed": seed, "heldout_T": heldout_T}
+
+
+def trial_settings(config: dict) -> tuple:
+    """``(row, settings)`` of a trial's ``config``: ``('critic', name)`` or ``(family, features)``.
+
+    ``ValueError`` names a bad parameter or value.
+    """
+    args = _trial.parse(trial_parser(), config)
+    settings = _settings(args.T, args.ell, args.heldout_T, args.seed)
+    if args.critic is not None:
+        return ("critic", args.critic), settings
+    features = 3 if args.features is None and args.basis == "exact" else args.features
+    if features is None:
+        raise ValueError(f"basis {args.basis!r} needs features")
+    regressor(args.basis, features, args.seed)
+    return (args.basis, features), settings
+
+
+def trial(config: dict, report, log_dir=None) -> dict:
+    """One row of ``config`` as a trial of a sweep: the figures :func:`identifier_row` or
+    :func:`critic_row` gives (``wall_s`` among them), with ``diverged``, ``diverged_at_s``.
+
+    A regressor row reports ``time_s`` and ``e_rms_last_5s`` (so far) every
+    simulated second, a critic row ``time_s``.
+    """
+    (family, which), settings = trial_settings(config)
+
+    def progress(loop):
+        if loop.step < loop.N:
+            tr = loop.recorded()
+            report({"time_s": loop.time} if family == "critic" else
+                   {"time_s": loop.time,
+                    "e_rms_last_5s": metrics.rms_last(tr.t, tr.e, 5.0)[0].item()})
+
+    if family == "critic":
+        row = critic_row(which, settings, callback=progress)
+        return {**row, "diverged": row["diverged_at_s"] is not None,
+                "time_s": row["diverged_at_s"] or settings["critic_T"]}
+    logger = None if log_dir is None else ta.TensorBoardLogger(log_dir)
+    try:
+        row = identifier_row(family, which, settings, logger, callback=progress)
+    except ta.Divergence as err:
+        return {"basis": family, "features": which, "diverged": True,
+                "diverged_at_s": err.time, "time_s": err.time}
+    finally:
+        if logger is not None:
+            logger.finalize()
+    return {**row, "diverged": False, "diverged_at_s": None, "time_s": settings["T"]}
 
 
 def regressor(family: str, features: int, seed: int = 0):
@@ -168,8 +240,12 @@ def heldout_error(reg, C_hat, settings: dict) -> float:
     return ((x_dot - model_dot).norm() / x_dot.norm()).item()
 
 
-def identifier_row(family: str, features: int, settings: dict, logger=None) -> dict:
-    """Train the identifier with one regressor, then judge it on the held-out run."""
+def identifier_row(family: str, features: int, settings: dict, logger=None,
+                   callback=None) -> dict:
+    """Train the identifier with one regressor, then judge it on the held-out run.
+
+    ``callback``: the training loop's (:class:`~torchadp.OnlineLoop`), every simulated second.
+    """
     reg, scale = regressor(family, features, settings["seed"])
     controller = _modules(reg)
     ident = controller.identifier
@@ -183,7 +259,7 @@ def identifier_row(family: str, features: int, settings: dict, logger=None) -> d
     start = time.perf_counter()
     tr = ta.simulate(model.dynamics, controller, law, None, [0.0, 0.0], T, settings["dt"],
                      model.reference, probing=probe, excitation_watch=None, record_every=10,
-                     compile="auto")
+                     compile="auto", callback=callback)
     wall = time.perf_counter() - start
     lam_min, lam_max = (v.item() for v in law.eigenvalue_range())
     ev = torch.linalg.eigvalsh(law.filtered_matrices()[0][0])
@@ -230,8 +306,11 @@ def critic_basis(name: str):
     raise ValueError(f"--critic must be among {CRITICS}, got {name!r}")
 
 
-def critic_row(name: str, settings: dict) -> dict:
-    """The critic of basis ``name`` learning with the exact regressor, judged by ``J(W_hat)``."""
+def critic_row(name: str, settings: dict, callback=None) -> dict:
+    """The critic of basis ``name`` learning with the exact regressor, judged by ``J(W_hat)``.
+
+    ``callback``: the loop's (:class:`~torchadp.OnlineLoop`), every simulated second.
+    """
     from . import na2014
 
     basis, W0 = critic_basis(name)
@@ -251,7 +330,7 @@ def critic_row(name: str, settings: dict) -> dict:
     loop = ta.OnlineLoop(model.dynamics, controller, loop.identifier_law, critic_law,
                          s["x0"], s["T"], s["dt"], model.reference, probing=loop.probing,
                          critic_gate=s["critic_gate"], excitation_watch=None, record_every=10,
-                         compile="auto")
+                         compile="auto", callback=callback)
     start = time.perf_counter()
     row = {"critic": name, "features": basis.n_features, "diverged_at_s": None}
     try:
@@ -331,11 +410,10 @@ def main(argv=None) -> int:
         parser.error("--features needs --basis")
     if args.basis is not None and args.features is None and args.basis != "exact":
         parser.error(f"--basis {args.basis} needs --features")
-    for flag, value in (("--T", args.T), ("--ell", args.ell), ("--heldout-T", args.heldout_T)):
-        if not (math.isfinite(value) and value > 0):
-            parser.error(f"{flag} must be a finite number > 0, got {value}")
-    settings = {**DEFAULTS, "T": args.T, "ell": args.ell, "seed": args.seed,
-                "heldout_T": args.heldout_T}
+    try:
+        settings = _settings(args.T, args.ell, args.heldout_T, args.seed)
+    except ValueError as err:
+        parser.error(str(err))
     rows_wanted = (TABLE if args.basis is None else
                    ((args.basis, args.features if args.features is not None else 3),))
     critics = (list(CRITICS) if args.basis is None else []) if args.critic is None else args.critic

@@ -70,6 +70,7 @@ from torchadp import metrics
 from torchadp.charts import LOG10_FLOOR
 from torchadp.improvement import ModelPolicyImprovement
 
+from . import _trial
 from ._cli import Parser as _Parser, number_or_none, remove_new as _remove_new
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
@@ -455,6 +456,61 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
                                  "checkpoint": None if divergence.checkpoint is None
                                  else str(divergence.checkpoint)}
     return summary
+
+
+#: the figures a trial reports as it goes (``critic_regret`` costs 0.5 s: at its end only)
+PROGRESS_KEYS = ("c_err_final", "e_rms_last_5s")
+#: the figures a trial ends with (per-run lists: their mean and ``<key>_worst``)
+TRIAL_KEYS = ("c_err_final", "c_settle_s", "e_rms_last_5s", "lambda_min_P1_min_after_0_5s",
+              "lambda_min_P2_final", "J_W_hat", "critic_regret")
+
+
+def trial_parser() -> argparse.ArgumentParser:
+    """A trial's parameters (:mod:`experiments._trial`): this command's flags, outputs aside."""
+    return build_parser()
+
+
+def trial_settings(config: dict) -> dict:
+    """The settings of a trial's ``config``; ``ValueError`` naming a bad parameter or value."""
+    return settings_from_args(_trial.parse(build_parser(), config))
+
+
+def _progress(tr: ta.Trajectory) -> dict:
+    C = torch.tensor(model.C_TRUE, dtype=tr.C_hat.dtype)
+    figures = {"c_err_final": (tr.C_hat[-1] - C).flatten(1).norm(dim=1).tolist(),
+               "e_rms_last_5s": metrics.rms_last(tr.t, tr.e, 5.0).tolist()}
+    if tr.C_hat.shape[1] == 1:
+        figures = {k: v[0] for k, v in figures.items()}
+    return {"time_s": float(tr.t[-1]), **_trial.scalars(figures, PROGRESS_KEYS)}
+
+
+def trial(config: dict, report, log_dir=None) -> dict:
+    """One run of ``config`` (this command's flags by name) as a trial of a sweep.
+
+    Reports :data:`PROGRESS_KEYS` every simulated second, returns
+    :data:`TRIAL_KEYS` and ``diverged``, ``diverged_at_s``, ``time_s`` (how far
+    it ran), ``wall_s``, ``masked_runs`` (see :mod:`experiments._trial`).
+    """
+    settings = trial_settings(config)
+    logger = None if log_dir is None else ta.TensorBoardLogger(log_dir, run="estimates")
+    try:
+        loop = build(settings, logger, callback=lambda loop: loop.step < loop.N and report(
+            _progress(loop.recorded())))
+        divergence = None
+        with warnings.catch_warnings():  # a masked run is counted in the figures
+            warnings.filterwarnings("ignore", message="masked: ", category=RuntimeWarning)
+            try:
+                tr = loop.run()
+            except ta.Divergence as err:
+                tr, divergence = err.trajectory, err
+        summary = summarize(tr, settings, loop.threads, divergence=divergence)
+    finally:
+        if logger is not None:
+            logger.finalize()
+    return {**_trial.scalars(summary, TRIAL_KEYS), "time_s": summary["simulated_s"],
+            "diverged": divergence is not None,
+            "diverged_at_s": None if divergence is None else divergence.time,
+            "masked_runs": len(summary["masked_runs"]), "wall_s": summary["wall_s"]}
 
 
 def _fmt(value):

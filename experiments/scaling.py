@@ -45,6 +45,7 @@ from models import converse_hjb, linear
 from torchadp import metrics
 from torchadp.improvement import ModelPolicyImprovement
 
+from . import _trial
 from ._cli import Parser, number_or_none, optional_figure, remove_new, save_figure
 
 DEFAULTS = dict(T=60.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=500.0, gamma2=1e3, seed=0, batch=1,
@@ -62,11 +63,27 @@ def _krylov(text):
 def build_parser() -> argparse.ArgumentParser:
     p = Parser(prog="python -m experiments.scaling", description=__doc__.split("\n")[0],
                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    d = DEFAULTS
     p.add_argument("--n", type=int, nargs="+", default=None,
                    help=f"state dimensions (default: the table, {' '.join(map(str, SIZES))})")
     p.add_argument("--converse-n", type=int, nargs="*", default=None,
                    help="sizes of converse-HJB rows (default: 4 with the table, none with --n)")
+    _run_flags(p)
+    p.add_argument("--out", default="runs/scaling", help="output directory")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figure")
+    return p
+
+
+def trial_parser() -> argparse.ArgumentParser:
+    """A trial's parameters (:mod:`experiments._trial`): one row, its plant and size."""
+    p = Parser(prog="experiments.scaling trial")
+    p.add_argument("--plant", choices=PLANTS, default="linear", help="the row's plant")
+    p.add_argument("--n", type=int, default=4, help="its state dimension")
+    return _run_flags(p)
+
+
+def _run_flags(p):
+    """The flags of a row's run, the command's and a trial's."""
+    d = DEFAULTS
     p.add_argument("--T", type=float, default=d["T"], help="horizon in s")
     p.add_argument("--dt", type=float, default=d["dt"], help="sample step in s")
     p.add_argument("--gamma1", type=float, default=d["gamma1"], help="identifier gain (7)")
@@ -91,8 +108,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--krylov-dim", type=_krylov, default=d["krylov_dim"],
                    help="Krylov space of the critic law's step (ParameterEstimationError); "
                         "'auto': dense up to 64 features, 'none': always dense")
-    p.add_argument("--out", default="runs/scaling", help="output directory")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figure")
     return p
 
 
@@ -106,8 +121,11 @@ def _zero_reference(n):
     return reference
 
 
-def build(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="linear") -> tuple:
+def build(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="linear",
+          **options) -> tuple:
     """``(loop, plant)`` for the row of size ``n`` of ``plant_kind`` (one of :data:`PLANTS`).
+
+    ``options`` go to :class:`~torchadp.OnlineLoop` (e.g. ``callback``).
 
     ``'converse-hjb'``: the nonlinear plant of ``models.converse_hjb`` with its
     input gain ``g(x)``, regulated to zero (its truth is a regulator's).
@@ -152,11 +170,12 @@ def build(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="l
                          truth={"C": plant.C, "W": plant.critic_weights()},
                          excitation_watch=None, compile="auto",
                          critic_gate=settings["critic_gate"] if critic_law else None,
-                         policy_improvement=improvement)
+                         policy_improvement=improvement, **options)
     return loop, plant
 
 
-def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="linear") -> dict:
+def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="linear",
+        callback=None, truth=None) -> dict:
     """Run the plant of size ``n`` and return its figures (lists per run where ``batch > 1``).
 
     ``logger`` receives, per recorded sample of run 0, the relative errors
@@ -164,7 +183,9 @@ def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="lin
     and the row's figures as HParams: one chart per figure with a line per
     row, where the loop's own per-entry charts would be 1,552 at n = 32.
     """
-    loop, plant = build(n, settings, None, plant_kind)
+    loop, plant = build(n, settings, None, plant_kind, callback=callback)
+    if truth is not None:  # the callback's: what the errors are against
+        truth.update(C=plant.C, W=plant.critic_weights())
     start = time.perf_counter()
     diverged = None
     try:
@@ -261,14 +282,69 @@ def figure(rows: list[dict], out: Path) -> Path:
     return save_figure(fig, out / "cost_per_step.png", dpi=110)
 
 
+def _settings(args) -> dict:
+    return {**DEFAULTS, **{k: getattr(args, k) for k in (
+        "T", "dt", "gamma1", "gamma2", "probe", "seed", "batch", "krylov_dim", "ell",
+        "critic_gate", "off_trajectory", "off_spread", "critic")}}
+
+
+def _check(settings, rows_to_run):
+    """``ValueError`` for a setting or a row's size out of range."""
+    for key in ("T", "dt", "gamma1", "gamma2", "ell", "critic_gate"):
+        if settings[key] is not None:
+            ta.positive_float("--" + key.replace("_", "-"), settings[key])
+    for kind, n in rows_to_run:
+        if n < (1 if kind == "linear" else 2):
+            raise ValueError(f"--{'n' if kind == 'linear' else 'converse-n'} must be "
+                             f"{'positive integers' if kind == 'linear' else 'integers >= 2'}"
+                             f", got {n}")
+
+
+def trial_settings(config: dict) -> tuple:
+    """``((plant, n), settings)`` of a trial's ``config``; ``ValueError`` names a bad one."""
+    args = _trial.parse(trial_parser(), config)
+    settings = _settings(args)
+    _check(settings, [(args.plant, args.n)])
+    return (args.plant, args.n), settings
+
+
+#: the figures a trial reports as it goes, then ends with (with those of :func:`row`)
+PROGRESS_KEYS = ("c_rel_err", "w_rel_err")
+
+
+def trial(config: dict, report, log_dir=None) -> dict:
+    """One row of ``config`` as a trial of a sweep: :func:`row`'s figures (per-run lists as
+    their mean and ``<key>_worst``), with ``diverged``, ``diverged_at_s`` and ``time_s``.
+
+    Reports ``time_s`` and :data:`PROGRESS_KEYS` every simulated second.
+    """
+    (plant_kind, n), settings = trial_settings(config)
+
+    def progress(loop):
+        if loop.step < loop.N:
+            C, W = loop.controller.identifier.C_hat, loop.controller.critic.W_hat
+            figures = {"c_rel_err": metrics.relative_error(C[None], truth["C"])[0].tolist(),
+                       "w_rel_err": metrics.relative_error(W[None], truth["W"])[0].tolist()}
+            report({"time_s": loop.time, **_trial.scalars(figures, PROGRESS_KEYS)})
+
+    truth = {}
+    logger = None if log_dir is None else ta.TensorBoardLogger(log_dir)
+    try:
+        figures = row(n, settings, logger, plant_kind, callback=progress, truth=truth)
+    finally:
+        if logger is not None:
+            logger.finalize()
+    diverged = figures.pop("diverged")
+    lists = [k for k, v in figures.items() if isinstance(v, list)]
+    return {**figures, **_trial.scalars(figures, lists), "diverged": diverged is not None,
+            "diverged_at_s": None if diverged is None else diverged["time"],
+            "time_s": settings["T"] if diverged is None else diverged["time"]}
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    settings = {**DEFAULTS, **{k: getattr(args, k) for k in ("T", "dt", "gamma1", "gamma2",
-                                                             "probe", "seed", "batch",
-                                                             "krylov_dim", "ell",
-                                                             "critic_gate", "off_trajectory",
-                                                             "off_spread", "critic")}}
+    settings = _settings(args)
     rows_to_run = [("linear", n) for n in (args.n or SIZES)]
     converse = args.converse_n if args.converse_n is not None else ([] if args.n else [4])
     rows_to_run += [("converse-hjb", n) for n in converse]
@@ -276,14 +352,7 @@ def main(argv=None) -> int:
     before = set(out.rglob("*")) if out.exists() else None
     rows = []
     try:
-        for key in ("T", "dt", "gamma1", "gamma2", "ell", "critic_gate"):
-            if settings[key] is not None:
-                ta.positive_float("--" + key.replace("_", "-"), settings[key])
-        for kind, n in rows_to_run:
-            if n < (1 if kind == "linear" else 2):
-                raise ValueError(f"--{'n' if kind == 'linear' else 'converse-n'} must be "
-                                 f"{'positive integers' if kind == 'linear' else 'integers >= 2'}"
-                                 f", got {n}")
+        _check(settings, rows_to_run)
         out.mkdir(parents=True, exist_ok=True)
         for kind, n in rows_to_run:
             name = f"n{n}" if kind == "linear" else f"converse-n{n}"

@@ -286,3 +286,16 @@ def test_a_state_dependent_input_gain_compiles_and_matches_eager():
         torch.testing.assert_close(getattr(run, name), getattr(eager, name), rtol=0,
                                    atol=1e-10, msg=name)
     assert (eager.C_hat[-1] - eager.C_hat[0]).abs().max() > 0.01  # the identifier learnt
+
+
+def test_compiled_chunks_end_at_the_callback_and_it_sees_what_the_eager_run_sees():
+    settings = _settings(T=0.9)
+    seen = {}
+    for compile in (False, True):
+        calls = seen[compile] = []
+        experiment.build(settings, compile=compile, chunk_steps=CHUNK, callback_every=0.25,
+                         callback=lambda loop: calls.append((loop.step, loop.recorded()))).run()
+    assert [s for s, _ in seen[True]] == [s for s, _ in seen[False]] == [250, 500, 750]
+    for (_, eager), (_, compiled) in zip(seen[False], seen[True]):
+        torch.testing.assert_close(compiled.W_hat, eager.W_hat, rtol=0, atol=1e-10)
+        torch.testing.assert_close(compiled.x, eager.x, rtol=0, atol=1e-10)

@@ -254,3 +254,33 @@ def test_the_truth_free_convergence_charts_read_the_laws_own_numbers():
     charted = {tag for title, tags in logger.charts.items() if title.startswith("convergence")
                for tag in tags}
     assert charted == {t for t in logger.history if t.startswith("convergence/")}
+
+
+def test_the_callback_sees_the_run_so_far_every_period_and_can_stop_it():
+    controller, id_law, critic_law = paper_setup()
+    seen = []
+
+    def callback(loop):
+        seen.append((loop.step, loop.time, loop.recorded()))
+        if loop.time >= 0.5:
+            raise StopIteration  # a user's stopping rule
+
+    loop = ta.OnlineLoop(na2014.dynamics, controller, id_law, critic_law, [0.0, 0.0], 1.0,
+                         1e-3, na2014.reference, callback=callback, callback_every=0.25)
+    with pytest.raises(StopIteration):
+        loop.run()
+    assert [(s, t) for s, t, _ in seen] == [(250, 0.25), (500, 0.5)]
+    whole = ta.simulate(na2014.dynamics, *paper_setup(), [0.0, 0.0], 1.0, 1e-3,
+                        na2014.reference)
+    for step, _, part in seen:  # the samples recorded up to the call, no more
+        assert part.t.shape[0] == step // 10 + 1 and part.steps == step
+        assert torch.equal(part.C_hat, whole.C_hat[:step // 10 + 1])
+    loop.callback = None
+    rest = loop.run()  # goes on from the sample it stopped at: the whole run
+    assert torch.equal(rest.W_hat, whole.W_hat)
+    with pytest.raises(ValueError, match="callback_every must be"):
+        ta.OnlineLoop(na2014.dynamics, *paper_setup(), [0.0, 0.0], 1.0, 1e-3,
+                      na2014.reference, callback=print, callback_every=0.0)
+    with pytest.raises(ValueError, match="callback must be callable"):
+        ta.OnlineLoop(na2014.dynamics, *paper_setup(), [0.0, 0.0], 1.0, 1e-3,
+                      na2014.reference, callback=3)

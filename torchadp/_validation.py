@@ -130,7 +130,8 @@ def input_gain(name: str, value, n: int, like: torch.Tensor):
 
 
 def loop_options(ident, identifier_law, dt, *, log_every, record_every, policy_improvement,
-                 checkpoint_every, checkpoint_path, guard, excitation_watch, progress) -> None:
+                 checkpoint_every, checkpoint_path, guard, excitation_watch, progress,
+                 callback=None, callback_every=1.0) -> None:
     """Raise ``ValueError`` for an :class:`~torchadp.OnlineLoop` option out of its range or type.
 
     Warns where ``dt`` is more than twice the filter constant.
@@ -168,3 +169,7 @@ def loop_options(ident, identifier_law, dt, *, log_every, record_every, policy_i
             raise ValueError(f"{name} must be a {want.__name__} or None, got {value!r}")
     if not isinstance(progress, bool):
         raise ValueError(f"progress must be True or False, got {progress!r}")
+    if callback is not None and not callable(callback):
+        raise ValueError(f"callback must be callable (it is called as callback(loop)) or None, "
+                         f"got {callback!r}")
+    positive_float("callback_every", callback_every)

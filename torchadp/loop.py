@@ -199,7 +199,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
                  excitation_watch: ExcitationWatch | None = ExcitationWatch(),
                  checkpoint_path=None, checkpoint_every: float | None = None,
                  metadata: dict | None = None, threads="auto", carry_over: bool = False,
-                 progress: bool = False, policy_improvement: PolicyImprovement | None = None):
+                 progress: bool = False, policy_improvement: PolicyImprovement | None = None,
+                 callback: Callable | None = None, callback_every: float = 1.0):
         self.sampled = ControllerState(controller, identifier_law, critic_law, dt, critic_gate)
         ident, critic = controller.identifier, controller.critic
         self.T = check.positive_float("T", T)
@@ -207,7 +208,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         check.loop_options(ident, identifier_law, dt, log_every=log_every,
                            record_every=record_every, policy_improvement=policy_improvement,
                            checkpoint_every=checkpoint_every, checkpoint_path=checkpoint_path,
-                           guard=guard, excitation_watch=excitation_watch, progress=progress)
+                           guard=guard, excitation_watch=excitation_watch, progress=progress,
+                           callback=callback, callback_every=callback_every)
         B, n, m, p, l = ident.batch_size, ident.n, ident.m, ident.p, critic.l
         self.threads, self.tiles = _threads.choose(threads, B), 1
         if not carry_over:
@@ -229,6 +231,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         self.improvement, self.reference = policy_improvement, reference
         self.improve_steps = (None if policy_improvement is None
                               else max(1, round(policy_improvement.every / dt)))
+        self.callback = callback
+        self.callback_steps = max(1, round(callback_every / dt))
         self.recorder = Recorder(self.sim.ts, record_every, dict(B=B, n=n, m=m, p=p, l=l),
                                  self.sim.x, track_error=policy_improvement is not None)
         self.step = -1  # the last sample taken
@@ -252,7 +256,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
                 self.tiles = _threads.tiles(threads, B)
                 if threads is not None:  # the tiles' threads, not OpenMP's inside the kernels
                     self.threads = 1
-            periods = [k for k in (self.checkpoint_steps, self.improve_steps) if k]
+            periods = [k for k in (self.checkpoint_steps, self.improve_steps,
+                                   callback and self.callback_steps) if k]
             self.runner = ChunkRunner.of_loop(self._chunk_step, chunk_steps, periods, N,
                                               self.log.active and log_every, record_every,
                                               self.tiles, fall_back=compile == "auto")
@@ -264,6 +269,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
     rec = property(lambda self: self.recorder.trajectory, doc="The recorded :class:`Trajectory`.")
     error_scale = property(lambda self: self.recorder.error_scale,
                            doc="The largest recorded tracking error ``|e|`` of each run, ``(B,)``.")
+    time = property(lambda self: max(self.step, 0) * self.dt,
+                    doc="The simulated time of the last sample taken, in s.")
     _chunk = property(lambda self: None if self.runner is None else self.runner.chunk)
     _part_chunk = property(lambda self: None if self.runner is None else self.runner.part)
     _chunk_steps = property(lambda self: None if self.runner is None else self.runner.K)
@@ -278,6 +285,12 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         self.sim.dynamics = dynamics
         if self._chunk_step is not None:
             self._chunk_step.plant = dynamics
+
+    def recorded(self) -> Trajectory:
+        """A copy of the :class:`Trajectory` recorded so far (its samples up to :attr:`time`)."""
+        part = self.rec.trimmed(max(self.step, 0) // self.record_every + 1)
+        part.steps, part.wall_s = max(self.step, 0), self._wall()
+        return part
 
     def _chunk_inputs(self, first, count):
         return self.sim.chunk_inputs(first, count, self.runner.K)
@@ -388,6 +401,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         self._keep_good()
         if self.checkpoint_steps and i > 0 and i % self.checkpoint_steps == 0:
             self.save_checkpoint()
+        if self.callback is not None and i > 0 and i % self.callback_steps == 0:
+            self.callback(self)
 
     def _improve(self, i):
         """The policy improvement after sample ``i``; logs the policy's cost through the model."""
