@@ -116,6 +116,7 @@ def run(experiment: str, space: spaces.Space, out: Path, *, metric: str, mode: s
                     callbacks=[Progress(), *callbacks]),
                 tune_config=tune.TuneConfig(
                     metric=spaces.RANK, mode=mode, scheduler=chosen, num_samples=num_samples,
+                    reuse_actors=True,  # a worker imports torch and loads packages once
                     trial_name_creator=trial_name, trial_dirname_creator=trial_name))
         return rows(tuner.fit(), space)
     finally:
