@@ -458,8 +458,9 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
     return summary
 
 
-#: the figures a trial reports as it goes (``critic_regret`` costs 0.5 s: at its end only)
-PROGRESS_KEYS = ("c_err_final", "e_rms_last_5s")
+#: the figures a trial reports as it goes (``critic_regret`` costs 0.5 s: at its end only);
+#: ``cost`` is the tracking cost ``int e^T Q e + u^T R u dt`` so far
+PROGRESS_KEYS = ("c_err_final", "e_rms_last_5s", "cost")
 #: the figures a trial ends with (per-run lists: their mean and ``<key>_worst``)
 TRIAL_KEYS = ("c_err_final", "c_settle_s", "e_rms_last_5s", "lambda_min_P1_min_after_0_5s",
               "lambda_min_P2_final", "J_W_hat", "critic_regret")
@@ -478,7 +479,8 @@ def trial_settings(config: dict) -> dict:
 def _progress(tr: ta.Trajectory) -> dict:
     C = torch.tensor(model.C_TRUE, dtype=tr.C_hat.dtype)
     figures = {"c_err_final": (tr.C_hat[-1] - C).flatten(1).norm(dim=1).tolist(),
-               "e_rms_last_5s": metrics.rms_last(tr.t, tr.e, 5.0).tolist()}
+               "e_rms_last_5s": metrics.rms_last(tr.t, tr.e, 5.0).tolist(),
+               "cost": metrics.tracking_cost(tr.t, tr.e, tr.u, model.Q, model.R).tolist()}
     if tr.C_hat.shape[1] == 1:
         figures = {k: v[0] for k, v in figures.items()}
     return {"time_s": float(tr.t[-1]), **_trial.scalars(figures, PROGRESS_KEYS)}
@@ -488,14 +490,18 @@ def trial(config: dict, report, log_dir=None) -> dict:
     """One run of ``config`` (this command's flags by name) as a trial of a sweep.
 
     Reports :data:`PROGRESS_KEYS` every simulated second, returns
-    :data:`TRIAL_KEYS` and ``diverged``, ``diverged_at_s``, ``time_s`` (how far
-    it ran), ``wall_s``, ``masked_runs`` (see :mod:`experiments._trial`).
+    :data:`TRIAL_KEYS`, ``cost`` and ``diverged``, ``diverged_at_s``, ``time_s``
+    (how far it ran), ``wall_s``, ``masked_runs`` (see :mod:`experiments._trial`).
     """
     settings = trial_settings(config)
+
+    def progress(loop):
+        if loop.step < loop.N:  # the figures at T come with the summary
+            report(_progress(loop.recorded()))
+
     logger = None if log_dir is None else ta.TensorBoardLogger(log_dir, run="estimates")
     try:
-        loop = build(settings, logger, callback=lambda loop: loop.step < loop.N and report(
-            _progress(loop.recorded())))
+        loop = build(settings, logger, callback=progress)
         divergence = None
         with warnings.catch_warnings():  # a masked run is counted in the figures
             warnings.filterwarnings("ignore", message="masked: ", category=RuntimeWarning)
@@ -507,7 +513,8 @@ def trial(config: dict, report, log_dir=None) -> dict:
     finally:
         if logger is not None:
             logger.finalize()
-    return {**_trial.scalars(summary, TRIAL_KEYS), "time_s": summary["simulated_s"],
+    return {**_trial.scalars(summary, TRIAL_KEYS), "cost": _progress(tr)["cost"] if len(tr.t)
+            else None, "time_s": summary["simulated_s"],
             "diverged": divergence is not None,
             "diverged_at_s": None if divergence is None else divergence.time,
             "masked_runs": len(summary["masked_runs"]), "wall_s": summary["wall_s"]}

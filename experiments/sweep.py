@@ -102,8 +102,12 @@ def check_address(address: str) -> None:
 
 
 def best(rows: list, mode: str):
-    """The row of the best rank (finite), or None."""
-    ranked_rows = [r for r in rows if isinstance(r.get(RANK), float) and math.isfinite(r[RANK])]
+    """The row of the best rank among the trials that ran to their end (a finite one), or None.
+
+    A trial the scheduler stopped has figures of part of its run: it does not compete.
+    """
+    ranked_rows = [r for r in rows if r["status"] == "done" and isinstance(r.get(RANK), float)
+                   and math.isfinite(r[RANK])]
     if not ranked_rows:
         return None
     return (min if mode == "min" else max)(ranked_rows, key=lambda r: r[RANK])

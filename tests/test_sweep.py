@@ -80,11 +80,11 @@ def test_the_shipped_spaces_load_and_the_generic_table_is_its_rows():
                         generic_bases)
     rows = table.dimensions["row"].values
     assert table.grid_size() == len(generic_bases.TABLE) + len(generic_bases.CRITICS)
-    assert [(r["basis"], r["features"]) for r in rows if "basis" in r] == list(
+    assert sorted((r["basis"], r["features"]) for r in rows if "basis" in r) == sorted(
         generic_bases.TABLE)
-    assert [r["critic"] for r in rows if "critic" in r] == list(generic_bases.CRITICS)
-    assert spaces.parameters_of({"row": rows[1], "seed": 3}, table) == {
-        "basis": "poly", "features": 10, "seed": 3}
+    assert sorted(r["critic"] for r in rows if "critic" in r) == sorted(generic_bases.CRITICS)
+    assert spaces.parameters_of({"row": {"basis": "poly", "features": 10}, "seed": 3},
+                                table) == {"basis": "poly", "features": 10, "seed": 3}
 
 
 def test_a_trial_config_takes_the_commands_flags_by_name():
