@@ -48,9 +48,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--T", type=float, default=None, help="horizon of each row (default: 40 s)")
     p.add_argument("--heldout-T", type=float, default=None, help="the held-out run's (10 s)")
+    p.add_argument("--keep", default=None, metavar="DIR",
+                   help="keep both runs' outputs there (default: a temporary directory)")
     args = p.parse_args(argv)
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = Path(args.keep or scratch)
+        tmp.mkdir(parents=True, exist_ok=True)
         space, flags = SPACE, []
         changes = {k: v for k, v in (("T", args.T), ("heldout_T", args.heldout_T)) if v}
         if changes:
@@ -64,7 +67,7 @@ def main(argv=None) -> int:
                              "--out", str(tmp / "sweep"), "--no-figures"])
         table = json.loads((tmp / "rows" / "summary.json").read_text())
         trials = json.loads((tmp / "sweep" / "trials.json").read_text())
-    worst, compared = 0.0, 0
+    worst, compared, walls = 0.0, 0, []
     for row in table["rows"] + table["critic_rows"]:
         key = ("critic", row["critic"]) if "critic" in row else ("basis", row["basis"])
         match = [t for t in trials if t.get(key[0]) == key[1]
@@ -76,10 +79,14 @@ def main(argv=None) -> int:
             if name != "wall_s":
                 worst = max(worst, _difference(value, match[0][name]))
                 compared += 1
+        walls.append((row["wall_s"], match[0]["wall_s"]))
     print(f"rows one after another: {rows_wall:.1f} s; as a sweep: {sweep_wall:.1f} s; "
           f"throughput ratio {rows_wall / sweep_wall:.2f}")
     print(f"{compared} figures of {len(trials)} rows compared: largest relative difference "
           f"{worst:.3g}")
+    alone, beside = (sum(w) for w in zip(*walls))
+    print(f"the rows' loops: {alone:.1f} s one after another, {beside:.1f} s as trials two at a "
+          f"time ({beside / alone:.2f}x each)")
     return 0
 
 

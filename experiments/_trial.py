@@ -4,6 +4,9 @@ Each experiment that runs as a trial (``experiments.sweep``) has
 
 * ``trial_parser()``: an :class:`argparse.ArgumentParser` whose options are
   the trial's parameters (their ``dest`` names: ``gamma1``, ``probe_until``);
+* ``trial_settings(config)``: the config checked, without running anything
+  (``ValueError`` naming a bad parameter or value; a sweep checks its space
+  with it before it starts);
 * ``trial(config, report, log_dir=None) -> dict``: one run of the config,
   calling ``report(metrics)`` about once a simulated second with the figures
   it has so far (``time_s``, the simulated time, among them) and returning

@@ -451,7 +451,10 @@ def trial_parser() -> argparse.ArgumentParser:
 
 
 def trial_settings(config: dict) -> tuple:
-    """``(benchmark, law, gains, T, settings)`` of a trial's ``config``; ``ValueError`` names a bad one."""
+    """``(benchmark, law, gains, T, settings)`` of a trial's ``config``.
+
+    ``ValueError`` names a bad parameter or value.
+    """
     args = _trial.parse(trial_parser(), config)
     if args.batch < 1:
         raise ValueError(f"batch must be a positive integer, got {args.batch}")

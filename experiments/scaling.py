@@ -175,7 +175,7 @@ def build(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="l
 
 
 def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="linear",
-        callback=None, truth=None) -> dict:
+        callback=None) -> dict:
     """Run the plant of size ``n`` and return its figures (lists per run where ``batch > 1``).
 
     ``logger`` receives, per recorded sample of run 0, the relative errors
@@ -184,8 +184,6 @@ def row(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="lin
     row, where the loop's own per-entry charts would be 1,552 at n = 32.
     """
     loop, plant = build(n, settings, None, plant_kind, callback=callback)
-    if truth is not None:  # the callback's: what the errors are against
-        truth.update(C=plant.C, W=plant.critic_weights())
     start = time.perf_counter()
     diverged = None
     try:
@@ -322,15 +320,15 @@ def trial(config: dict, report, log_dir=None) -> dict:
 
     def progress(loop):
         if loop.step < loop.N:
-            C, W = loop.controller.identifier.C_hat, loop.controller.critic.W_hat
+            C, W, truth = (loop.controller.identifier.C_hat, loop.controller.critic.W_hat,
+                           loop.truth)
             figures = {"c_rel_err": metrics.relative_error(C[None], truth["C"])[0].tolist(),
                        "w_rel_err": metrics.relative_error(W[None], truth["W"])[0].tolist()}
             report({"time_s": loop.time, **_trial.scalars(figures, PROGRESS_KEYS)})
 
-    truth = {}
     logger = None if log_dir is None else ta.TensorBoardLogger(log_dir)
     try:
-        figures = row(n, settings, logger, plant_kind, callback=progress, truth=truth)
+        figures = row(n, settings, logger, plant_kind, callback=progress)
     finally:
         if logger is not None:
             logger.finalize()
