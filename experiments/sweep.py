@@ -2,8 +2,8 @@
 
     python -m experiments.sweep generic_bases --space experiments/spaces/generic_bases.toml \\
         --out runs/sweep-generic                         # the generic-bases table, every core
-    python -m experiments.sweep na2014 --space experiments/spaces/na2014_gains.toml \\
-        --scheduler asha --out runs/sweep-gains          # stop hopeless trials early
+    python -m experiments.sweep na2014 --space experiments/spaces/na2014-gains.toml \\
+        --scheduler asha --grace-period 7 --out runs/sweep-gains   # hopeless ones stopped
     python -m experiments.sweep na2014 --space FILE.toml --address HEAD:6379 --out /shared/sw
     python -m experiments.sweep na2014 --space FILE.toml --out runs/sweep-gains --resume
 
@@ -74,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reduction-factor", type=float, default=3.0,
                    help="asha: 1 / the share of trials kept at each rung")
     p.add_argument("--address", default=None, metavar="HOST:PORT",
-                   help="a running Ray cluster's head (default: start Ray on this machine)")
+                   help="a running Ray cluster's head, or 'auto' (default: start Ray on this "
+                        "machine)")
     p.add_argument("--cpus-per-trial", type=int, default=1, help="cores (and threads) per trial")
     p.add_argument("--max-failures", type=int, default=2,
                    help="retries of a trial whose worker dies")
@@ -90,8 +91,12 @@ class Failure(Exception):
 
 
 def check_address(address: str) -> None:
-    """A TCP connection to ``HOST:PORT`` (Ray's GCS), so a wrong address fails in seconds."""
-    host, sep, port = address.rpartition(":")
+    """A TCP connection to ``HOST:PORT`` (Ray's GCS, or ``ray://HOST:PORT``, its client
+    server), so a wrong address fails in seconds; ``auto`` (the cluster this machine is part
+    of) is left to Ray."""
+    if address == "auto":
+        return
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
     if not sep or not host or not port.isdigit():
         raise Failure(f"--address must be HOST:PORT (a Ray head, e.g. 10.0.0.1:6379), "
                       f"got {address!r}")
@@ -182,7 +187,13 @@ def figure(rows: list, out: Path, space: spaces.Space, metric: str) -> Path:
     return save_figure(fig, out / f"{metric}_by_parameter.png", dpi=100)
 
 
+def _interrupted(parser) -> int:
+    sys.stderr.write(f"{parser.prog}: interrupted; go on with the same command and --resume\n")
+    return 130
+
+
 def main(argv=None, callbacks=()) -> int:
+    """The command; ``callbacks``: more :class:`ray.tune.Callback` objects for the driver."""
     parser = build_parser()
     args = parser.parse_args(argv)
     out = Path(args.out)
@@ -218,19 +229,17 @@ def main(argv=None, callbacks=()) -> int:
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     try:
-        rows = _ray_tune.run(args.experiment, space, out, metric=metric, mode=mode,
-                   num_samples=args.num_samples, scheduler=args.scheduler,
-                   grace_period=args.grace_period, reduction_factor=args.reduction_factor,
-                   address=args.address, cpus_per_trial=args.cpus_per_trial,
-                   max_failures=args.max_failures, resume=args.resume, callbacks=callbacks,
-                   name=NAME)
+        rows = _ray_tune.run(
+            args.experiment, space, out, metric=metric, mode=mode, num_samples=args.num_samples,
+            scheduler=args.scheduler, grace_period=args.grace_period,
+            reduction_factor=args.reduction_factor, address=args.address,
+            cpus_per_trial=args.cpus_per_trial, max_failures=args.max_failures,
+            resume=args.resume, callbacks=callbacks, name=NAME)
     except ConnectionError as err:  # the address answered but is no Ray cluster
         remove_new(out, before)
         parser.error(f"--address {args.address}: {err}")
-    except KeyboardInterrupt:
-        sys.stderr.write(f"{parser.prog}: interrupted; go on with the same command and "
-                         f"--resume\n")
-        return 130
+    except KeyboardInterrupt:  # a second Ctrl-C: Tune's state is saved all the same
+        return _interrupted(parser)
     wall = time.perf_counter() - started
     top = write(rows, out, space, metric, mode)
     count = {key: sum(r["status"] == key for r in rows)
@@ -240,9 +249,7 @@ def main(argv=None, callbacks=()) -> int:
           f"diverged, {count['error']} failed" + (f", {count['interrupted']} not ended"
                                                  if count["interrupted"] else ""))
     if count["interrupted"]:
-        sys.stderr.write(f"{parser.prog}: interrupted; go on with the same command and "
-                         f"--resume\n")
-        return 130
+        return _interrupted(parser)
     if top is None:
         print(f"no trial has a finite {metric}")
     else:
