@@ -153,37 +153,44 @@ def write(rows: list, out: Path, space: spaces.Space, metric: str, mode: str) ->
 
 
 def figure(rows: list, out: Path, space: spaces.Space, metric: str) -> Path:
-    """The metric against each swept parameter (diverged trials as crosses on the top edge)."""
+    """The metric against each swept parameter: trials that ran to their end as dots, those
+    stopped early hollow at their last report, diverged ones (or without the metric) as
+    crosses on the top edge."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def finite(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
     names = space.swept()
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
-    values = [r.get(metric) for r in rows]
-    good = [v for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
-    top = max(good) if good else 1.0
+    done = [r[metric] for r in rows if r["status"] == "done" and not r.get("diverged")
+            and finite(r.get(metric))]
+    top = 1.1 * max(done) if done else 1.0
     for ax, name in zip(axes[0], names):
         xs = [r.get(name) for r in rows]
-        numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs)
-        labels = sorted({json.dumps(x) for x in xs}) if not numeric else None
-        pos = xs if numeric else [labels.index(json.dumps(x)) for x in xs]
-        for x, v, r in zip(pos, values, rows):
-            if r.get("diverged") or not (isinstance(v, (int, float)) and math.isfinite(v)):
-                ax.plot(x, top, "rx")
+        numeric = all(finite(x) for x in xs)
+        labels = None if numeric else sorted({json.dumps(x) for x in xs})
+        for x, r in zip(xs, rows):
+            x = x if numeric else labels.index(json.dumps(x))
+            v = r.get(metric)
+            if r.get("diverged") or not finite(v):
+                ax.plot(x, top, "x", color="C3")
+            elif r["status"] == "done":
+                ax.plot(x, v, "o", color="C0")
             else:
-                ax.plot(x, v, "o", color="C0" if r["status"] == "done" else "C7")
-        dim = space.dimensions.get(name)
-        if numeric and dim is not None and dim.kind == "loguniform" or numeric and (
-                min(xs) > 0 and max(xs) / min(xs) >= 100):
+                ax.plot(x, v, "o", mfc="none", color="C7")
+        if numeric and min(xs) > 0 and max(xs) / min(xs) >= 10:
             ax.set_xscale("log")
         if labels is not None:
             ax.set_xticks(range(len(labels)), labels, rotation=45, ha="right")
-        if good and min(good) > 0 and top / min(good) >= 100:
+        if done and min(done) > 0 and top / min(done) >= 100:
             ax.set_yscale("log")
         ax.set(xlabel=name, ylabel=metric)
-    fig.suptitle(f"{metric} by parameter (grey: stopped early; red x: diverged or none)")
+    fig.suptitle(f"{metric} by parameter (hollow: stopped early, at its last report; "
+                 f"x: diverged or none)")
     return save_figure(fig, out / f"{metric}_by_parameter.png", dpi=100)
 
 
