@@ -54,3 +54,18 @@ def test_vamvoudakis_lewis_probe_is_their_signal():
              + s(t) ** 5 + s(1.12 * t) ** 2 + c(2.4 * t) * s(2.4 * t) ** 3)
         assert probe(t).shape == (2, 1)
         assert probe(t).flatten().tolist() == pytest.approx([0.5 * v, 0.5 * v], abs=1e-14)
+
+
+def test_a_signal_at_a_float_time_takes_the_time_in_float64_whatever_the_default_dtype():
+    """A float32 default once rounded ``t`` (12.3456789 s by 2e-7 s) before a float64 signal."""
+    t = 12.3456789
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float32)
+    try:
+        for signal in (ta.SumOfSinusoids(0.5, (2, 1), seed=1, dtype=torch.float64),
+                       ta.VamvoudakisLewisProbe((2, 1), dtype=torch.float64)):
+            exact = signal.on_grid(torch.tensor([t], dtype=torch.float64))[0]
+            assert torch.equal(signal(t), exact)
+            assert not torch.equal(exact, signal.on_grid(torch.tensor([t]).double())[0])
+    finally:
+        torch.set_default_dtype(old)

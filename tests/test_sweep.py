@@ -11,7 +11,6 @@ import signal
 import socket
 
 import pytest
-import torch
 from ray import tune
 
 from experiments import _trial, na2014, space as spaces, sweep
@@ -123,13 +122,8 @@ def direct(gamma1, gamma2=None):
     """The trial's figures run here, in this process, without Ray (once per config)."""
     config = {**FIXED, "gamma1": gamma1, **({} if gamma2 is None else {"gamma2": gamma2})}
     key = tuple(sorted(config.items()))
-    if key not in _direct:
-        old = torch.get_default_dtype()
-        torch.set_default_dtype(torch.float32)  # as in a worker's process (the tests' is float64)
-        try:
-            _direct[key] = na2014.trial(config, lambda figures: None)
-        finally:
-            torch.set_default_dtype(old)
+    if key not in _direct:  # (under the tests' float64 default: a worker has float32's)
+        _direct[key] = na2014.trial(config, lambda figures: None)
     return _direct[key]
 
 

@@ -158,7 +158,7 @@ class SumOfSinusoids:
 
     def __call__(self, t: float) -> torch.Tensor:
         """The signal at time ``t``, shape ``(B, m)``."""
-        return self.on_grid(torch.tensor([float(t)]))[0]
+        return self.on_grid(torch.tensor([float(t)], dtype=torch.float64))[0]
 
     def state_dict(self) -> dict:
         """What rebuilds the signal (it is a function of time: there is no other state)."""
@@ -208,4 +208,4 @@ class VamvoudakisLewisProbe:
 
     def __call__(self, t: float) -> torch.Tensor:
         """The signal at time ``t``, shape ``(B, m)``."""
-        return self.on_grid(torch.tensor([float(t)]))[0]
+        return self.on_grid(torch.tensor([float(t)], dtype=torch.float64))[0]
