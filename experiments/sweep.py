@@ -67,8 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="samples of the space (each runs every grid point)")
     p.add_argument("--scheduler", choices=("fifo", "asha"), default="fifo",
                    help="fifo: every trial to its end; asha: successive halving")
-    p.add_argument("--metric", default=None, help="the figure trials are ranked by")
-    p.add_argument("--mode", choices=("min", "max"), default=None, help="its better direction")
+    p.add_argument("--metric", default=None,
+                   help="the figure trials are ranked by; None: the space file's, else the "
+                        "experiment's (" + ", ".join(f"{k} {v[0]}" for k, v in
+                                                     DEFAULT_METRICS.items()) + ")")
+    p.add_argument("--mode", choices=("min", "max"), default=None,
+                   help="its better direction; None: the space file's, else min")
     p.add_argument("--grace-period", type=float, default=2.0,
                    help="asha: simulated seconds every trial runs before it can be stopped")
     p.add_argument("--reduction-factor", type=float, default=3.0,
