@@ -38,6 +38,11 @@ def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def finite_number(value) -> bool:
+    """A figure that ranks: an int or float (not a bool) that is finite."""
+    return _is_number(value) and math.isfinite(value)
+
+
 def expects(action) -> str:
     """What a parameter takes, in words (for error messages)."""
     if isinstance(action, argparse._StoreTrueAction):
@@ -132,9 +137,9 @@ def scalars(figures: dict, keys) -> dict:
         if isinstance(value, list) and len(value) == 1:
             value = value[0]
         if isinstance(value, list):
-            ok = all(_is_number(v) and math.isfinite(v) for v in value) and value
+            ok = all(finite_number(v) for v in value) and value
             out[key] = sum(value) / len(value) if ok else None
             out[f"{key}_worst"] = max(value) if ok else None
         else:
-            out[key] = value if not _is_number(value) or math.isfinite(value) else None
+            out[key] = value if not _is_number(value) or finite_number(value) else None
     return out

@@ -132,12 +132,8 @@ def ranked(figures: dict, metric: str, mode: str) -> dict:
     if metric not in figures and not figures.get("diverged"):
         return figures
     value = figures.get(metric)
-    good = _number(value) and not figures.get("diverged")
+    good = _trial.finite_number(value) and not figures.get("diverged")
     return {**figures, RANK: float(value) if good else (math.inf if mode == "min" else -math.inf)}
-
-
-def _number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _dimension(name, entry, known, where) -> Dimension:
@@ -166,7 +162,7 @@ def _dimension(name, entry, known, where) -> Dimension:
             else:
                 _check(name, value, known, f"{where}[{i}]")
         return Dimension(name, kind, tuple(values))
-    if len(values) != 2 or not all(_number(v) for v in values):
+    if len(values) != 2 or not all(_trial.finite_number(v) for v in values):
         raise SpaceError(f"{where}: must be [low, high], two finite numbers, got {values!r}")
     low, high = values
     action = known[name]

@@ -49,13 +49,14 @@ from pathlib import Path
 
 from . import space as spaces
 from ._cli import Parser, optional_figure, remove_new, save_figure
+from ._trial import finite_number
+from .space import RANK
 
 EXPERIMENTS = ("na2014", "generic_bases", "scaling", "compare_laws")
 #: the figure a sweep of each experiment ranks by unless told
 DEFAULT_METRICS = {"na2014": ("e_rms_last_5s", "min"), "generic_bases": ("heldout_rel_err", "min"),
                    "scaling": ("c_rel_err", "min"), "compare_laws": ("cost_median", "min")}
 NAME = "sweep"  # Tune's experiment under OUT/ray
-RANK = spaces.RANK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -115,8 +116,7 @@ def best(rows: list, mode: str):
 
     A trial the scheduler stopped has figures of part of its run: it does not compete.
     """
-    ranked_rows = [r for r in rows if r["status"] == "done" and isinstance(r.get(RANK), float)
-                   and math.isfinite(r[RANK])]
+    ranked_rows = [r for r in rows if r["status"] == "done" and finite_number(r.get(RANK))]
     if not ranked_rows:
         return None
     return (min if mode == "min" else max)(ranked_rows, key=lambda r: r[RANK])
@@ -165,22 +165,19 @@ def figure(rows: list, out: Path, space: spaces.Space, metric: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    def finite(v):
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
     names = space.swept()
     fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.6), squeeze=False)
     done = [r[metric] for r in rows if r["status"] == "done" and not r.get("diverged")
-            and finite(r.get(metric))]
+            and finite_number(r.get(metric))]
     top = 1.1 * max(done) if done else 1.0
     for ax, name in zip(axes[0], names):
         xs = [r.get(name) for r in rows]
-        numeric = all(finite(x) for x in xs)
+        numeric = all(finite_number(x) for x in xs)
         labels = None if numeric else sorted({json.dumps(x) for x in xs})
         for x, r in zip(xs, rows):
             x = x if numeric else labels.index(json.dumps(x))
             v = r.get(metric)
-            if r.get("diverged") or not finite(v):
+            if r.get("diverged") or not finite_number(v):
                 ax.plot(x, top, "x", color="C3")
             elif r["status"] == "done":
                 ax.plot(x, v, "o", color="C0")
