@@ -131,19 +131,40 @@ def test_a_packaged_chunk_matches_eager_and_loads_in_a_fresh_process_without_dyn
 
 def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cache,
                                                                      monkeypatch):
+    from torch import _inductor
+
     from torchadp._inductor import OPTION
 
     calls = []
 
-    def build(graph, args, options, path):
-        calls.append(dict(options))
-        if OPTION in options:
+    def compile_and_package(program, package_path, inductor_configs):
+        calls.append(dict(inductor_configs))
+        if OPTION in inductor_configs:
             raise RuntimeError("C++ compile error")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(b"")
+        Path(package_path).write_bytes(b"")
+        return package_path
 
-    monkeypatch.setattr(aot, "build", build)
+    monkeypatch.setattr(aot, "export", lambda graph, args: "program")
+    monkeypatch.setattr(_inductor, "aoti_compile_and_package", compile_and_package)
     monkeypatch.setattr(aot, "load", lambda path, runners=1: "loaded")
     x = torch.ones(2)
     assert aot.packaged(None, torch.neg, (x,), (x,), {})[0] == "loaded"
     assert [OPTION in c for c in calls] == [True, False]
+
+
+def test_a_prepared_build_nobody_waits_for_is_stopped_at_exit(package_cache):
+    def graph(x):
+        return (x * 2.0,)
+
+    x = torch.ones(3)
+    aot.prepare(graph, graph, (x,), (x,), {})
+    ((process, saved),) = aot._building.values()
+    assert Path(saved).exists() and process.poll() is None
+    aot.prepare(graph, graph, (x,), (x,), {})  # on its way already: not a second one
+    assert len(aot._building) == 1
+    aot._stop_building()  # what the exit does
+    assert process.poll() is not None and not Path(saved).exists() and not aot._building
+    assert not list(package_cache.glob("*.pt2"))
+    aot.set_cache_dir(None)
+    aot.prepare(graph, graph, (x,), (x,), {})  # packages off: nothing
+    assert not aot._building

@@ -102,17 +102,28 @@ def test_sensitivities_need_a_quadratic_critic_a_constant_b_and_a_written_jacobi
     assert not sensitivity.applies(controller)
 
 
-def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cache):
+def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cache,
+                                                                   monkeypatch):
     controller, _, runs, scale, _, _ = _sensitivity_inputs(batch=2, count=8)
     W = controller.critic.W_hat.detach().clone()
     proposals = []
     for cache in (None, package_cache):
         ta.aot.set_cache_dir(cache)
         improvement = ModelPolicyImprovement(horizon=1.0, dt=0.1, count=8, iterations=4)
+        if cache is not None:
+            # prepared as the loop does before its first chunk: another process builds it,
+            # and the proposal waits for that package instead of building one itself
+            improvement.prepare(controller, na2014.reference)
+            assert len(ta.aot._building) == 1 and list(package_cache.glob("*.ep"))
+
+            def fails(*args):
+                raise AssertionError("built in this process")
+            monkeypatch.setattr(ta.aot, "build", fails)
         proposals.append(improvement.propose(controller, W.clone(), 0.5, na2014.reference,
                                              scale, runs))
         fast = improvement._fast
         assert (fast is not None and None not in fast[1].built.values()) == (cache is not None)
+    assert not ta.aot._building and not list(package_cache.glob("*.ep"))
     assert len(list(package_cache.glob("*.pt2"))) == 1
     for autograd, packaged in zip(*proposals):
         torch.testing.assert_close(packaged, autograd, rtol=1e-9, atol=1e-12)

@@ -162,14 +162,13 @@ def fingerprint(body, args: tuple, options: dict) -> str:
     return digest.hexdigest()[:32]
 
 
-def build(graph, args: tuple, options: dict, path: Path) -> None:
-    """Export ``graph(*args)`` and write its AOTInductor package to ``path``.
+def export(graph, args: tuple):
+    """``graph(*args)`` exported (strict), its constant tensors made the program's weights.
 
-    The graph's constants (the modules' tensors the body reads) are stored in
-    the package as its weights: AOTInductor cannot build a ``scan`` whose body
-    reads constant tensors (torch 2.13: it copies them under fake tensors).
+    AOTInductor cannot build a ``scan`` whose body reads constant tensors
+    (torch 2.13: it copies them under fake tensors), so the modules' tensors
+    the body reads go into the package as its weights.
     """
-    from torch._inductor import aoti_compile_and_package
     from torch.export.graph_signature import InputKind, InputSpec
 
     class Chunk(torch.nn.Module):
@@ -184,13 +183,110 @@ def build(graph, args: tuple, options: dict, path: Path) -> None:
         if spec.kind == InputKind.CONSTANT_TENSOR:
             program.state_dict[spec.target] = program.constants.pop(spec.target)
             specs[i] = InputSpec(InputKind.BUFFER, spec.arg, spec.target, persistent=True)
+    return program
+
+
+def compile_program(program, options: dict, path: Path) -> None:
+    """Write the AOTInductor package of the exported ``program`` to ``path``.
+
+    Inductor's temporaries go on the C++ stack where it can
+    (:mod:`torchadp._inductor`); built without that where it fails.
+    """
+    from torch._inductor import aoti_compile_and_package
+
+    from ._inductor import stack_allocation_options
+
+    def write(configs):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # written beside, then renamed: a process that stops mid-build leaves no half package
+        with tempfile.TemporaryDirectory(dir=path.parent) as scratch, \
+                warnings.catch_warnings():
+            warnings.filterwarnings("ignore", ".*LeafSpec", FutureWarning)  # torch's own
+            built = aoti_compile_and_package(program, package_path=str(Path(scratch) / path.name),
+                                             inductor_configs=configs)
+            os.replace(built, path)
+
+    stack = stack_allocation_options()
+    try:
+        write({**options, **stack})
+    except Exception:  # noqa: BLE001  (the stack leans on inductor's internals)
+        if not stack:
+            raise
+        write(options)
+
+
+def build(graph, args: tuple, options: dict, path: Path) -> None:
+    """Export ``graph(*args)`` and write its AOTInductor package to ``path``."""
+    compile_program(export(graph, args), options, path)
+
+
+#: packages another process is building (:func:`prepare`): path -> (process, saved program)
+_building: dict = {}
+
+
+def _package_path(sample, args: tuple, sample_args: tuple, options: dict, key) -> Path | None:
+    """Where the package of :func:`packaged`'s arguments is stored; None: packages are off."""
+    root = cache_dir()
+    if root is None:
+        return None
+    shapes = [(tuple(a.shape), a.dtype, a.device.type) for a in _flat(args)]
+    return root / (fingerprint(sample, sample_args, {**options, **(key or {}), "inputs": shapes})
+                   + SUFFIX)
+
+
+def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=None) -> None:
+    """Start building the package a later :func:`packaged` (same arguments) will load.
+
+    A build is an export (a fifth of it; it traces this process's Python)
+    and inductor's work on the exported program (the rest, half of it
+    ``g++``). Here the export runs now, in this process, and the rest in a
+    new one (``python -m torchadp.aot``, one thread) from the saved program,
+    while this process goes on: a first run that needs two packages builds
+    them side by side on two cores. :func:`packaged` waits for it. Nothing
+    is done where packages are off, the package is stored or on its way, or
+    the export fails (:func:`packaged` then meets the failure and says so).
+    A build that no :func:`packaged` waited for is stopped when this process
+    exits.
+    """
+    path = _package_path(sample, args, sample_args, options, key)
+    if path is None or path.exists() or path in _building:
+        return
+    try:
+        program = export(graph, args)
+    except Exception:  # noqa: BLE001  (anything export may raise: packaged() says it)
+        return
+    import atexit
+    import subprocess
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    # written beside, then renamed: a process that stops mid-build leaves no half package
-    with tempfile.TemporaryDirectory(dir=path.parent) as scratch, warnings.catch_warnings():
-        warnings.filterwarnings("ignore", ".*LeafSpec", FutureWarning)  # torch's own, to torch
-        built = aoti_compile_and_package(program, package_path=str(Path(scratch) / path.name),
-                                         inductor_configs=options)
-        os.replace(built, path)
+    handle, saved = tempfile.mkstemp(suffix=".ep", dir=path.parent)
+    os.close(handle)
+    torch.export.save(program, saved)
+    process = subprocess.Popen(
+        [sys.executable, "-c", "import sys, torchadp.aot as a; a._build_saved(*sys.argv[1:])",
+         saved, str(path), repr(sorted(options.items()))],
+        env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL)
+    if not _building:
+        atexit.register(_stop_building)
+    _building[path] = (process, saved)
+
+
+def _wait_for(path: Path) -> None:
+    """Wait for the process building ``path`` (:func:`prepare`), where there is one."""
+    building = _building.pop(path, None)
+    if building is not None:
+        process, saved = building
+        process.wait()
+        Path(saved).unlink(missing_ok=True)
+
+
+def _stop_building() -> None:
+    for process, saved in _building.values():
+        process.kill()
+        process.wait()
+        Path(saved).unlink(missing_ok=True)
+    _building.clear()
 
 
 def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=None,
@@ -204,23 +300,13 @@ def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=
     (:func:`cache_dir`) or the graph cannot be exported or built (with a warning): the caller
     compiles or runs it otherwise.
     """
-    root = cache_dir()
-    if root is None:
+    path = _package_path(sample, args, sample_args, options, key)
+    if path is None:
         return None
-    shapes = [(tuple(a.shape), a.dtype, a.device.type) for a in _flat(args)]
-    path = root / (fingerprint(sample, sample_args, {**options, **(key or {}), "inputs": shapes})
-                   + SUFFIX)
+    _wait_for(path)
     if not path.exists():
-        from ._inductor import stack_allocation_options
-
         try:
-            stack = stack_allocation_options()
-            try:
-                build(graph, args, {**options, **stack}, path)
-            except Exception:  # noqa: BLE001  (the stack leans on inductor's internals)
-                if not stack:
-                    raise
-                build(graph, args, options, path)
+            build(graph, args, options, path)
         except Exception as err:  # noqa: BLE001  (anything export or inductor may raise)
             warnings.warn(f"could not package a graph ahead of time ({type(err).__name__}: "
                           f"{str(err).splitlines()[0][:200] if str(err) else ''}); "
@@ -375,3 +461,10 @@ class Bound:
 def _delete_all(delete, handles):
     for handle in handles:
         delete(handle)
+
+
+def _build_saved(saved: str, target: str, options: str) -> None:
+    """:func:`prepare`'s other process: the package of the program saved at ``saved``."""
+    import ast
+
+    compile_program(torch.export.load(saved), dict(ast.literal_eval(options)), Path(target))

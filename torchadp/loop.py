@@ -316,6 +316,10 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
                                    self.sampled.step_over(1).diagnostics(self._live()),  # laws
                                    self.improvement is not None)  # have their first samples)
                     self._after_step(0, xm, None)
+                    if self._chunk is not None and self.improvement is not None:
+                        # its package builds beside the chunk's, not after it (a first run)
+                        with torch.inference_mode(False):
+                            self.improvement.prepare(self.controller, self.reference)
                 i = self.step + 1
                 while i <= self.N:
                     last = self._chunk_end(i)

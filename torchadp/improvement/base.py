@@ -94,6 +94,10 @@ class PolicyImprovement:
         """``(W_new, J_new, J_old, converged)``, each per run (see the class docstring)."""
         raise NotImplementedError
 
+    def prepare(self, controller, reference) -> None:
+        """Called once before a compiled loop's first chunk: a chance to start building what
+        :meth:`propose` will need (a package, :func:`torchadp.aot.prepare`). Does nothing here."""
+
     # -- built on the above --------------------------------------------------------
     def reset(self) -> None:
         """Forget every earlier improvement, for a fresh run."""

@@ -405,6 +405,21 @@ class ModelPolicyImprovement(PolicyImprovement):
                                                           self.decay)
         return self._fast[1]
 
+    def prepare(self, controller, reference) -> None:
+        """Start building the package of the objective for the batch's first group of runs.
+
+        Its shapes are those of the first :meth:`propose` when every run (up to
+        a group) is ready at once: the common case, and the only one at one run.
+        A first process then builds it beside the loop's chunk (two cores), not after.
+        """
+        packaged = self._packaged(controller)
+        if packaged is None:
+            return
+        W = controller.critic.W_hat.detach()
+        runs = torch.arange(min(max(1, ROLLOUTS // self.count), W.shape[0]), device=W.device)
+        scale = W.new_zeros(len(runs))  # the floor: the tables' values do not matter, shapes do
+        packaged.prepare(W[runs], *self._stage_tables(controller, 0.0, reference, scale, runs))
+
     def _stage_tables(self, controller, t, reference, scale, runs) -> tuple:
         """``(C_hat, e0, xd, us)`` of ``runs`` as :mod:`.sensitivity` takes them (free of ``W``)."""
         ident = controller.identifier

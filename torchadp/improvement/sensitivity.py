@@ -152,12 +152,21 @@ class Packaged:
         self.graph = cost_and_gradient(controller, dt, decay, graph=True)
         self.built = {}
 
+    #: scalar C++, as the chunk's (rows of 2 to 5 numbers: SIMD would be masked tails)
+    OPTIONS = {"cpp.vec_isa_ok": False}
+
+    def _package_args(self, args):
+        first = (*args[:3], args[3][:1], args[4][:1])  # one step: what the key records
+        return self.graph, self.eager, args, first, self.OPTIONS
+
+    def prepare(self, *args) -> None:
+        """Start building the package for arguments shaped as ``args`` (:func:`torchadp.aot.prepare`)."""
+        aot.prepare(*self._package_args(args))
+
     def __call__(self, *args):
         key = tuple((tuple(a.shape), a.dtype, a.device.type) for a in args)
         if key not in self.built:
-            first = (*args[:3], args[3][:1], args[4][:1])  # one step: what the key records
-            # scalar C++, as the chunk's (rows of 2 to 5 numbers: SIMD would be masked tails)
-            built = aot.packaged(self.graph, self.eager, args, first, {"cpp.vec_isa_ok": False})
+            built = aot.packaged(*self._package_args(args))
             self.built[key] = None if built is None else built[0]
         run = self.built[key]
         return None if run is None else run(*args)
