@@ -91,10 +91,15 @@ def test_compiled_run_interrupted_and_resumed_equals_the_whole_run_bit_for_bit(t
         assert torch.equal(getattr(resumed, name), getattr(whole, name)), name
 
 
-def test_compiled_policy_improvement_matches_eager_and_resumes_bit_for_bit(tmp_path):
+def test_compiled_policy_improvement_matches_eager_and_resumes_bit_for_bit(tmp_path,
+                                                                         monkeypatch):
     # the main command's critic: no critic law, W_hat improved between chunks at 3 and 4 s
     settings = _settings(critic="improvement", T=4.0)
+    prepared = []  # a compiled loop prepares the improvement's package once, before its chunks
+    monkeypatch.setattr(ta.improvement.ModelPolicyImprovement, "prepare",
+                        lambda self, controller, reference: prepared.append(self))
     eager, whole = _pair(settings)
+    assert len(prepared) == 1
     # nothing to compare C_hat with at 1 s, C_hat still moving at 2 s
     assert [h["t"] for h in whole.extra["improvements"]] == [3.0, 4.0]
     assert whole.extra["improvements"][0]["taken"] == [True]
@@ -102,6 +107,7 @@ def test_compiled_policy_improvement_matches_eager_and_resumes_bit_for_bit(tmp_p
         torch.testing.assert_close(getattr(whole, name), getattr(eager, name), rtol=0,
                                    atol=1e-10, msg=name)
     state, resumed = _interrupted_and_resumed(settings, 3100, tmp_path / "ck.pt")
+    assert len(prepared) == 2  # the interrupted run's start; not the resumed one's
     assert state["step"] == 3000 and len(state["improvement"]["history"]) == 1
     for name in ("x", "u", "C_hat", "W_hat"):
         assert torch.equal(getattr(resumed, name), getattr(whole, name)), name
