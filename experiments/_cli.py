@@ -13,6 +13,10 @@ class Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
+#: the --compile choices, as OnlineLoop's compile takes them
+COMPILE = {"auto": "auto", "on": True, "off": False}
+
+
 def number_or_none(text: str):
     """A number, or ``None`` for 'none' (no bound, no gate)."""
     return None if text.lower() == "none" else float(text)

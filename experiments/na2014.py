@@ -71,7 +71,7 @@ from torchadp.charts import LOG10_FLOOR
 from torchadp.improvement import ModelPolicyImprovement
 
 from . import _trial
-from ._cli import Parser as _Parser, number_or_none, remove_new as _remove_new
+from ._cli import COMPILE, Parser as _Parser, number_or_none, remove_new as _remove_new
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
                 x0_box=None, critic_lower=None, critic_upper=None,
@@ -85,7 +85,6 @@ SCENARIO_GAINS = {"probing": {"critic": "law", "gamma1": 3000.0, "gamma2": 1.0,
                               "critic_gate": None,
                               "critic_lower": [None, -1.0, 1.2],
                               "critic_upper": [None, 1.0, 3.0]}}
-COMPILE = {"auto": "auto", "on": True, "off": False}
 CRITICS = ("improvement", "law", "none")
 
 

@@ -46,11 +46,11 @@ from torchadp import metrics
 from torchadp.improvement import ModelPolicyImprovement
 
 from . import _trial
-from ._cli import Parser, number_or_none, optional_figure, remove_new, save_figure
+from ._cli import COMPILE, Parser, number_or_none, optional_figure, remove_new, save_figure
 
 DEFAULTS = dict(T=60.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=500.0, gamma2=1e3, seed=0, batch=1,
                 probe=1.0, probe_until=0.75, w0_scale=1.0, record_dt=0.1, krylov_dim="auto",
-                critic_gate=1e-3, off_trajectory=0, off_spread=1.0, critic="law")
+                critic_gate=1e-3, off_trajectory=0, off_spread=1.0, critic="law", compile="auto")
 SIZES = (2, 4, 8, 16, 32)
 ROW_KEYS = ("plant", "n", "l", "c_rel_err", "w_rel_err", "regret", "e_rms_last_5s", "t_c_1e_2_s",
             "t_w_1e_2_s", "t_regret_1e_2_s", "wall_per_sim_s", "steps_per_s", "peak_mem_mb")
@@ -107,7 +107,12 @@ def _run_flags(p):
                    help="independent runs (probing phases) per plant")
     p.add_argument("--krylov-dim", type=_krylov, default=d["krylov_dim"],
                    help="Krylov space of the critic law's step (ParameterEstimationError); "
-                        "'auto': dense up to 64 features, 'none': always dense")
+                        "'auto': dense up to 160 features, 'none': always dense")
+    p.add_argument("--compile", choices=sorted(COMPILE), default=d["compile"],
+                   help="run the loop in compiled chunks: 'auto' for runs of 10,000 steps or "
+                        "more with at most 16 features, 'on' at any size (n = 32: a package "
+                        "built in a minute or two, then about 3 times the eager loop's speed "
+                        "while the critic learns), 'off'")
     return p
 
 
@@ -168,7 +173,8 @@ def build(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="l
                          probing=probe, logger=logger, record_every=record_every,
                          log_every=record_every,
                          truth={"C": plant.C, "W": plant.critic_weights()},
-                         excitation_watch=None, compile="auto",
+                         excitation_watch=None,
+                         compile=options.pop("compile", COMPILE[settings.get("compile", "auto")]),
                          critic_gate=settings["critic_gate"] if critic_law else None,
                          policy_improvement=improvement, **options)
     return loop, plant
@@ -283,7 +289,7 @@ def figure(rows: list[dict], out: Path) -> Path:
 def _settings(args) -> dict:
     return {**DEFAULTS, **{k: getattr(args, k) for k in (
         "T", "dt", "gamma1", "gamma2", "probe", "seed", "batch", "krylov_dim", "ell",
-        "critic_gate", "off_trajectory", "off_spread", "critic")}}
+        "critic_gate", "off_trajectory", "off_spread", "critic", "compile")}}
 
 
 def _check(settings, rows_to_run):

@@ -305,3 +305,29 @@ def test_compiled_chunks_end_at_the_callback_and_it_sees_what_the_eager_run_sees
     for (_, eager), (_, compiled) in zip(seen[False], seen[True]):
         torch.testing.assert_close(compiled.W_hat, eager.W_hat, rtol=0, atol=1e-10)
         torch.testing.assert_close(compiled.x, eager.x, rtol=0, atol=1e-10)
+
+
+def test_a_chunk_of_large_laws_takes_the_library_solves_and_matches_eager(monkeypatch):
+    # above COMPILE_MAX_FEATURES (l = 21 at n = 6) the chunk calls torch.linalg's solves and
+    # the critic's Krylov step (forced here: 4 of 21) instead of writing them out. Traced as
+    # one graph (fullgraph) and run by AOT autograd's eager backend: inductor's C++ of it
+    # takes about 90 s to build here (the speed: the README's "Large laws compiled")
+    from experiments import scaling
+
+    compile = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda f, fullgraph, dynamic, options: compile(
+        f, fullgraph=fullgraph, dynamic=dynamic, backend="aot_eager"))
+    settings = {**scaling.DEFAULTS, "T": 0.3, "krylov_dim": 4, "critic_gate": None}
+    runs = {}
+    for compiled in (False, True):
+        loop, _ = scaling.build(6, settings, compile=compiled, chunk_steps=100)
+        assert (loop._chunk is not None) == compiled
+        runs[compiled] = loop.run()
+    assert not loop._chunk_step.unrolled and loop._chunk_step.graph
+    eager, compiled = runs[False], runs[True]
+    for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
+        torch.testing.assert_close(getattr(compiled, name), getattr(eager, name),
+                                   rtol=0, atol=1e-10, msg=name)
+    assert (eager.W_hat[-1] - eager.W_hat[0]).abs().max() > 1e-3  # the critic learnt
+    # 'auto' keeps such sizes eager
+    assert scaling.build(6, {**settings, "T": 20.0})[0]._chunk is None

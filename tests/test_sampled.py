@@ -151,6 +151,15 @@ def test_bad_settings_name_the_argument(options, match):
         sampled(**options)
 
 
+def test_compile_needs_laws_whose_solves_can_be_written_out():
+    from experiments import scaling
+
+    loop, _ = scaling.build(6, scaling.DEFAULTS)  # a critic of 21 weights
+    with pytest.raises(ValueError, match="compile=True needs at most 16 .* l = 21"):
+        ta.SampledController(loop.controller, loop.identifier_law, loop.critic_law, 1e-3,
+                             loop.reference, compile=True)
+
+
 def test_hardware_in_the_loop_runs_the_plant_in_another_process(tmp_path):
     from experiments import hil
 

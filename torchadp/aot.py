@@ -29,7 +29,9 @@ else ``~/.cache/torchadp``; :func:`set_cache_dir` moves the cache for this
 process (``None``: no packages; the chunk compiles with ``torch.compile`` in
 each process, the path GPUs take too, and the improvement differentiates by
 autograd) and :func:`clear_cache` deletes the packages. Building one costs
-10 to 30 s (the paper's chunk about 15 s, cold); loading it 2 ms.
+10 to 30 s (the paper's chunk about 15 s, cold); loading it 2 ms. Where a
+process will need two, :func:`prepare` starts the second's build in another
+process (after its export here), so the two are built side by side.
 """
 
 from __future__ import annotations
@@ -240,7 +242,7 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=N
     A build is an export (a fifth of it; it traces this process's Python)
     and inductor's work on the exported program (the rest, half of it
     ``g++``). Here the export runs now, in this process, and the rest in a
-    new one (``python -m torchadp.aot``, one thread) from the saved program,
+    new one (one thread) from the saved program,
     while this process goes on: a first run that needs two packages builds
     them side by side on two cores. :func:`packaged` waits for it. Nothing
     is done where packages are off, the package is stored or on its way, or
@@ -265,8 +267,10 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=N
     process = subprocess.Popen(
         [sys.executable, "-c", "import sys, torchadp.aot as a; a._build_saved(*sys.argv[1:])",
          saved, str(path), repr(sorted(options.items()))],
-        env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL)
+        # one thread; this process's import path (torchadp may be found by a path set here)
+        env={**os.environ, "OMP_NUM_THREADS": "1",
+             "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)},
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     if not _building:
         atexit.register(_stop_building)
     _building[path] = (process, saved)

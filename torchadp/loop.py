@@ -25,13 +25,11 @@ from .optim.base import eigenvalue_range
 from .loop_state import CheckpointState
 from .recorder import Recorder, Trajectory
 from .simulator import SimulatedPlant
-from .step import OnlineStep, out_of_bounds
+from .step import COMPILE_MAX_FEATURES, OnlineStep, out_of_bounds
 from .tracking import TrackingController
 
 __all__ = ["OnlineLoop", "Trajectory", "simulate"]
 
-#: the compiled chunk writes its solves out elementwise: for p, l, m up to this
-COMPILE_MAX_FEATURES = 16
 #: with compile='auto', runs shorter than this stay eager (a compile, even from
 #: the disk cache, costs seconds; an eager step 0.5 to 0.7 ms)
 COMPILE_MIN_STEPS = 10_000
@@ -46,9 +44,6 @@ def _wants_compile(compile, steps, p, l, m=1, off_trajectory=None) -> bool:
                              "samples (use compile=False or 'auto')")
         return False
     small = max(p, l, m) <= COMPILE_MAX_FEATURES
-    if compile is True and not small:
-        raise ValueError(f"compile=True needs at most {COMPILE_MAX_FEATURES} regressor and "
-                         f"critic features and inputs, got p = {p}, l = {l}, m = {m}")
     return compile is True or (compile == "auto" and small and steps >= COMPILE_MIN_STEPS)
 
 
@@ -136,10 +131,14 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         package stored for later processes (:mod:`torchadp.aot`; about 15 s
         for the paper's example), which load it in milliseconds; elsewhere,
         or with packages off, it is compiled by ``torch.compile`` in each
-        process. Needs ``p``, ``l``, ``m`` at most
-        :data:`COMPILE_MAX_FEATURES` (the chunk's solves are written out; an
-        input gain ``g(x)`` too). ``'auto'``: compiled for runs of at least
-        :data:`COMPILE_MIN_STEPS` steps where that is possible, else eager.
+        process. With ``p``, ``l``, ``m`` at most :data:`COMPILE_MAX_FEATURES`
+        the chunk's solves are written out (an input gain ``g(x)``'s too);
+        above, the chunk calls ``torch.linalg``'s solves and takes the laws'
+        Krylov steps as the eager loop does, in SIMD C++ (a 32-state linear
+        plant, ``l = 528``: about 3 times the eager loop's samples a second
+        where the critic learns; its package takes a minute or two to build).
+        ``'auto'``: compiled for runs of at least :data:`COMPILE_MIN_STEPS`
+        steps and sizes up to :data:`COMPILE_MAX_FEATURES`, else eager.
     chunk_steps : int, optional
         Samples per compiled chunk; default: up to 1000, fewer for large
         batches, so a chunk's records stay under about 32 MB, and where it can
@@ -250,8 +249,9 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         self.runner = self._chunk_step = None
         if _wants_compile(compile, N, p, l, m, getattr(critic_law, "off_trajectory", None)):
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
-                                          critic_gate, bounds=self._bounds, unrolled=True,
-                                          diagnose=self.log.active)
+                                          critic_gate, bounds=self._bounds,
+                                          unrolled=max(p, l, m) <= COMPILE_MAX_FEATURES,
+                                          diagnose=self.log.active, graph=True)
             if device.type == "cpu":
                 self.tiles = _threads.tiles(threads, B)
                 if threads is not None:  # the tiles' threads, not OpenMP's inside the kernels

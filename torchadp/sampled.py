@@ -12,7 +12,7 @@ from .guard import ExcitationMonitor, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
 from .reference import ReferenceBlocks, check_signal
 from .sample_graph import compiled_run, sample_function
-from .step import OnlineStep, Packing, out_of_bounds
+from .step import COMPILE_MAX_FEATURES, OnlineStep, Packing, out_of_bounds
 
 
 class Report(NamedTuple):
@@ -87,6 +87,8 @@ class SampledController(ControllerState):
     max_gap : int, default 10
         The longest interval (in samples) a late sample closes.
     compile : bool, default False
+        The sample as one graph; for ``p``, ``l``, ``m`` up to
+        :data:`~torchadp.step.COMPILE_MAX_FEATURES` (its solves are written out).
     excitation_watch : ExcitationWatch or None, default ExcitationWatch()
         Checked every ``watch_every`` samples (eigenvalues: kept off most samples).
     logger : Logger, optional
@@ -119,6 +121,11 @@ class SampledController(ControllerState):
                 raise ValueError(f"{name} must be callable or None, got {value!r}")
         ident = controller.identifier
         self.B, self.n, self.m = ident.batch_size, ident.n, ident.m
+        sizes = dict(p=ident.p, l=controller.critic.l, m=ident.m)
+        if compile and max(sizes.values()) > COMPILE_MAX_FEATURES:  # its solves are written out
+            raise ValueError(f"compile=True needs at most {COMPILE_MAX_FEATURES} regressor and "
+                             f"critic features and inputs, got "
+                             + ", ".join(f"{k} = {v}" for k, v in sizes.items()))
         self.dtype, self.device = ident.A.dtype, ident.A.device
         if probing is not None:
             check_signal("probing", probing, self.B, self.m, self.dtype, self.device)

@@ -77,17 +77,21 @@ class OnlineStep:
         A compiled chunk records :meth:`diagnostics` too (for the logger).
     unrolled : bool
         Small solves and the gate's definiteness test written out elementwise
-        (for a compiled graph) instead of ``torch.linalg`` calls. Without it the
+        (for a compiled graph) instead of ``torch.linalg`` calls.
+    graph : bool
+        The step runs inside a graph (implied by ``unrolled``). Without it the
         step may branch on a tensor's value: with the gate closed in every run,
         the critic law is told not to move ``W_hat`` at all (``update=False``),
-        which skips its step.
+        which skips its step. A graph of large laws (``graph`` without
+        ``unrolled``) takes ``torch.linalg``'s solves and the Krylov step.
     """
 
     def __init__(self, plant, controller, identifier_law, critic_law, dt, critic_gate=None,
-                 bounds=None, unrolled=False, diagnose=False):
+                 bounds=None, unrolled=False, diagnose=False, graph=False):
         self.plant, self.controller, self.diagnose = plant, controller, diagnose
         self.identifier_law, self.critic_law = identifier_law, critic_law
         self.dt, self.critic_gate, self.bounds, self.unrolled = dt, critic_gate, bounds, unrolled
+        self.graph = graph or unrolled
         self._laws = {name: None if law is None else law.interval_function(dt, unrolled)
                       for name, law in (("identifier_law", identifier_law),
                                         ("critic_law", critic_law))}
@@ -142,7 +146,7 @@ class OnlineStep:
                 PQ1 = new["identifier_law.PQ"]
                 learning = update = self.identifier_law.error_bound_below_of(
                     self.critic_gate, PQ1[..., :p], PQ1[..., p:], C_hat, unrolled=self.unrolled)
-                if not self.unrolled and not bool(learning.any()):
+                if not self.graph and not bool(learning.any()):
                     update = False  # eagerly, with no run learning, the law skips moving W
             law_state = self.law_state(state, "critic_law")
             off, extra = getattr(self.critic_law, "off_trajectory", None), {}
@@ -233,8 +237,14 @@ class OnlineStep:
 INDUCTOR_OPTIONS = {"cpp_wrapper": True, "cpp.vec_isa_ok": False,
                     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan":
                                                           "torchadp-5"}}
+#: a compiled step writes its solves out elementwise for p, l, m up to this; above, the
+#: loop's chunk calls torch.linalg's and takes the Krylov step (compile='auto' stays eager)
+COMPILE_MAX_FEATURES = 16
 #: the same for a chunk packaged ahead of time (:mod:`torchadp.aot`, always C++)
 AOT_OPTIONS = {"cpp.vec_isa_ok": False}
+#: for a chunk of large laws (``OnlineStep(graph=True, unrolled=False)``) the rows are long
+#: (a critic of 528 weights): SIMD C++ ran its 32-state sample 2.9 times as fast as scalar
+LARGE = {"cpp.vec_isa_ok": True}
 
 
 class Packing:
@@ -457,7 +467,8 @@ class CompiledChunk:
         graph, sample = self._graph(*layouts)
         if self.device.type == "cpu":
             first = tuple(x[0, 0] if self.stride > 1 else x[0] for x in args[1])
-            built = aot.packaged(graph, sample, args, (args[0], first), AOT_OPTIONS,
+            built = aot.packaged(graph, sample, args, (args[0], first),
+                                 AOT_OPTIONS if self.step.unrolled else {**AOT_OPTIONS, **LARGE},
                                  key={"stride": self.stride, "masked": self.masked},
                                  runners=self.tiles)
             if built is not None:
@@ -467,8 +478,8 @@ class CompiledChunk:
 
     def _jit(self, graph):
         if self.options is None:
-            self.options = {**INDUCTOR_OPTIONS, **stack_allocation_options()} \
-                if self.device.type == "cpu" else {}
+            self.options = {**INDUCTOR_OPTIONS, **({} if self.step.unrolled else LARGE),
+                            **stack_allocation_options()} if self.device.type == "cpu" else {}
         # dynamo keeps compiled graphs per code object: a fresh copy of the code per chunk
         # keeps many loops in one process under its recompile limit, and lets a loop's
         # graph go with the loop
