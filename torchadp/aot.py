@@ -242,9 +242,9 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=N
     A build is an export (a fifth of it; it traces this process's Python)
     and inductor's work on the exported program (the rest, half of it
     ``g++``). Here the export runs now, in this process, and the rest in a
-    new one (one thread) from the saved program,
-    while this process goes on: a first run that needs two packages builds
-    them side by side on two cores. :func:`packaged` waits for it. Nothing
+    new one (one thread) from the saved program while this process goes on:
+    a first run that needs two packages builds them side by side on two
+    cores. :func:`packaged` waits for it. Nothing
     is done where packages are off, the package is stored or on its way, or
     the export fails (:func:`packaged` then meets the failure and says so).
     A build that no :func:`packaged` waited for is stopped when this process
