@@ -26,7 +26,11 @@ def test_quickstart_identifies_the_plant():
 def test_failure_quickstart_keeps_the_partial_trajectory_and_uses_metrics(capsys):
     scope = _run_block("## Quickstart: when a run fails")
     out = capsys.readouterr().out
-    assert "diverged: state at t = " in out and "C_hat settles (5%) at [" in out
+    # the state and the control run away together: which passes the guard's bound first is a
+    # near tie that the machine's arithmetic decides (the control here on 2026-12-17, both
+    # before and after that day's changes; the state elsewhere)
+    assert re.search(r"diverged: (state|control) at t = \d+\.\d\d s", out), out
+    assert "C_hat settles (5%) at [" in out
     tr = scope["trajectory"]  # the second, stabilised run
     # the LQR loop's slow pole is at -0.99: |e| falls from 1.1 to about 0.012 by 5 s
     assert scope["metrics"].rms_last(tr.t, tr.e, 2.0).item() < 0.1
