@@ -262,8 +262,8 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=N
 
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, saved = tempfile.mkstemp(suffix=".ep", dir=path.parent)
-    os.close(handle)
-    torch.export.save(program, saved)
+    with os.fdopen(handle, "wb") as out:  # a file object: torch warns of a path not *.pt2
+        torch.export.save(program, out)
     process = subprocess.Popen(
         [sys.executable, "-c", "import sys, torchadp.aot as a; a._build_saved(*sys.argv[1:])",
          saved, str(path), repr(sorted(options.items()))],
@@ -471,4 +471,5 @@ def _build_saved(saved: str, target: str, options: str) -> None:
     """:func:`prepare`'s other process: the package of the program saved at ``saved``."""
     import ast
 
-    compile_program(torch.export.load(saved), dict(ast.literal_eval(options)), Path(target))
+    with open(saved, "rb") as program:
+        compile_program(torch.export.load(program), dict(ast.literal_eval(options)), Path(target))
