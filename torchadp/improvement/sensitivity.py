@@ -160,7 +160,7 @@ class Packaged:
         return self.graph, self.eager, args, first, self.OPTIONS
 
     def prepare(self, *args) -> None:
-        """Start building the package for arguments shaped as ``args`` (:func:`torchadp.aot.prepare`)."""
+        """Start building the package for ``args``' shapes (:func:`torchadp.aot.prepare`)."""
         aot.prepare(*self._package_args(args))
 
     def __call__(self, *args):
