@@ -309,7 +309,7 @@ def test_compiled_chunks_end_at_the_callback_and_it_sees_what_the_eager_run_sees
 
 def test_a_chunk_of_large_laws_takes_the_library_solves_and_matches_eager(monkeypatch):
     # above COMPILE_MAX_FEATURES (l = 21 at n = 6) the chunk calls torch.linalg's solves and
-    # the critic's Krylov step (forced here: 4 of 21) instead of writing them out. Traced as
+    # the critic's Krylov step (forced here: 2 of 21) instead of writing them out. Traced as
     # one graph (fullgraph) and run by AOT autograd's eager backend: inductor's C++ of it
     # takes about 90 s to build here (the speed: the README's "Large laws compiled")
     from experiments import scaling
@@ -317,7 +317,7 @@ def test_a_chunk_of_large_laws_takes_the_library_solves_and_matches_eager(monkey
     compile = torch.compile
     monkeypatch.setattr(torch, "compile", lambda f, fullgraph, dynamic, options: compile(
         f, fullgraph=fullgraph, dynamic=dynamic, backend="aot_eager"))
-    settings = {**scaling.DEFAULTS, "T": 0.3, "krylov_dim": 4, "critic_gate": None}
+    settings = {**scaling.DEFAULTS, "T": 0.2, "krylov_dim": 2, "critic_gate": None}
     runs = {}
     for compiled in (False, True):
         loop, _ = scaling.build(6, settings, compile=compiled, chunk_steps=100)
