@@ -168,13 +168,13 @@ def build(n: int, settings: dict, logger: ta.Logger | None = None, plant_kind="l
                               until=settings["probe_until"] * settings["T"],
                               fade_time=min(5.0, settings["probe_until"] * settings["T"]), **f64)
     record_every = max(1, round(settings["record_dt"] / settings["dt"]))
+    compile = options.pop("compile", COMPILE[settings.get("compile", "auto")])
     loop = ta.OnlineLoop(plant.dynamics(), controller, id_law, critic_law,
                          torch.zeros(n, **f64), settings["T"], settings["dt"], reference,
                          probing=probe, logger=logger, record_every=record_every,
                          log_every=record_every,
                          truth={"C": plant.C, "W": plant.critic_weights()},
-                         excitation_watch=None,
-                         compile=options.pop("compile", COMPILE[settings.get("compile", "auto")]),
+                         excitation_watch=None, compile=compile,
                          critic_gate=settings["critic_gate"] if critic_law else None,
                          policy_improvement=improvement, **options)
     return loop, plant

@@ -36,6 +36,7 @@ process (after its export here), so the two are built side by side.
 
 from __future__ import annotations
 
+import atexit
 import functools
 import hashlib
 import os
@@ -244,11 +245,10 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=N
     ``g++``). Here the export runs now, in this process, and the rest in a
     new one (one thread) from the saved program while this process goes on:
     a first run that needs two packages builds them side by side on two
-    cores. :func:`packaged` waits for it. Nothing
-    is done where packages are off, the package is stored or on its way, or
-    the export fails (:func:`packaged` then meets the failure and says so).
-    A build that no :func:`packaged` waited for is stopped when this process
-    exits.
+    cores. :func:`packaged` waits for it. Nothing is done where packages are
+    off, the package is stored or on its way, or the export fails
+    (:func:`packaged` then meets the failure and says so). A build that no
+    :func:`packaged` waited for is stopped when this process exits.
     """
     path = _package_path(sample, args, sample_args, options, key)
     if path is None or path.exists() or path in _building:
@@ -257,7 +257,6 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=N
         program = export(graph, args)
     except Exception:  # noqa: BLE001  (anything export may raise: packaged() says it)
         return
-    import atexit
     import subprocess
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -271,8 +270,6 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=N
         env={**os.environ, "OMP_NUM_THREADS": "1",
              "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)},
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    if not _building:
-        atexit.register(_stop_building)
     _building[path] = (process, saved)
 
 
@@ -285,6 +282,7 @@ def _wait_for(path: Path) -> None:
         Path(saved).unlink(missing_ok=True)
 
 
+@atexit.register
 def _stop_building() -> None:
     for process, saved in _building.values():
         process.kill()

@@ -25,7 +25,8 @@ from .optim.base import eigenvalue_range
 from .loop_state import CheckpointState
 from .recorder import Recorder, Trajectory
 from .simulator import SimulatedPlant
-from .step import COMPILE_MAX_FEATURES, OnlineStep, out_of_bounds
+from .step import COMPILE_MAX_FEATURES  # noqa: F401  (where it was defined before, documented)
+from .step import OnlineStep, out_of_bounds, solves_written_out
 from .tracking import TrackingController
 
 __all__ = ["OnlineLoop", "Trajectory", "simulate"]
@@ -43,8 +44,8 @@ def _wants_compile(compile, steps, p, l, m=1, off_trajectory=None) -> bool:
             raise ValueError("compile=True is not available with a critic law's off_trajectory "
                              "samples (use compile=False or 'auto')")
         return False
-    small = max(p, l, m) <= COMPILE_MAX_FEATURES
-    return compile is True or (compile == "auto" and small and steps >= COMPILE_MIN_STEPS)
+    return compile is True or (compile == "auto" and solves_written_out(p, l, m)
+                               and steps >= COMPILE_MIN_STEPS)
 
 
 class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
@@ -250,7 +251,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         if _wants_compile(compile, N, p, l, m, getattr(critic_law, "off_trajectory", None)):
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._bounds,
-                                          unrolled=max(p, l, m) <= COMPILE_MAX_FEATURES,
+                                          unrolled=solves_written_out(p, l, m),
                                           diagnose=self.log.active, graph=True)
             if device.type == "cpu":
                 self.tiles = _threads.tiles(threads, B)

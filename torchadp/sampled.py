@@ -12,7 +12,8 @@ from .guard import ExcitationMonitor, ExcitationWatch, FaultGuard
 from .loggers import Logger, NullLogger
 from .reference import ReferenceBlocks, check_signal
 from .sample_graph import compiled_run, sample_function
-from .step import COMPILE_MAX_FEATURES, OnlineStep, Packing, out_of_bounds
+from .step import (COMPILE_MAX_FEATURES, OnlineStep, Packing, out_of_bounds,
+                   solves_written_out)
 
 
 class Report(NamedTuple):
@@ -122,7 +123,7 @@ class SampledController(ControllerState):
         ident = controller.identifier
         self.B, self.n, self.m = ident.batch_size, ident.n, ident.m
         sizes = dict(p=ident.p, l=controller.critic.l, m=ident.m)
-        if compile and max(sizes.values()) > COMPILE_MAX_FEATURES:  # its solves are written out
+        if compile and not solves_written_out(**sizes):
             raise ValueError(f"compile=True needs at most {COMPILE_MAX_FEATURES} regressor and "
                              f"critic features and inputs, got "
                              + ", ".join(f"{k} = {v}" for k, v in sizes.items()))

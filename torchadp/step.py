@@ -240,6 +240,13 @@ INDUCTOR_OPTIONS = {"cpp_wrapper": True, "cpp.vec_isa_ok": False,
 #: a compiled step writes its solves out elementwise for p, l, m up to this; above, the
 #: loop's chunk calls torch.linalg's and takes the Krylov step (compile='auto' stays eager)
 COMPILE_MAX_FEATURES = 16
+
+
+def solves_written_out(p: int, l: int, m: int) -> bool:
+    """Whether a compiled step writes its solves out (:data:`COMPILE_MAX_FEATURES`)."""
+    return max(p, l, m) <= COMPILE_MAX_FEATURES
+
+
 #: the same for a chunk packaged ahead of time (:mod:`torchadp.aot`, always C++)
 AOT_OPTIONS = {"cpp.vec_isa_ok": False}
 #: for a chunk of large laws (``OnlineStep(graph=True, unrolled=False)``) the rows are long
