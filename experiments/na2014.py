@@ -4,7 +4,8 @@
     python -m experiments.na2014 --scenario noise --batch 16 --out runs/na2014-noise
 
 Writes ``OUT/summary.json``, TensorBoard events under ``OUT/tb/`` and, when
-matplotlib is installed, the paper's Figs. 1-6 as ``OUT/fig*.png``; prints the
+matplotlib is installed, the paper's Figs. 1-6 and the policy's cost (Fig. 7) as
+``OUT/fig*.png`` (drawn by a second process, :mod:`experiments.na2014_figures`); prints the
 results beside the paper's reported values.
 
 Settings the paper gives: ``k = 0.001``, ``ell = 1``, ``Gamma1 = 350``,
@@ -55,6 +56,7 @@ Bad flags exit with status 2 and one line on stderr.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import math
 import sys
@@ -72,6 +74,7 @@ from torchadp.improvement import ModelPolicyImprovement
 
 from . import _trial
 from ._cli import COMPILE, Parser as _Parser, number_or_none, remove_new as _remove_new
+from .na2014_figures import FigureProcess
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
                 x0_box=None, critic_lower=None, critic_upper=None,
@@ -573,85 +576,16 @@ def table(summary: dict) -> str:
     return "\n".join(f"{a:<{width[0]}}  {b:<{width[1]}}  {c}" for a, b, c in rows)
 
 
-def figures(tr: ta.Trajectory, out: Path, cost: dict | None = None) -> list[Path]:
-    """Figs. 1-6 of the paper for run 0, and Fig. 7, ``cost``'s ``J(W_hat(t))`` (matplotlib)."""
-    # figures without pyplot (0.4 s to import) and without tight_layout (it draws each figure
-    # twice); margins fixed for these 7 x 4 in axes
-    from matplotlib.figure import Figure
-
-    t = tr.t.cpu()
-    C, W = torch.tensor(model.C_TRUE), torch.tensor(model.W_STAR)
-    paths = []
-
-    def subplots():
-        fig = Figure(figsize=(7, 4))
-        fig.subplots_adjust(left=0.1, right=0.98, bottom=0.12, top=0.87)
-        return fig, fig.subplots()
-
-    def save(fig, name):
-        path = out / name
-        fig.savefig(path, dpi=110)
-        paths.append(path)
-
-    fig, ax = subplots()
-    for i in range(C.shape[0]):
-        for j in range(C.shape[1]):
-            line, = ax.plot(t, tr.C_hat[:, 0, i, j].cpu(), label=f"C[{i},{j}]")
-            ax.axhline(C[i, j], ls="--", lw=0.8, color=line.get_color())
-    ax.set(title="Fig. 1: identifier weights C_hat (dashed: C)", xlabel="t [s]")
-    ax.legend(ncol=3, fontsize=8)
-    save(fig, "fig1_identifier.png")
-
-    fig, ax = subplots()
-    best = torch.tensor(model.W_BEST)
-    for i in range(W.shape[0]):
-        line, = ax.plot(t, tr.W_hat[:, 0, i].cpu(), label=f"W{i + 1}")
-        ax.axhline(best[i], ls="--", lw=0.9, color=line.get_color())
-        ax.axhline(W[i], ls=":", lw=0.9, color=line.get_color())
-    # a y-range on the learnt weights and W_best: the motion stays visible
-    shown = torch.cat([tr.W_hat[:, 0].flatten().cpu(), best])
-    shown = shown[torch.isfinite(shown)]
-    low, high = float(shown.min()), float(shown.max())
-    pad = 0.1 * max(high - low, 0.05)
-    ax.set_ylim(low - pad, high + pad)
-    ax.set(title="Fig. 2: critic weights W_hat\n(dashed: W_best of policy_cost's starts; "
-                 "dotted: the paper's W*)", xlabel="t [s]")
-    ax.legend()
-    save(fig, "fig2_critic.png")
-
-    if cost is not None:
-        fig, ax = subplots()
-        ax.plot(cost["t"], cost["J"], "o-", ms=3, label="J(W_hat(t))")
-        ax.axhline(model.J_BEST, ls="--", color="k", lw=0.9, label="J(W_best)")
-        ax.axhline(model.J_W0, ls=":", color="grey", lw=0.9, label="J(W(0))")
-        ax.set(title="Fig. 7: cost of the critic's policy while it learns\n(run 0; gaps: not "
-                     "admissible)", xlabel="t [s]", ylabel="J")
-        ax.legend()
-        save(fig, "fig7_policy_cost.png")
-
-    fig, ax = subplots()
-    ax.semilogy(t, tr.excitation_identifier[:, 0].cpu().clamp(min=1e-16), label="lambda_min(P1)")
-    ax.semilogy(t, tr.excitation_critic[:, 0].cpu().clamp(min=1e-16), label="lambda_min(P2)")
-    ax.set(title="Fig. 3: excitation", xlabel="t [s]")
-    ax.legend()
-    save(fig, "fig3_excitation.png")
-
-    for number, name, sig, labels in ((4, "tracking", None, None), (5, "error", tr.e, ["e1", "e2"]),
-                                      (6, "control", tr.u, ["u"])):
-        fig, ax = subplots()
-        if sig is None:
-            for i in range(tr.x.shape[-1]):
-                line, = ax.plot(t, tr.x[:, 0, i].cpu(), label=f"x{i + 1}")
-                ax.plot(t, tr.xd[:, 0, i].cpu(), "--", color=line.get_color(), label=f"x{i + 1}d")
-            title = "Fig. 4: states and reference"
-        else:
-            for i, label in enumerate(labels):
-                ax.plot(t, sig[:, 0, i].cpu(), label=label)
-            title = f"Fig. {number}: " + ("tracking error e = x - xd" if number == 5 else "control u")
-        ax.set(title=title, xlabel="t [s]")
-        ax.legend()
-        save(fig, f"fig{number}_{name}.png")
-    return paths
+def figure_data(tr: ta.Trajectory) -> dict:
+    """Run 0's signals and the model's constants, as numpy arrays, for :mod:`.na2014_figures`."""
+    run0 = {key: getattr(tr, key)[:, 0].detach().cpu().numpy()
+            for key in ("C_hat", "W_hat", "excitation_identifier", "excitation_critic",
+                        "x", "xd", "e", "u")}
+    return {"t": tr.t.cpu().numpy(), **run0,
+            **{key: torch.tensor(value, dtype=torch.float64).numpy()
+               for key, value in (("C_true", model.C_TRUE), ("W_star", model.W_STAR),
+                                  ("W_best", model.W_BEST))},
+            "J_best": model.J_BEST, "J_W0": model.J_W0}
 
 
 def _findings(caught) -> list[str]:
@@ -670,11 +604,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     def fail(message, code):
+        if painter is not None:
+            painter.stop()
         sys.stderr.write(f"{parser.prog}: {message}\n")
         return code
 
-    loop = checkpoint = out = None
+    loop = checkpoint = out = painter = None
     before = set()
+    plots = not args.no_figures and importlib.util.find_spec("matplotlib") is not None
     try:
         if args.resume:
             try:
@@ -688,6 +625,8 @@ def main(argv=None) -> int:
         out = Path(args.out or (Path(args.resume).parent if args.resume else "runs/na2014"))
         before = set(out.rglob("*")) if out.exists() else None
         out.mkdir(parents=True, exist_ok=True)
+        if plots:  # started first: its imports run beside the loop's
+            painter = FigureProcess(out)
         checkpoint = out / "checkpoint.pt"
         logger = ta.TensorBoardLogger(out / "tb", run="estimates",
                                       purge_step=None if state is None else state["step"] + 1)
@@ -701,6 +640,8 @@ def main(argv=None) -> int:
                     warnings.simplefilter("always")
                     tr = loop.run()
                 findings = _findings(caught)
+                if painter is not None:  # Figs. 1-6 drawn there while the summary is made here
+                    painter.send(figure_data(tr))
             except ta.Divergence as err:
                 # a diverged run is a result: its summary, with the divergence, is written
                 (out / "summary.json").write_text(json.dumps(
@@ -715,6 +656,8 @@ def main(argv=None) -> int:
             finals["final/critic_regret_worst"] = max(regrets) if regrets else math.nan
             logger.log_hyperparams(settings, finals)
             cost = summary["critic_regret_curve"]
+            if painter is not None:
+                painter.send(cost)
             prefix = "run0/" if settings["batch"] > 1 else ""
             for step, J, r in zip(cost["step"], cost["J"], cost["regret"]):
                 if J is not None:  # not admissible: no point
@@ -724,8 +667,9 @@ def main(argv=None) -> int:
         finally:
             logger.finalize()
     except ValueError as err:
+        code = fail(f"error: {err}", 2)  # the figures' process stopped first
         _remove_new(out, before)  # a refused run leaves nothing behind
-        return fail(f"error: {err}", 2)
+        return code
     except ta.Divergence as err:
         return fail(f"diverged: {err}; the summary is in {out / 'summary.json'}", 1)
     except KeyboardInterrupt:
@@ -733,12 +677,6 @@ def main(argv=None) -> int:
             return fail("interrupted before the first step", 130)
         return fail(f"interrupted at step {loop.step}; resume with --resume {checkpoint}", 130)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    written = []
-    if not args.no_figures:
-        try:
-            written = figures(tr, out, cost)
-        except ImportError:
-            print("matplotlib is not installed: figures skipped (pip install '.[plots]')")
     print(f"Na & Herrmann (2014), scenario {settings['scenario']}, batch {settings['batch']}, "
           f"{settings['dtype']} on {settings['device']}")
     print(table(summary))
@@ -746,6 +684,14 @@ def main(argv=None) -> int:
         print(f"masked runs (step, time, signal): {tr.extra['masked']}")
     for text in findings:
         print(f"finding: {text}")
+    written = []
+    if painter is not None:
+        try:
+            written = painter.wait()
+        except RuntimeError as err:
+            return fail(f"error: {err}", 1)
+    elif not args.no_figures:
+        print("matplotlib is not installed: figures skipped (pip install '.[plots]')")
     print(f"wrote {out / 'summary.json'}, {out / 'tb'}" + (f", {len(written)} figures" if written else ""))
     return 0
 

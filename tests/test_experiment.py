@@ -128,7 +128,8 @@ def test_a_horizon_shorter_than_the_windows_gives_a_result(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("existing", [False, True])
-def test_a_refused_run_leaves_no_file_behind(tmp_path, existing):
+def test_a_refused_run_leaves_no_file_behind(tmp_path, existing, monkeypatch):
+    started = _started_figure_processes(monkeypatch)
     out = tmp_path / "out"
     if existing:
         (out / "tb").mkdir(parents=True)
@@ -137,6 +138,43 @@ def test_a_refused_run_leaves_no_file_behind(tmp_path, existing):
         assert na2014.main(["--out", str(out), "--T", "0.01", *flags]) == 2
     left = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*"))
     assert left == (["out", "out/keep.txt", "out/tb"] if existing else [])
+    # the figures' process, started before the refusal, has ended
+    assert started and all(f.process.poll() is not None for f in started)
+
+
+def _started_figure_processes(monkeypatch) -> list:
+    pytest.importorskip("matplotlib")
+    started = []
+
+    class Recorded(na2014.FigureProcess):
+        def __init__(self, out):
+            super().__init__(out)
+            started.append(self)
+
+    monkeypatch.setattr(na2014, "FigureProcess", Recorded)
+    return started
+
+
+def test_the_figures_are_drawn_by_a_second_process(tmp_path, capsys, monkeypatch):
+    started = _started_figure_processes(monkeypatch)
+    assert na2014.main(["--T", "1", "--out", str(tmp_path)]) == 0
+    names = ["fig1_identifier", "fig2_critic", "fig3_excitation", "fig4_tracking", "fig5_error",
+             "fig6_control", "fig7_policy_cost"]
+    assert sorted(p.stem for p in tmp_path.glob("*.png")) == names
+    for name in names:  # 7 x 4 in at 110 dpi
+        head = (tmp_path / f"{name}.png").read_bytes()[:24]
+        assert head[:8] == b"\x89PNG\r\n\x1a\n"
+        assert (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")) == (770, 440)
+    assert capsys.readouterr().out.rstrip().endswith(", 7 figures")
+    assert len(started) == 1 and started[0].process.returncode == 0
+
+
+def test_a_failed_figure_process_is_an_error_after_the_summary(tmp_path, capsys, monkeypatch):
+    _started_figure_processes(monkeypatch)
+    monkeypatch.setattr(na2014, "figure_data", lambda tr: {})  # it cannot draw this
+    assert na2014.main(["--T", "0.1", "--out", str(tmp_path)]) == 1
+    assert "error: the figures' process failed (exit status 1)" in capsys.readouterr().err
+    assert (tmp_path / "summary.json").exists() and not list(tmp_path.glob("*.png"))
 
 
 def test_loss_of_excitation_is_a_finding_in_the_printed_summary(tmp_path):
