@@ -1,6 +1,9 @@
 """The online loop: integration order, batching, logging, the paper's scenarios (reduced)."""
 
 import math
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -83,6 +86,21 @@ def test_tensorboard_events_hold_the_scalars_and_hparams(tmp_path):
     text = acc.Tensors("events/loss_of_excitation_P2/text_summary")
     assert [e.step for e in text] == [200]
 
+
+
+def test_the_writers_import_leaves_boto3_to_the_user(tmp_path):
+    # tensorboard's file layer imports boto3 (0.3-0.4 s) where it can; the logger hides it
+    pytest.importorskip("tensorboard")
+    pytest.importorskip("boto3")
+    code = ("import sys, torchadp as ta; ta.TensorBoardLogger(sys.argv[1]).finalize(); "
+            "import tensorboard.compat.tensorflow_stub.io.gfile as g; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('boto3', 'botocore')), "
+            "g.S3_ENABLED); import boto3; print(boto3.__name__)")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
+                         text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["[] False", "boto3"]
+    assert list(tmp_path.glob("events.out.tfevents.*"))
 
 def test_noise_free_scenario_reduced():
     """Noise-free, defaults, 6 s: C_hat within 1% of C, settled by 3.5 s (the paper's figure)."""

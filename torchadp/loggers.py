@@ -90,6 +90,26 @@ def _wait_for_a_later_second(log_dir) -> None:
         time.sleep(max(0.0, max(seconds) + 1 - time.time()))
 
 
+def _summary_writer():
+    """torch's ``SummaryWriter``, its first import made without tensorboard's S3 file system.
+
+    tensorboard's file layer imports ``boto3`` where it is installed (0.3-0.4 s here, more than
+    the rest of the writer's import): hidden from that one import, tensorboard's file layer
+    in this process has no S3 (these loggers write local paths), and ``boto3`` imports as
+    usual after it.
+    """
+    import sys
+
+    hidden = [name for name in ("boto3", "botocore") if name not in sys.modules]
+    sys.modules.update(dict.fromkeys(hidden))  # None there: importing it raises ImportError
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    finally:
+        for name in hidden:
+            del sys.modules[name]
+    return SummaryWriter
+
+
 class TensorBoardLogger(Logger):
     """Writes TensorBoard event files under ``log_dir`` (needs the ``tensorboard`` package).
 
@@ -117,8 +137,7 @@ class TensorBoardLogger(Logger):
     def __init__(self, log_dir: str, purge_step: int | None = None, run: str | None = None):
         from pathlib import Path
 
-        from torch.utils.tensorboard import SummaryWriter
-
+        SummaryWriter = _summary_writer()
         if run is not None and (not isinstance(run, str) or not run or "/" in run):
             raise ValueError(f"run must be a non-empty name without '/', got {run!r}")
         own = Path(log_dir) if run is None else Path(log_dir) / run
