@@ -28,46 +28,43 @@ def _entries(tag, values) -> dict:
     return out
 
 
-def _metrics(b, prefix, x, xd, u, C_hat, W_hat, ex1, ex2):
-    """Scalars of run ``b`` for the logger (one host transfer per tensor)."""
-    out = {**_entries(f"{prefix}C_hat", C_hat[b].tolist()),
-           **_entries(f"{prefix}W_hat", W_hat[b].tolist())}
-    for name, sig in (("x", x), ("xd", xd), ("e", x - xd), ("u", u)):
-        out.update({f"{prefix}signals/{name}{i}": v for i, v in enumerate(sig[b].tolist())})
-    for name, ex in (("P1", ex1), ("P2", ex2)):
-        value = float(ex[b])
+def _metrics(prefix, x, xd, e, u, C_hat, W_hat, ex1, ex2) -> dict:
+    """Scalars of one run at one sample, from its values as Python lists and floats."""
+    out = {**_entries(f"{prefix}C_hat", C_hat), **_entries(f"{prefix}W_hat", W_hat)}
+    for name, sig in (("x", x), ("xd", xd), ("e", e), ("u", u)):
+        out.update({f"{prefix}signals/{name}{i}": v for i, v in enumerate(sig)})
+    for name, value in (("P1", ex1), ("P2", ex2)):
         out[f"{prefix}excitation/lambda_min_{name}"] = value
         out[f"{prefix}excitation/log10_lambda_min_{name}"] = _log10(value)
     return out
 
 
-def _relative_log10(estimate, truth) -> float:
-    """``log10(||estimate - truth|| / ||truth||)`` (the floor where they are equal)."""
+def _relative_errors(estimate, truth):
+    """``||estimate - truth|| / ||truth||`` per leading index, ``estimate (R, b, ...)``."""
     size = float(truth.norm())
-    return _log10(float((estimate - truth.to(estimate)).norm()) / (size if size > 0 else 1.0))
+    error = (estimate - truth.to(estimate)).flatten(2).norm(dim=-1)
+    return (error / (size if size > 0 else 1.0)).tolist()
 
 
-def _convergence(b, prefix, diagnostics, r, lam1, C_hat, W_hat, truth, window) -> dict:
-    """The truth-free convergence tags of run ``b`` at row ``r``, and the truth's where given.
+def _convergence(prefix, diagnostics, lam1, window, errors) -> dict:
+    """The truth-free convergence tags of one run at one sample, and the truth's where given.
 
-    ``window``: the run's recent critic residuals (a deque), for their mean.
+    ``diagnostics``: name -> this sample's value; ``window``: the run's recent
+    critic residuals (a deque), for their mean; ``errors``: ``{'C': e, 'W': e}``,
+    the relative errors against a truth (those given).
     """
     out, tag = {}, f"{prefix}convergence/log10_"
-    if "identifier_M" in diagnostics:
-        M, lam = float(diagnostics["identifier_M"][r, b]), float(lam1[b])
-        if lam > 0:
-            out[tag + "identifier_error_bound"] = _log10(M / lam)
+    if "identifier_M" in diagnostics and lam1 > 0:
+        out[tag + "identifier_error_bound"] = _log10(diagnostics["identifier_M"] / lam1)
     if "identifier_residual" in diagnostics:
-        out[tag + "identifier_residual"] = _log10(float(diagnostics["identifier_residual"][r, b]))
+        out[tag + "identifier_residual"] = _log10(diagnostics["identifier_residual"])
     if "critic_residual" in diagnostics:
-        value = float(diagnostics["critic_residual"][r, b])
+        value = diagnostics["critic_residual"]
         window.append(value)
         out[tag + "critic_hjb_residual"] = _log10(value)
         out[tag + "critic_hjb_residual_mean"] = _log10(sum(window) / len(window))
-    for key, estimate in (("C", C_hat), ("W", W_hat)):
-        if key in truth:
-            out[f"{prefix}truth/log10_relative_error_{key}"] = _relative_log10(estimate[b],
-                                                                              truth[key])
+    for key, error in errors.items():
+        out[f"{prefix}truth/log10_relative_error_{key}"] = _log10(error)
     return out
 
 
@@ -198,18 +195,29 @@ class RunLog:
         ``diagnostics``: :meth:`OnlineStep.diagnostics <torchadp.OnlineStep.diagnostics>` at
         those samples, ``(R, B)`` each.
         """
-        for r, i in enumerate(steps):
-            if not self.due(i):
-                continue
+        due = [(r, i) for r, i in enumerate(steps) if self.due(i)]
+        if not due:
+            return
+        # the due rows of the logged runs, each tensor moved to Python once (a transfer and a
+        # conversion per value had cost the paper's run a fifth of its loop)
+        rows, runs = [r for r, _ in due], self.runs
+        x, xd = x[rows], xd[[i for _, i in due]]
+        tensors = {"x": x, "xd": xd, "e": x - xd, "u": u[rows], "C_hat": C_hat[rows],
+                   "W_hat": W_hat[rows], "ex1": lam["P1"][rows], "ex2": lam["P2"][rows]}
+        signals = {name: t[:, runs].tolist() for name, t in tensors.items()}
+        named = {k: v[rows][:, runs].tolist() for k, v in diagnostics.items() if k in _CONVERGENCE}
+        errors = {key: _relative_errors(tensors[f"{key}_hat"][:, runs], self.truth[key])
+                  for key in ("C", "W") if key in self.truth}
+        for k, (_, i) in enumerate(due):
             metrics = dict(self.truth_tags)
-            for b in self.runs:
-                metrics.update(_metrics(b, self.prefixes[b], x[r], xd[i], u[r], C_hat[r],
-                                        W_hat[r], lam["P1"][r], lam["P2"][r]))
-                metrics.update(_convergence(b, self.prefixes[b], diagnostics, r, lam["P1"][r],
-                                            C_hat[r], W_hat[r], self.truth, self.windows[b]))
+            for j, b in enumerate(runs):
+                prefix, at = self.prefixes[b], {name: v[k][j] for name, v in signals.items()}
+                metrics.update(_metrics(prefix, **at))
+                metrics.update(_convergence(
+                    prefix, {name: v[k][j] for name, v in named.items()}, at["ex1"],
+                    self.windows[b], {key: e[k][j] for key, e in errors.items()}))
                 if b in self.gains:
-                    metrics[f"{self.prefixes[b]}convergence/log10_critic_improvement"] = \
-                        self.gains[b]
+                    metrics[f"{prefix}convergence/log10_critic_improvement"] = self.gains[b]
             metrics["time_s"] = i * self.dt  # the step axis in seconds
             self.logger.log_metrics(metrics, step=i)
             if self.truth_beside:  # drawn in its own colour in the estimates' charts
@@ -222,8 +230,8 @@ class RunLog:
             J = last["J_new"][b] if last["taken"][b] else last["J_old"][b]
             if last["ready"][b] and math.isfinite(J):
                 metrics[f"{self.prefixes[b]}critic/J_hat"] = J
-                # what the improvement gained, relative: it falls to nothing as the policy converges
-                # what it gained, relative; drawn at every logged sample from here on
+                # what it gained, relative: it falls to nothing as the policy converges; drawn
+                # at every logged sample from here on
                 gain = (last["J_old"][b] - J) / last["J_old"][b] if last["J_old"][b] > 0 else 0.0
                 self.gains[b] = math.log10(max(gain, GAIN_FLOOR))
             metrics[f"{self.prefixes[b]}critic/improved"] = float(taken[b])
