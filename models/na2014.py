@@ -33,12 +33,12 @@ R = [[1.0]]
 
 
 def dynamics(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """True plant (42): ``(B, 2), (B, 1) -> (B, 2)``."""
+    """True plant (42): ``(B, 2), (B, 1) -> (B, 2)`` (or any leading dimensions for ``B``)."""
     x1, x2 = x.unbind(-1)
     c = torch.cos(2 * x1)
     s = c + 2
     # x2' = -0.5 x1 + 0.5 x2 ((cos 2x1 + 2)^2 - 1) + cos 2x1 + 2 u, in few tensor operations
-    dx2 = torch.addcmul(c - 0.5 * x1 + 2 * u[:, 0], x2, s * s - 1, value=0.5)
+    dx2 = torch.addcmul(c - 0.5 * x1 + 2 * u[..., 0], x2, s * s - 1, value=0.5)
     return torch.stack([x2 - x1, dx2], dim=-1)
 
 
@@ -125,17 +125,18 @@ def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST
     W = W.reshape(-1, 3 if basis is None else basis.n_features)
     e0, t0 = starts(W.dtype)
     S, K = len(t0), W.shape[0]
-    t = t0.repeat(K)                                  # (K S,)
-    Wk = W.repeat_interleave(S, 0)                    # (K S, 3)
-    xd0, _ = reference(t)
-    x = xd0 + e0.repeat(K, 1)
+    # states (K, S, .): the starts' tables broadcast over the weight vectors (no copies)
+    xd0, _ = reference(t0)
+    x = (xd0 + e0).expand(K, S, 2)
     C = torch.tensor(C_TRUE, dtype=W.dtype)
     A_ = torch.tensor(A, dtype=W.dtype)
+    w2, w3 = W[:, 1:2], 2 * W[:, 2:3]
 
-    def feedback(e):  # ue = -1/2 R^-1 B^T dV/de = -dV/de2 (B = [0; 2], R = 1)
+    def feedback(e):  # ue = -1/2 R^-1 B^T dV/de = -dV/de2 (B = [0; 2], R = 1), (K, S)
         if basis is not None:
-            return (Wk.unsqueeze(1) @ basis.jacobian(e)).squeeze(1)[:, 1].neg()
-        return -(Wk[:, 1] * e[:, 0] + 2 * Wk[:, 2] * e[:, 1])  # dV/de2 = W2 e1 + 2 W3 e2
+            grad = basis.jacobian(e.reshape(K * S, 2))[..., 1].reshape(K, S, -1)
+            return torch.einsum("ksl,kl->ks", grad, W).neg()
+        return torch.addcmul(w2 * e[..., 0], w3, e[..., 1]).neg()  # dV/de2 = W2 e1 + 2 W3 e2
 
     # the reference and the steady-state control depend on time only: at every stage time
     # of every step, for the S starts, in one call each (the loop's cost is per operation)
@@ -149,24 +150,24 @@ def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST
     ones = torch.ones(2, 1, dtype=W.dtype)
 
     def f(stage, i, z):
-        x, xr = z[:, :2], xd[stage, i].repeat(K, 1)
-        e = x - xr
-        ue = feedback(e)
+        x = z[..., :2]
+        e = x - xd[stage, i]
+        ue = feedback(e)[..., None]
         # |e|^2 as a product: a sum over a last dimension of 2 costs 5 times as much
-        return torch.cat([dynamics(x, (us[stage, i].repeat(K) + ue)[:, None]),
-                          torch.addcmul((e * e) @ ones, ue[:, None], ue[:, None])], -1)
+        return torch.cat([dynamics(x, us[stage, i, :, None] + ue),
+                          torch.addcmul((e * e) @ ones, ue, ue)], -1)
 
-    z = torch.cat([x, torch.zeros(K * S, 1, dtype=W.dtype)], -1)
+    z = torch.cat([x, x.new_zeros(K, S, 1)], -1)
     for i in range(steps):
         k1 = f(0, i, z)
         k2 = f(1, i, z + dt / 2 * k1)
         k3 = f(1, i, z + dt / 2 * k2)
         k4 = f(2, i, z + dt * k3)
         z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    e_end = z[:, :2] - reference(t + horizon)[0]
-    norm0 = (e0 * e0).sum(-1).repeat(K)
-    cost = (z[:, 2] / norm0).reshape(K, S).mean(-1)
-    admissible = ((e_end * e_end).sum(-1) < 1e-6 * norm0).reshape(K, S).all(-1)
+    e_end = z[..., :2] - reference(t0 + horizon)[0]
+    norm0 = (e0 * e0).sum(-1)
+    cost = (z[..., 2] / norm0).mean(-1)
+    admissible = ((e_end * e_end).sum(-1) < 1e-6 * norm0).all(-1)
     cost = torch.where(admissible, cost, torch.full_like(cost, float("inf")))
     return (cost[0], admissible[0]) if single else (cost, admissible)
 

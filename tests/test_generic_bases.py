@@ -57,10 +57,14 @@ def test_centred_rbf_has_zero_value_and_gradient_at_the_origin():
 
 
 def test_policy_cost_in_a_basis_equals_the_closed_form():
-    W = torch.tensor([[1.0, 1.0, 1.0], na2014.W_BEST], dtype=torch.float64)
-    J = na2014.policy_cost(W, horizon=2.0)[0]
-    J_basis = na2014.policy_cost(W, horizon=2.0, basis=Polynomial(2, 2, min_degree=2).double())[0]
+    W = torch.tensor([na2014.W_BEST, [0.5, 0.3, 2.0]], dtype=torch.float64)
+    with torch.inference_mode():  # 5 s: both closed loops admissible by then, J finite
+        J = na2014.policy_cost(W, horizon=5.0)[0]
+        J_basis = na2014.policy_cost(W, horizon=5.0,
+                                     basis=Polynomial(2, 2, min_degree=2).double())[0]
+    assert torch.isfinite(J).all()
     torch.testing.assert_close(J_basis, J, rtol=1e-12, atol=0)
+    assert float(J[0]) == pytest.approx(na2014.J_BEST, rel=1e-6)  # the rest of 10 s is < 1e-6
 
 
 @pytest.mark.parametrize("argv,flag", [(["--basis", "rbf", "--features", "10"], "--features"),
