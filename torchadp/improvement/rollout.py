@@ -62,24 +62,34 @@ def rollout_tables(controller, C_hat, e0, t0, reference, horizon: float, dt: flo
     times = (t0.reshape(-1)[None, :] + torch.arange(2 * steps + 1, dtype=t0.dtype,
                                                     device=t0.device)[:, None]
              * (0.5 * dt)).reshape(-1)
-    grid = []
-    for r in reference(times):
-        if t0.ndim == 2:
-            if r.ndim != 2:
-                raise ValueError("start times per run need a reference shared by the runs "
-                                 "(tables (K, n))")
-            grid.append(r.reshape(2 * steps + 1, Bn * S, n))
-        else:
-            grid.append(_per_run(r if r.ndim == 2 or runs is None else r[:, runs],
-                                 2 * steps + 1, S, Bn, n))
     K = 2 * steps + 1
+    refs = reference(times)
     with torch.no_grad():  # the feed-forward (18) does not depend on W
-        xd, xd_dot = grid
-        f_xd = ident.regressor(xd.reshape(-1, n)).reshape(K, Bn, S, -1)
-        unknown = torch.einsum("kbsp,bpn->kbsn", f_xd, C_hat).reshape(K * Bn * S, n)
-        flat = xd.reshape(-1, n)
-        us = controller.input_inverse(xd_dot.reshape(-1, n) - small.linear(flat, ident.A)
-                                      - unknown, flat).reshape(K, Bn * S, -1)
+        if t0.ndim == 1 and all(r.ndim == 2 for r in refs):
+            # one reference for every run: what it alone sets (the regressor at xd, xd' - A xd)
+            # once per start, not once per run and start
+            xd, xd_dot = (r.reshape(K, 1, S, n) for r in refs)
+            f_xd = ident.regressor(refs[0]).reshape(K, S, -1)
+            unknown = torch.einsum("ksp,bpn->kbsn", f_xd, C_hat)
+            known = xd_dot - small.linear(xd, ident.A)
+            xd = xd.expand(K, Bn, S, n).reshape(K, Bn * S, n)
+        else:
+            grid = []
+            for r in refs:
+                if t0.ndim == 2:
+                    if r.ndim != 2:
+                        raise ValueError("start times per run need a reference shared by the "
+                                         "runs (tables (K, n))")
+                    grid.append(r.reshape(K, Bn * S, n))
+                else:
+                    grid.append(_per_run(r if r.ndim == 2 or runs is None else r[:, runs],
+                                         K, S, Bn, n))
+            xd, xd_dot = grid
+            f_xd = ident.regressor(xd.reshape(-1, n)).reshape(K, Bn, S, -1)
+            unknown = torch.einsum("kbsp,bpn->kbsn", f_xd, C_hat)
+            known = (xd_dot - small.linear(xd, ident.A)).reshape(K, Bn, S, n)
+        us = controller.input_inverse((known - unknown).reshape(-1, n),
+                                      xd.reshape(-1, n)).reshape(K, Bn * S, -1)
     return e0, xd, us, steps, dt
 
 
