@@ -444,3 +444,22 @@ def test_a_first_improvement_starts_from_the_batch_inverse_hessian(monkeypatch):
                         torch.tensor([1, 2]))
     torch.testing.assert_close(seen["H0"], torch.stack([4 * torch.eye(3), 3 * torch.eye(3)])
                                .to(torch.float64))
+
+
+def test_groups_of_runs_searched_one_after_another_find_what_one_search_finds(monkeypatch):
+    import torchadp.improvement.rollout as rollout
+
+    controller = paper_controller(batch_size=3)
+    W = torch.tensor([[1.0, 1.0, 1.0], [0.5, 0.3, 2.0], [0.5, 0.1, 1.5]], dtype=torch.float64)
+
+    def propose(rollouts):
+        monkeypatch.setattr(rollout, "ROLLOUTS", rollouts)
+        improvement = ModelPolicyImprovement(count=16, iterations=3)
+        found = improvement.propose(controller, W, 0.0, na2014.reference,
+                                    torch.tensor([1.0, 0.5, 2.0]), torch.arange(3))
+        return (*found, improvement.H)
+
+    grouped, whole = propose(2 * 16), propose(16384)  # groups of two runs; all in one
+    assert (grouped[1] < grouped[2]).all()  # every run's cost fell
+    for a, b in zip(grouped, whole):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=0)

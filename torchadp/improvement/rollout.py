@@ -457,28 +457,33 @@ class ModelPolicyImprovement(PolicyImprovement):
             H0[cold] = self.H[known].mean(0)
         group = max(1, ROLLOUTS // self.count)
         packaged, width = self._packaged(controller), min(group, len(runs))
-        # the W-free tables of each set of runs evaluated, kept while the runs fit one group
-        # (they are a third of an evaluation's cost)
-        memo = {}
 
-        def fun(w, rows):
-            if packaged is not None:
-                # padded to one width (copies of the last run): one shape, one package
-                count = len(rows)
-                pad = torch.arange(width, device=rows.device).clamp(max=count - 1)
-                key = tuple(rows.tolist())
-                tables = memo.get(key)
-                if tables is None:
-                    tables = self._stage_tables(controller, t, reference, scale[rows][pad],
-                                                runs[rows][pad])
-                    if len(runs) <= group:
-                        memo[key] = tables
-                out = packaged(w.detach()[pad], *tables)
-                if out is not None:
-                    return out[0][:count], out[2][:count]
-            return self.objective(controller, w, t, reference, scale[rows], runs[rows])
+        def search(part):
+            # one group of runs searched to its end (the runs are independent): the W-free
+            # tables of each set of its runs evaluated kept for all its iterations (they are a
+            # third of an evaluation's cost), one group's tables held at a time
+            memo = {}
 
-        W, J, J0, converged, H = bfgs(fun, W, self.iterations, self.tol, H0=H0, group=group)
+            def fun(w, rows):
+                if packaged is not None:
+                    # padded to one width (copies of the last run): one shape, one package
+                    count = len(rows)
+                    pad = torch.arange(width, device=rows.device).clamp(max=count - 1)
+                    key = tuple(rows.tolist())
+                    if key not in memo:
+                        memo[key] = self._stage_tables(controller, t, reference,
+                                                       scale[part][rows][pad],
+                                                       runs[part][rows][pad])
+                    out = packaged(w.detach()[pad], *memo[key])
+                    if out is not None:
+                        return out[0][:count], out[2][:count]
+                return self.objective(controller, w, t, reference, scale[part][rows],
+                                      runs[part][rows])
+
+            return bfgs(fun, W[part], self.iterations, self.tol, H0=H0[part])
+
+        found = [search(slice(i, i + group)) for i in range(0, len(runs), group)]
+        W, J, J0, converged, H = (torch.cat(parts) for parts in zip(*found))
         self.H[runs] = H
         return W, J, J0, converged
 
