@@ -577,15 +577,12 @@ def table(summary: dict) -> str:
 
 
 def figure_data(tr: ta.Trajectory) -> dict:
-    """Run 0's signals and the model's constants, as numpy arrays, for :mod:`.na2014_figures`."""
+    """Run 0's signals (numpy arrays) and the model's constants, for :mod:`.na2014_figures`."""
     run0 = {key: getattr(tr, key)[:, 0].detach().cpu().numpy()
             for key in ("C_hat", "W_hat", "excitation_identifier", "excitation_critic",
                         "x", "xd", "e", "u")}
-    return {"t": tr.t.cpu().numpy(), **run0,
-            **{key: torch.tensor(value, dtype=torch.float64).numpy()
-               for key, value in (("C_true", model.C_TRUE), ("W_star", model.W_STAR),
-                                  ("W_best", model.W_BEST))},
-            "J_best": model.J_BEST, "J_W0": model.J_W0}
+    return {"t": tr.t.cpu().numpy(), **run0, "C_true": model.C_TRUE, "W_star": model.W_STAR,
+            "W_best": model.W_BEST, "J_best": model.J_BEST, "J_W0": model.J_W0}
 
 
 def _findings(caught) -> list[str]:

@@ -37,7 +37,8 @@ def _axes(out: Path, name: str, paths: list):
 
 def draw_trajectory(data: dict, out: Path) -> list[Path]:
     """Figs. 1-6 of the paper for run 0 of ``data`` (:func:`experiments.na2014.figure_data`)."""
-    t, C, W, best = data["t"], data["C_true"], data["W_star"], data["W_best"]
+    t = data["t"]
+    C, W, best = (np.asarray(data[key]) for key in ("C_true", "W_star", "W_best"))
     paths = []
 
     fig, ax = _axes(out, "fig1_identifier.png", paths)
