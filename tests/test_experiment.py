@@ -164,7 +164,8 @@ def test_the_figures_are_drawn_by_a_second_process(tmp_path, capsys, monkeypatch
     for name in names:  # 7 x 4 in at 110 dpi
         head = (tmp_path / f"{name}.png").read_bytes()[:24]
         assert head[:8] == b"\x89PNG\r\n\x1a\n"
-        assert (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")) == (770, 440)
+        width, height = (int.from_bytes(head[k:k + 4], "big") for k in (16, 20))
+        assert (width, height) == (770, 440)
     assert capsys.readouterr().out.rstrip().endswith(", 7 figures")
     assert len(started) == 1 and started[0].process.returncode == 0
 

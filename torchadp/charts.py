@@ -199,7 +199,7 @@ class RunLog:
         if not due:
             return
         # the due rows of the logged runs, each tensor moved to Python once (a transfer and a
-        # conversion per value had cost the paper's run a fifth of its loop)
+        # conversion per value had cost a third of the paper's loop, profiled)
         rows, runs = [r for r, _ in due], self.runs
         x, xd = x[rows], xd[[i for _, i in due]]
         tensors = {"x": x, "xd": xd, "e": x - xd, "u": u[rows], "C_hat": C_hat[rows],
