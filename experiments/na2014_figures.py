@@ -2,8 +2,8 @@
 
 ``python -m experiments.na2014`` starts this module (:class:`FigureProcess`)
 before its loop, so that matplotlib's import and the drawing run on a second
-core beside the loop and the summary, not after them (together about a
-third of the main command's process). It reads two pickled messages on stdin,
+core beside the loop and the summary, not after them (drawn after them, they
+were a quarter of the main command's warm process). It reads two pickled messages on stdin,
 the trajectory's arrays (:func:`draw_trajectory`, Figs. 1-6, drawn as soon as
 they come) and then the policy-cost curve or None (:func:`draw_cost`, Fig. 7),
 and writes the names of the files it made on stdout, as JSON. Nothing here
@@ -12,7 +12,9 @@ imports torch: this process starts in a tenth of a second.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import pickle
 import subprocess
 import sys
@@ -26,7 +28,7 @@ SIZE, DPI = (7, 4), 110
 
 def _axes(out: Path, name: str, paths: list):
     # a Figure without pyplot (0.4 s to import), margins fixed for these 7 x 4 in axes (no
-    # tight_layout: it draws each figure twice); the title's place set, not found by a layout
+    # tight_layout: it draws each figure twice)
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=SIZE)
@@ -118,8 +120,6 @@ class FigureProcess:
     """
 
     def __init__(self, out: Path):
-        import os
-
         self.process = subprocess.Popen(
             [sys.executable, "-m", __name__, str(out)], stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
@@ -128,17 +128,13 @@ class FigureProcess:
             env={**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)})
 
     def send(self, message) -> None:
-        try:
+        with contextlib.suppress(BrokenPipeError):  # it has ended: wait() says how
             pickle.dump(message, self.process.stdin, protocol=pickle.HIGHEST_PROTOCOL)
             self.process.stdin.flush()
-        except BrokenPipeError:  # it has ended: wait() says how
-            pass
 
     def wait(self) -> list[Path]:
-        try:
+        with contextlib.suppress(BrokenPipeError):
             self.process.stdin.close()
-        except BrokenPipeError:
-            pass
         written = self.process.stdout.read()
         if self.process.wait() != 0:
             raise RuntimeError(f"the figures' process failed (exit status "
@@ -150,7 +146,8 @@ class FigureProcess:
             self.process.kill()
         self.process.wait()
         for pipe in (self.process.stdin, self.process.stdout):
-            pipe.close()
+            with contextlib.suppress(BrokenPipeError):  # what it was sent and did not read
+                pipe.close()
 
 
 def main(out: str) -> int:
