@@ -212,6 +212,35 @@ def test_killed_while_saving_leaves_the_previous_checkpoint_loadable(tmp_path):
     assert torch.load(path, weights_only=True)["step"] == 3
 
 
+
+def test_a_ctrl_c_while_saving_is_an_interrupt_and_leaves_the_previous_checkpoint(
+        tmp_path, monkeypatch):
+    path = tmp_path / "ck.pt"
+    ta.save_atomic({"step": 1}, path)
+    real = torch.save
+
+    def interrupted(obj, fh):
+        # what torch's zip writer does with a Ctrl-C inside its writes (seen on a 50 MB
+        # checkpoint of the experiment): the interrupt, then its own error on closing
+        real(obj, fh)
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos")
+
+    monkeypatch.setattr(torch, "save", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ta.save_atomic({"step": 2}, path)
+    def failed(obj, fh):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(torch, "save", failed)
+    with pytest.raises(RuntimeError, match="disk full"):  # any other failure is what it is
+        ta.save_atomic({"step": 3}, path)
+    assert torch.load(path, weights_only=True)["step"] == 1
+    assert not list(tmp_path.glob(".ck.pt.*.tmp"))
+
+
 def test_cli_checkpoints_and_resumes(tmp_path):
     run = lambda *flags: subprocess.run([sys.executable, "-m", "experiments.na2014", "--T", "0.6",
                                          "--no-figures", *flags], cwd=ROOT, capture_output=True,
