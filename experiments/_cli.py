@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import atexit
+import contextlib
+import os
 import shutil
 import sys
 
@@ -15,6 +18,30 @@ class Parser(argparse.ArgumentParser):
 
 #: the --compile choices, as OnlineLoop's compile takes them
 COMPILE = {"auto": "auto", "on": True, "off": False}
+
+
+def exit_process(code: int):
+    """End a command's process with exit status ``code``, skipping the interpreter's teardown.
+
+    For a command's ``__main__`` only, once its files are written and closed.
+    After torch's import, Python's teardown (every module's objects freed one
+    by one, and the garbage collector's passes over them) took 0.3 to 0.4 s of
+    the main command's 3 s warm process on this project's 2-core machine,
+    matplotlib's 0.15 s of its figures' process. The exit handlers still run
+    (``atexit``: loggers, temporary files, pools) and the standard streams are
+    flushed; what is skipped is freeing memory the system takes back anyway
+    (and a thread still running is ended: the commands leave none).
+    """
+    _flush()
+    atexit._run_exitfuncs()
+    _flush()
+    os._exit(code)
+
+
+def _flush():
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe or stream
+            stream.flush()
 
 
 def number_or_none(text: str):

@@ -55,6 +55,11 @@ Bad flags exit with status 2 and one line on stderr.
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # the command starts from a module without torch: experiments._command
+    from experiments._command import na2014 as _command
+
+    _command()
+
 import argparse
 import importlib.util
 import json
@@ -73,7 +78,8 @@ from torchadp.charts import LOG10_FLOOR
 from torchadp.improvement import ModelPolicyImprovement
 
 from . import _trial
-from ._cli import COMPILE, Parser as _Parser, number_or_none, remove_new as _remove_new
+from ._cli import COMPILE, Parser as _Parser, number_or_none
+from ._cli import remove_new as _remove_new
 from .na2014_figures import FigureProcess
 
 DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[0.0, 0.0],
@@ -596,7 +602,8 @@ def _findings(caught) -> list[str]:
     return findings
 
 
-def main(argv=None) -> int:
+def main(argv=None, painter: FigureProcess | None = None) -> int:
+    """The command; ``painter``: a figures' process started already (:mod:`experiments._command`)."""
     parser = build_parser()
     args = parser.parse_args(argv)
 
@@ -606,9 +613,12 @@ def main(argv=None) -> int:
         sys.stderr.write(f"{parser.prog}: {message}\n")
         return code
 
-    loop = checkpoint = out = painter = None
+    loop = checkpoint = out = None
     before = set()
     plots = not args.no_figures and importlib.util.find_spec("matplotlib") is not None
+    if painter is not None and not plots:
+        painter.stop()
+        painter = None
     try:
         if args.resume:
             try:
@@ -622,8 +632,8 @@ def main(argv=None) -> int:
         out = Path(args.out or (Path(args.resume).parent if args.resume else "runs/na2014"))
         before = set(out.rglob("*")) if out.exists() else None
         out.mkdir(parents=True, exist_ok=True)
-        if plots:  # started first: its imports run beside the loop's
-            painter = FigureProcess(out)
+        if plots and painter is None:  # started first: its imports run beside the loop's
+            painter = FigureProcess()
         checkpoint = out / "checkpoint.pt"
         logger = ta.TensorBoardLogger(out / "tb", run="estimates",
                                       purge_step=None if state is None else state["step"] + 1)
@@ -638,7 +648,7 @@ def main(argv=None) -> int:
                     tr = loop.run()
                 findings = _findings(caught)
                 if painter is not None:  # Figs. 1-6 drawn there while the summary is made here
-                    painter.send(figure_data(tr))
+                    painter.send((str(out), figure_data(tr)))
             except ta.Divergence as err:
                 # a diverged run is a result: its summary, with the divergence, is written
                 (out / "summary.json").write_text(json.dumps(
@@ -693,5 +703,3 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())

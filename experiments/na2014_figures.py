@@ -7,7 +7,10 @@ were a quarter of the main command's warm process). It reads two pickled message
 the trajectory's arrays (:func:`draw_trajectory`, Figs. 1-6, drawn as soon as
 they come) and then the policy-cost curve or None (:func:`draw_cost`, Fig. 7),
 and writes the names of the files it made on stdout, as JSON. Nothing here
-imports torch: this process starts in a tenth of a second.
+imports torch: this process starts in a tenth of a second. Where the system
+forks (not Windows), Figs. 4-6 are drawn by a fork of this process, matplotlib
+imported already, beside Figs. 1-3 and 7 here: the seven took 0.75 s one after
+the other, 0.44 s so, on this project's 2-core machine.
 """
 
 from __future__ import annotations
@@ -16,45 +19,53 @@ import contextlib
 import json
 import os
 import pickle
+import signal
 import subprocess
 import sys
+import traceback
 from pathlib import Path
 
 import numpy as np
+
+from ._cli import exit_process
 
 #: matplotlib's figure size and resolution for every figure
 SIZE, DPI = (7, 4), 110
 
 
-def _axes(out: Path, name: str, paths: list):
+def _axes(out: Path, name: str):
     # a Figure without pyplot (0.4 s to import), margins fixed for these 7 x 4 in axes (no
     # tight_layout: it draws each figure twice)
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=SIZE)
     fig.subplots_adjust(left=0.1, right=0.98, bottom=0.12, top=0.87)
-    paths.append(out / name)
-    return fig, fig.subplots()
+    return fig, fig.subplots(), out / name
 
 
-def draw_trajectory(data: dict, out: Path) -> list[Path]:
-    """Figs. 1-6 of the paper for run 0 of ``data`` (:func:`experiments.na2014.figure_data`)."""
-    t = data["t"]
-    C, W, best = (np.asarray(data[key]) for key in ("C_true", "W_star", "W_best"))
-    paths = []
+def _save(fig, ax, path: Path, title: str, **legend) -> Path:
+    ax.set(title=title, xlabel="t [s]")
+    ax.legend(**legend)
+    fig.savefig(path, dpi=DPI)
+    return path
 
-    fig, ax = _axes(out, "fig1_identifier.png", paths)
+
+def _identifier(data: dict, out: Path) -> Path:
+    fig, ax, path = _axes(out, "fig1_identifier.png")
+    C = np.asarray(data["C_true"])
     for i in range(C.shape[0]):
         for j in range(C.shape[1]):
-            line, = ax.plot(t, data["C_hat"][:, i, j], label=f"C[{i},{j}]")
+            line, = ax.plot(data["t"], data["C_hat"][:, i, j], label=f"C[{i},{j}]")
             ax.axhline(C[i, j], ls="--", lw=0.8, color=line.get_color())
-    ax.set(title="Fig. 1: identifier weights C_hat (dashed: C)", xlabel="t [s]")
-    ax.legend(ncol=3, fontsize=8)
-    fig.savefig(paths[-1], dpi=DPI)
+    return _save(fig, ax, path, "Fig. 1: identifier weights C_hat (dashed: C)", ncol=3,
+                 fontsize=8)
 
-    fig, ax = _axes(out, "fig2_critic.png", paths)
+
+def _critic(data: dict, out: Path) -> Path:
+    fig, ax, path = _axes(out, "fig2_critic.png")
+    W, best = np.asarray(data["W_star"]), np.asarray(data["W_best"])
     for i in range(W.shape[0]):
-        line, = ax.plot(t, data["W_hat"][:, i], label=f"W{i + 1}")
+        line, = ax.plot(data["t"], data["W_hat"][:, i], label=f"W{i + 1}")
         ax.axhline(best[i], ls="--", lw=0.9, color=line.get_color())
         ax.axhline(W[i], ls=":", lw=0.9, color=line.get_color())
     # a y-range on the learnt weights and W_best: the motion stays visible
@@ -63,42 +74,52 @@ def draw_trajectory(data: dict, out: Path) -> list[Path]:
     low, high = float(shown.min()), float(shown.max())
     pad = 0.1 * max(high - low, 0.05)
     ax.set_ylim(low - pad, high + pad)
-    ax.set(title="Fig. 2: critic weights W_hat\n(dashed: W_best of policy_cost's starts; "
-                 "dotted: the paper's W*)", xlabel="t [s]")
-    ax.legend()
-    fig.savefig(paths[-1], dpi=DPI)
+    return _save(fig, ax, path, "Fig. 2: critic weights W_hat\n(dashed: W_best of "
+                                "policy_cost's starts; dotted: the paper's W*)")
 
-    fig, ax = _axes(out, "fig3_excitation.png", paths)
-    ax.semilogy(t, np.maximum(data["excitation_identifier"], 1e-16), label="lambda_min(P1)")
-    ax.semilogy(t, np.maximum(data["excitation_critic"], 1e-16), label="lambda_min(P2)")
-    ax.set(title="Fig. 3: excitation", xlabel="t [s]")
-    ax.legend()
-    fig.savefig(paths[-1], dpi=DPI)
 
-    fig, ax = _axes(out, "fig4_tracking.png", paths)
+def _excitation(data: dict, out: Path) -> Path:
+    fig, ax, path = _axes(out, "fig3_excitation.png")
+    for key, label in (("excitation_identifier", "lambda_min(P1)"),
+                       ("excitation_critic", "lambda_min(P2)")):
+        ax.semilogy(data["t"], np.maximum(data[key], 1e-16), label=label)
+    return _save(fig, ax, path, "Fig. 3: excitation")
+
+
+def _tracking(data: dict, out: Path) -> Path:
+    fig, ax, path = _axes(out, "fig4_tracking.png")
     for i in range(data["x"].shape[-1]):
-        line, = ax.plot(t, data["x"][:, i], label=f"x{i + 1}")
-        ax.plot(t, data["xd"][:, i], "--", color=line.get_color(), label=f"x{i + 1}d")
-    ax.set(title="Fig. 4: states and reference", xlabel="t [s]")
-    ax.legend()
-    fig.savefig(paths[-1], dpi=DPI)
+        line, = ax.plot(data["t"], data["x"][:, i], label=f"x{i + 1}")
+        ax.plot(data["t"], data["xd"][:, i], "--", color=line.get_color(), label=f"x{i + 1}d")
+    return _save(fig, ax, path, "Fig. 4: states and reference")
 
-    for number, name, key, title in ((5, "error", "e", "tracking error e = x - xd"),
-                                     (6, "control", "u", "control u")):
-        fig, ax = _axes(out, f"fig{number}_{name}.png", paths)
+
+def _signal(number: int, name: str, key: str, title: str):
+    def draw(data: dict, out: Path) -> Path:
+        fig, ax, path = _axes(out, f"fig{number}_{name}.png")
         signal = data[key]
         for i in range(signal.shape[-1]):
-            ax.plot(t, signal[:, i], label=f"{key}{i + 1}" if signal.shape[-1] > 1 else key)
-        ax.set(title=f"Fig. {number}: {title}", xlabel="t [s]")
-        ax.legend()
-        fig.savefig(paths[-1], dpi=DPI)
-    return paths
+            ax.plot(data["t"], signal[:, i],
+                    label=f"{key}{i + 1}" if signal.shape[-1] > 1 else key)
+        return _save(fig, ax, path, f"Fig. {number}: {title}")
+    return draw
+
+
+#: Figs. 1-6, each ``draw(data, out) -> path``
+TRAJECTORY_FIGURES = (_identifier, _critic, _excitation, _tracking,
+                      _signal(5, "error", "e", "tracking error e = x - xd"),
+                      _signal(6, "control", "u", "control u"))
+
+
+def draw_trajectory(data: dict, out: Path, figures=TRAJECTORY_FIGURES) -> list[Path]:
+    """Figs. 1-6 of the paper (or those of ``figures``) for run 0 of ``data``
+    (:func:`experiments.na2014.figure_data`)."""
+    return [draw(data, out) for draw in figures]
 
 
 def draw_cost(cost: dict, data: dict, out: Path) -> list[Path]:
     """Fig. 7: ``cost``'s ``J(W_hat(t))`` (the summary's ``critic_regret_curve``) for run 0."""
-    paths = []
-    fig, ax = _axes(out, "fig7_policy_cost.png", paths)
+    fig, ax, path = _axes(out, "fig7_policy_cost.png")
     J = [np.nan if j is None else j for j in cost["J"]]  # None: not admissible, a gap
     ax.plot(cost["t"], J, "o-", ms=3, label="J(W_hat(t))")
     ax.axhline(data["J_best"], ls="--", color="k", lw=0.9, label="J(W_best)")
@@ -106,26 +127,30 @@ def draw_cost(cost: dict, data: dict, out: Path) -> list[Path]:
     ax.set(title="Fig. 7: cost of the critic's policy while it learns\n(run 0; gaps: not "
                  "admissible)", xlabel="t [s]", ylabel="J")
     ax.legend()
-    fig.savefig(paths[-1], dpi=DPI)
-    return paths
+    fig.savefig(path, dpi=DPI)
+    return [path]
 
 
 class FigureProcess:
-    """This module as a second process, drawing into ``out`` what it is sent.
+    """This module as a second process, drawing what it is sent.
 
-    Start it early; :meth:`send` the trajectory's arrays, then the cost curve
-    (or None), then :meth:`wait` for the files. :meth:`stop` ends it unused.
-    Its errors go to this process's stderr; :meth:`wait` raises
-    ``RuntimeError`` if it failed.
+    Start it early; :meth:`send` ``(out, data)``, the folder for the files and
+    the trajectory's arrays, then the cost curve (or None), then :meth:`wait`
+    for the files. :meth:`stop` ends it unused; so does the end of this
+    process (it reads the end of its input). Its errors go to this process's
+    stderr; :meth:`wait` raises ``RuntimeError`` if it failed.
     """
 
-    def __init__(self, out: Path):
+    def __init__(self):
         self.process = subprocess.Popen(
-            [sys.executable, "-m", __name__, str(out)], stdin=subprocess.PIPE,
+            [sys.executable, "-m", __name__], stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             start_new_session=True,  # a Ctrl-C is this process's to handle: stop() ends it
-            # this process's import path: the experiments may be found by a path set here
-            env={**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)})
+            # this process's import path: the experiments may be found by a path set here;
+            # no BLAS threads (a plot gains nothing from them, and it forks)
+            env={**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p),
+                 **dict.fromkeys(("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                                  "MKL_NUM_THREADS"), "1")})
 
     def send(self, message) -> None:
         with contextlib.suppress(BrokenPipeError):  # it has ended: wait() says how
@@ -143,33 +168,90 @@ class FigureProcess:
 
     def stop(self) -> None:
         if self.process.poll() is None:
-            self.process.kill()
+            if hasattr(os, "killpg"):  # its fork too: they are a process group of their own
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.process.pid, signal.SIGKILL)
+            else:
+                self.process.kill()
         self.process.wait()
         for pipe in (self.process.stdin, self.process.stdout):
             with contextlib.suppress(BrokenPipeError):  # what it was sent and did not read
                 pipe.close()
 
 
-def main(out: str) -> int:
+class _Fork:
+    """``draw() -> paths`` in a fork of this process, on the other core; :meth:`paths` waits."""
+
+    def __init__(self, draw):
+        self.pipe, write = os.pipe()
+        self.pid = os.fork()
+        if self.pid == 0:  # the fork: its files' names to the pipe, then gone, nothing flushed
+            code = 1
+            try:
+                os.close(self.pipe)
+                with os.fdopen(write, "w") as pipe:
+                    pipe.write(json.dumps([str(p) for p in draw()]))
+                code = 0
+            except BaseException:
+                traceback.print_exc()
+                sys.stderr.flush()
+            finally:
+                os._exit(code)
+        os.close(write)
+
+    def paths(self) -> list[Path]:
+        """Its files; ``RuntimeError`` if it failed (its error is on stderr)."""
+        with os.fdopen(self.pipe) as pipe:
+            written = pipe.read()
+        code = os.waitstatus_to_exitcode(os.waitpid(self.pid, 0)[1])
+        if code != 0:
+            raise RuntimeError(f"drawing Figs. 4-6 failed (exit status {code})")
+        return [Path(p) for p in json.loads(written)]
+
+    def end(self) -> None:
+        """Stop it, unfinished."""
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.pid, signal.SIGKILL)
+        os.waitpid(self.pid, 0)
+        os.close(self.pipe)
+
+
+def main() -> int:
     import importlib
 
     importlib.import_module("matplotlib.figure")  # while the data is on its way
 
     messages = sys.stdin.buffer
     try:
-        data = pickle.load(messages)
+        out, data = pickle.load(messages)
     except EOFError:  # nothing sent: the run ended before its trajectory
         return 0
-    paths = draw_trajectory(data, Path(out))
+    out = Path(out)
+    here, there = TRAJECTORY_FIGURES, None
+    if hasattr(os, "fork"):
+        here, share = TRAJECTORY_FIGURES[:3], TRAJECTORY_FIGURES[3:]
+        there = _Fork(lambda: draw_trajectory(data, out, share))
     try:
-        cost = pickle.load(messages)
-    except EOFError:
-        cost = None
-    if cost is not None:
-        paths += draw_cost(cost, data, Path(out))
-    sys.stdout.write(json.dumps([str(p) for p in paths]))
+        paths = draw_trajectory(data, out, here)
+        try:
+            cost = pickle.load(messages)
+        except EOFError:
+            cost = None
+        if cost is not None:
+            paths += draw_cost(cost, data, out)
+    except BaseException:
+        if there is not None:
+            there.end()
+        raise
+    if there is not None:
+        try:
+            paths += there.paths()
+        except RuntimeError as err:
+            sys.stderr.write(f"{err}\n")
+            return 1
+    sys.stdout.write(json.dumps(sorted(str(p) for p in paths)))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1]))
+    exit_process(main())

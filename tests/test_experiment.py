@@ -147,8 +147,8 @@ def _started_figure_processes(monkeypatch) -> list:
     started = []
 
     class Recorded(na2014.FigureProcess):
-        def __init__(self, out):
-            super().__init__(out)
+        def __init__(self):
+            super().__init__()
             started.append(self)
 
     monkeypatch.setattr(na2014, "FigureProcess", Recorded)
@@ -176,6 +176,67 @@ def test_a_failed_figure_process_is_an_error_after_the_summary(tmp_path, capsys,
     assert na2014.main(["--T", "0.1", "--out", str(tmp_path)]) == 1
     assert "error: the figures' process failed (exit status 1)" in capsys.readouterr().err
     assert (tmp_path / "summary.json").exists() and not list(tmp_path.glob("*.png"))
+
+
+def test_a_started_figure_process_is_stopped_when_the_flags_want_no_figures(tmp_path):
+    pytest.importorskip("matplotlib")
+    painter = na2014.FigureProcess()
+    assert na2014.main(["--T", "0.1", "--out", str(tmp_path), "--no-figures"],
+                       painter=painter) == 0
+    assert painter.process.poll() is not None and not list(tmp_path.glob("*.png"))
+
+
+def test_figs_4_to_6_are_drawn_by_a_fork_whose_failure_is_the_processs(tmp_path):
+    pytest.importorskip("matplotlib")
+    import pickle
+
+    import numpy as np
+
+    from experiments import na2014_figures
+
+    if not hasattr(__import__("os"), "fork"):
+        pytest.skip("no fork here: the figures are drawn one after the other")
+    t = np.linspace(0.0, 1.0, 11)
+    data = {"t": t, "C_true": np.ones((3, 2)), "C_hat": np.ones((11, 3, 2)),
+            "W_star": np.ones(3), "W_best": np.ones(3), "W_hat": np.ones((11, 3)),
+            "excitation_identifier": t, "excitation_critic": t, "J_best": 1.0, "J_W0": 2.0}
+    # Figs. 1-3 and 7 can be drawn here, but not Figs. 4-6 (no x, xd, e, u): the fork fails
+    messages = pickle.dumps((str(tmp_path), data)) + pickle.dumps({"t": [0.0], "J": [1.5]})
+    proc = subprocess.run([sys.executable, "-m", na2014_figures.__name__], input=messages,
+                          cwd=ROOT, capture_output=True, timeout=120)
+    assert proc.returncode == 1
+    err = proc.stderr.decode()
+    assert "KeyError: 'x'" in err and "drawing Figs. 4-6 failed (exit status 1)" in err
+    assert sorted(p.stem for p in tmp_path.glob("*.png")) == [
+        "fig1_identifier", "fig2_critic", "fig3_excitation", "fig7_policy_cost"]
+
+
+def test_the_command_exits_with_mains_status_after_its_exit_handlers(tmp_path):
+    # experiments._cli.exit_process skips the interpreter's teardown, not atexit or buffers
+    code = ("import atexit, sys; from experiments._cli import exit_process; "
+            "atexit.register(lambda: print('exit handler ran')); "
+            "print('buffered', end=''); sys.stdout.write(' out'); exit_process(3)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 3, proc.stderr
+    assert proc.stdout == "buffered outexit handler ran\n"
+
+
+def test_the_main_command_draws_its_figures_from_a_process_started_before_torch(tmp_path):
+    pytest.importorskip("matplotlib")
+    code = ("import sys; from experiments import _command; "
+            "import experiments.na2014_figures as f; started = []; "
+            "init = f.FigureProcess.__init__; "
+            "f.FigureProcess.__init__ = lambda self: (started.append('torch' in sys.modules), "
+            "init(self))[1]; "
+            "import atexit; atexit.register(lambda: print('started with torch:', started)); "
+            "_command.na2014(sys.argv[1:])")
+    proc = subprocess.run([sys.executable, "-c", code, "--T", "0.2", "--out", str(tmp_path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr
+    assert "7 figures" in proc.stdout and "started with torch: [False]" in proc.stdout
+    assert len(list(tmp_path.glob("fig*.png"))) == 7
 
 
 def test_loss_of_excitation_is_a_finding_in_the_printed_summary(tmp_path):

@@ -102,6 +102,40 @@ def test_the_writers_import_leaves_boto3_to_the_user(tmp_path):
     assert out.stdout.split("\n")[:2] == ["[] False", "boto3"]
     assert list(tmp_path.glob("events.out.tfevents.*"))
 
+
+def test_tensorboard_events_are_held_until_a_write_with_their_wall_times(tmp_path):
+    pytest.importorskip("tensorboard")
+    import time
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def read(path):
+        acc = EventAccumulator(str(path))
+        acc.Reload()
+        return acc
+
+    with pytest.raises(ValueError, match="flush_secs must be a finite number >= 0"):
+        ta.TensorBoardLogger(tmp_path, flush_secs=-1)
+    logger = ta.TensorBoardLogger(tmp_path / "held", flush_secs=3600)
+    logged = time.time()
+    logger.log_metrics({"a": 1.0}, step=0)
+    logger.log_event("events/note", "one", step=0)
+    logger.log_metrics({"a": 2.0, "b": 3.0}, step=5)
+    assert not list((tmp_path / "held").iterdir())  # nothing written, tensorboard not yet used
+    time.sleep(0.05)
+    logger.flush()
+    acc = read(tmp_path / "held")
+    assert [(e.step, e.value) for e in acc.Scalars("a")] == [(0, 1.0), (5, 2.0)]
+    assert [(e.step, e.value) for e in acc.Scalars("b")] == [(5, 3.0)]
+    # the time each was logged, not when it was written
+    assert all(logged - 1e-3 <= e.wall_time < logged + 0.04 for e in acc.Scalars("a"))
+    logger.finalize()
+
+    at_once = ta.TensorBoardLogger(tmp_path / "at_once", flush_secs=0)
+    at_once.log_metrics({"a": 4.0}, step=1)  # readable before any flush
+    assert [(e.step, e.value) for e in read(tmp_path / "at_once").Scalars("a")] == [(1, 4.0)]
+    at_once.finalize()
+
 def test_noise_free_scenario_reduced():
     """Noise-free, defaults, 6 s: C_hat within 1% of C, settled by 3.5 s (the paper's figure)."""
     controller, id_law, critic_law = paper_setup()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 
 
@@ -132,39 +133,71 @@ class TensorBoardLogger(Logger):
         :meth:`beside` it to ``log_dir/<name>``, so TensorBoard lists both by
         name (e.g. ``estimates`` and ``truth``). By default they go to
         ``log_dir`` itself, which TensorBoard lists as ``.``.
+    flush_secs : float
+        How often the event file is brought up to date, in seconds of wall
+        time (torch's ``SummaryWriter`` default). What is logged is held in
+        memory, each event with its wall time, and written in order at the
+        first call ``flush_secs`` or more after the last write, at
+        :meth:`flush` and at :meth:`finalize`; tensorboard itself (its import
+        and its writer) waits for the first write. tensorboard's writer
+        checksums each record in pure Python on a thread of its own, which
+        holds the GIL beside the loop: written as they came, the paper's
+        run's scalars made its 0.25 s loop 0.36 s on this project's 2-core
+        machine. ``0`` writes each call at once.
     """
 
-    def __init__(self, log_dir: str, purge_step: int | None = None, run: str | None = None):
+    def __init__(self, log_dir: str, purge_step: int | None = None, run: str | None = None,
+                 flush_secs: float = 120.0):
+        import time
         from pathlib import Path
 
-        SummaryWriter = _summary_writer()
         if run is not None and (not isinstance(run, str) or not run or "/" in run):
             raise ValueError(f"run must be a non-empty name without '/', got {run!r}")
-        own = Path(log_dir) if run is None else Path(log_dir) / run
-        if purge_step is not None:
-            _wait_for_a_later_second(own)
-        self.writer = SummaryWriter(log_dir=str(own), purge_step=purge_step)
+        if not (isinstance(flush_secs, (int, float)) and not isinstance(flush_secs, bool)
+                and math.isfinite(flush_secs) and flush_secs >= 0):
+            raise ValueError(f"flush_secs must be a finite number >= 0, got {flush_secs!r}")
+        self.own = Path(log_dir) if run is None else Path(log_dir) / run
+        self.own.mkdir(parents=True, exist_ok=True)  # a place it cannot write fails here
         self.log_dir, self.purge_step, self.besides = log_dir, purge_step, {}
+        self.flush_secs, self._held, self._written = flush_secs, [], time.monotonic()
+        self._writer = None
+
+    @property
+    def writer(self):
+        """torch's ``SummaryWriter`` of this run, made (and tensorboard imported) when first used."""
+        if self._writer is None:
+            SummaryWriter = _summary_writer()
+            if self.purge_step is not None:
+                _wait_for_a_later_second(self.own)
+            self._writer = SummaryWriter(log_dir=str(self.own), purge_step=self.purge_step,
+                                         flush_secs=max(self.flush_secs, 1e-3))
+        return self._writer
+
+    def _hold(self, write, *args) -> None:
+        """``write(writer, *args, walltime)`` now or at the next write (see ``flush_secs``)."""
+        import time
+
+        self._held.append((write, args, time.time()))
+        if time.monotonic() - self._written >= self.flush_secs:
+            self._write_held()
+            self.writer.flush()
+
+    def _write_held(self) -> None:
+        import time
+
+        held, self._held = self._held, []
+        for write, args, walltime in held:
+            write(self.writer, *args, walltime)
+        self._written = time.monotonic()
 
     def log_metrics(self, metrics, step):
-        # one event holding every value of the step: an event a value cost the paper's
-        # run 0.46 s of its 1.6 s loop (8,000 events, written one by one)
-        from tensorboard.compat.proto.summary_pb2 import Summary
-
-        values = [Summary.Value(tag=tag, simple_value=float(v)) for tag, v in metrics.items()]
-        if values:
-            self.writer.file_writer.add_summary(Summary(value=values), global_step=step)
+        if metrics:
+            self._hold(_write_scalars, dict(metrics), step)
 
     def log_hyperparams(self, params, metrics=None):
-        from torch.utils.tensorboard.summary import hparams
-
         clean = {k: (v if isinstance(v, (int, float, str, bool)) else str(v))
                  for k, v in params.items()}
-        metrics = dict(metrics or {})
-        for summary in hparams(clean, metrics):
-            self.writer.file_writer.add_summary(summary)
-        for tag, value in metrics.items():
-            self.writer.add_scalar(tag, float(value))
+        self._hold(_write_hyperparams, clean, dict(metrics or {}))
 
     def group(self, charts):
         import re
@@ -173,25 +206,47 @@ class TensorBoardLogger(Logger):
         # does not also draw the tags it is a prefix of
         layout = {"torchadp": {title: ["Multiline", [f"^{re.escape(t)}$" for t in tags]]
                                for title, tags in charts.items()}}
-        self.writer.add_custom_scalars(layout)
+        self._hold(lambda writer, walltime: writer.add_custom_scalars(layout))
 
     def log_event(self, tag, text, step):
-        self.writer.add_text(tag, text, global_step=step)
+        self._hold(lambda writer, walltime: writer.add_text(tag, text, global_step=step,
+                                                            walltime=walltime))
 
     def beside(self, name):
         if name not in self.besides:
             from pathlib import Path
 
-            self.besides[name] = TensorBoardLogger(Path(self.log_dir) / name, self.purge_step)
+            self.besides[name] = TensorBoardLogger(Path(self.log_dir) / name, self.purge_step,
+                                                   flush_secs=self.flush_secs)
         return self.besides[name]
 
     def flush(self):
+        self._write_held()
         self.writer.flush()
         for logger in self.besides.values():
             logger.flush()
 
     def finalize(self):
+        self._write_held()
         self.writer.flush()
         self.writer.close()
         for logger in self.besides.values():
             logger.finalize()
+
+
+def _write_scalars(writer, metrics: dict, step: int, walltime: float) -> None:
+    # one event holding every value of the step: an event a value cost the paper's
+    # run 0.46 s of its 1.6 s loop (8,000 events, written one by one)
+    from tensorboard.compat.proto.summary_pb2 import Summary
+
+    values = [Summary.Value(tag=tag, simple_value=float(v)) for tag, v in metrics.items()]
+    writer.file_writer.add_summary(Summary(value=values), global_step=step, walltime=walltime)
+
+
+def _write_hyperparams(writer, params: dict, metrics: dict, walltime: float) -> None:
+    from torch.utils.tensorboard.summary import hparams
+
+    for summary in hparams(params, metrics):
+        writer.file_writer.add_summary(summary, walltime=walltime)
+    for tag, value in metrics.items():
+        writer.add_scalar(tag, float(value), walltime=walltime)
