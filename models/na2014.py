@@ -35,11 +35,16 @@ R = [[1.0]]
 def dynamics(x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     """True plant (42): ``(B, 2), (B, 1) -> (B, 2)`` (or any leading dimensions for ``B``)."""
     x1, x2 = x.unbind(-1)
+    return torch.stack(_rates(x1, x2, u[..., 0]), dim=-1)
+
+
+def _rates(x1, x2, u):
+    """``(x1', x2')`` of plant (42), each the shape of ``x1``, ``x2`` and ``u``."""
     c = torch.cos(2 * x1)
     s = c + 2
     # x2' = -0.5 x1 + 0.5 x2 ((cos 2x1 + 2)^2 - 1) + cos 2x1 + 2 u, in few tensor operations
-    dx2 = torch.addcmul(c - 0.5 * x1 + 2 * u[..., 0], x2, s * s - 1, value=0.5)
-    return torch.stack([x2 - x1, dx2], dim=-1)
+    return x2 - x1, torch.addcmul(torch.add(c, x1, alpha=-0.5).add_(u, alpha=2), x2, s * s - 1,
+                                  value=0.5)
 
 
 def _f(x):
@@ -125,49 +130,51 @@ def policy_cost(W: torch.Tensor, horizon: float = COST_HORIZON, dt: float = COST
     W = W.reshape(-1, 3 if basis is None else basis.n_features)
     e0, t0 = starts(W.dtype)
     S, K = len(t0), W.shape[0]
-    # states (K, S, .): the starts' tables broadcast over the weight vectors (no copies)
-    xd0, _ = reference(t0)
-    x = (xd0 + e0).expand(K, S, 2)
     C = torch.tensor(C_TRUE, dtype=W.dtype)
     A_ = torch.tensor(A, dtype=W.dtype)
-    w2, w3 = W[:, 1:2], 2 * W[:, 2:3]
+    w2, w3 = -W[:, 1:2], -2 * W[:, 2:3]
 
-    def feedback(e):  # ue = -1/2 R^-1 B^T dV/de = -dV/de2 (B = [0; 2], R = 1), (K, S)
+    def feedback(e1, e2):  # ue = -1/2 R^-1 B^T dV/de = -dV/de2 (B = [0; 2], R = 1), (K, S)
         if basis is not None:
-            grad = basis.jacobian(e.reshape(K * S, 2))[..., 1].reshape(K, S, -1)
-            return torch.einsum("ksl,kl->ks", grad, W).neg()
-        return torch.addcmul(w2 * e[..., 0], w3, e[..., 1]).neg()  # dV/de2 = W2 e1 + 2 W3 e2
+            grad = basis.jacobian(torch.stack([e1, e2], -1).reshape(K * S, 2))[..., 1]
+            return torch.einsum("ksl,kl->ks", grad.reshape(K, S, -1), W).neg()
+        return torch.addcmul(w2 * e1, w3, e2)  # -dV/de2 = -(W2 e1 + 2 W3 e2)
 
     # the reference and the steady-state control depend on time only: at every stage time
-    # of every step, for the S starts, in one call each (the loop's cost is per operation)
+    # of every step, for the S starts, in one call each; then one (S,) row per stage and step
+    # (the loop's cost is per tensor operation: the states are (K, S) tensors of their own,
+    # the starts' rows broadcast over the K weight vectors)
     steps = round(horizon / dt)
     ti = t0 + (torch.arange(steps, dtype=W.dtype) * dt)[:, None]       # (steps, S)
     stages = torch.stack([ti, ti + dt / 2, ti + dt])                   # (3, steps, S)
     xd, xd_dot = reference(stages.reshape(-1))
     us = (xd_dot - xd @ A_.T - _f(xd) @ C)[:, 1] / 2  # B^+ = [0, 1/2]
-    xd, us = xd.reshape(3, steps, S, 2), us.reshape(3, steps, S)
+    xd = xd.reshape(3, steps, S, 2)
+    rows = [(xd[k, ..., 0].unbind(0), xd[k, ..., 1].unbind(0), us.reshape(3, steps, S)[k]
+             .unbind(0)) for k in range(3)]
 
-    ones = torch.ones(2, 1, dtype=W.dtype)
+    def f(stage, i, x1, x2):
+        xd1, xd2, us_ = (row[i] for row in rows[stage])
+        e1, e2 = x1 - xd1, x2 - xd2
+        ue = feedback(e1, e2)
+        # e^T Q e + ue^T R ue with Q = I, R = 1
+        return (*_rates(x1, x2, us_ + ue), torch.addcmul(torch.addcmul(e1 * e1, e2, e2), ue, ue))
 
-    def f(stage, i, z):
-        x = z[..., :2]
-        e = x - xd[stage, i]
-        ue = feedback(e)[..., None]
-        # |e|^2 as a product: a sum over a last dimension of 2 costs 5 times as much
-        return torch.cat([dynamics(x, us[stage, i, :, None] + ue),
-                          torch.addcmul((e * e) @ ones, ue, ue)], -1)
-
-    z = torch.cat([x, x.new_zeros(K, S, 1)], -1)
+    x1, x2 = (reference(t0)[0] + e0).expand(K, S, 2).unbind(-1)
+    cost = x1.new_zeros(K, S)
     for i in range(steps):
-        k1 = f(0, i, z)
-        k2 = f(1, i, z + dt / 2 * k1)
-        k3 = f(1, i, z + dt / 2 * k2)
-        k4 = f(2, i, z + dt * k3)
-        z = z + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    e_end = z[..., :2] - reference(t0 + horizon)[0]
+        k1 = f(0, i, x1, x2)
+        k2 = f(1, i, torch.add(x1, k1[0], alpha=dt / 2), torch.add(x2, k1[1], alpha=dt / 2))
+        k3 = f(1, i, torch.add(x1, k2[0], alpha=dt / 2), torch.add(x2, k2[1], alpha=dt / 2))
+        k4 = f(2, i, torch.add(x1, k3[0], alpha=dt), torch.add(x2, k3[1], alpha=dt))
+        x1, x2, cost = (torch.add(z, a, alpha=dt / 6).add_(b, alpha=dt / 3)
+                        .add_(c, alpha=dt / 3).add_(d, alpha=dt / 6)
+                        for z, a, b, c, d in zip((x1, x2, cost), k1, k2, k3, k4))
+    xd_end = reference(t0 + horizon)[0]
+    e1, e2 = x1 - xd_end[:, 0], x2 - xd_end[:, 1]
     norm0 = (e0 * e0).sum(-1)
-    cost = (z[..., 2] / norm0).mean(-1)
-    admissible = ((e_end * e_end).sum(-1) < 1e-6 * norm0).all(-1)
+    admissible = (torch.addcmul(e1 * e1, e2, e2) < 1e-6 * norm0).all(-1)
+    cost = (cost / norm0).mean(-1)
     cost = torch.where(admissible, cost, torch.full_like(cost, float("inf")))
     return (cost[0], admissible[0]) if single else (cost, admissible)
 

@@ -88,18 +88,26 @@ def test_tensorboard_events_hold_the_scalars_and_hparams(tmp_path):
 
 
 
-def test_the_writers_import_leaves_boto3_to_the_user(tmp_path):
-    # tensorboard's file layer imports boto3 (0.3-0.4 s) where it can; the logger hides it
+def test_the_writers_import_leaves_boto3_and_fsspec_to_the_user(tmp_path):
+    # tensorboard's file layer imports boto3 (0.3-0.4 s) and fsspec (0.09 s) where it can;
+    # the logger hides them from its import
     pytest.importorskip("tensorboard")
-    pytest.importorskip("boto3")
+    import importlib.util
+
+    present = [name for name in ("boto3", "fsspec") if importlib.util.find_spec(name)]
+    if not present:
+        pytest.skip("neither boto3 nor fsspec is installed")
     code = ("import sys, torchadp as ta; ta.TensorBoardLogger(sys.argv[1]).finalize(); "
             "import tensorboard.compat.tensorflow_stub.io.gfile as g; "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('boto3', 'botocore')), "
-            "g.S3_ENABLED); import boto3; print(boto3.__name__)")
-    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
-                         text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+            "print(sorted(m for m in sys.modules "
+            "if m.split('.')[0] in ('boto3', 'botocore', 'fsspec')), "
+            "g.S3_ENABLED, g.FSSPEC_ENABLED); import importlib; "
+            "print([importlib.import_module(n).__name__ for n in sys.argv[2:]])")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path), *present],
+                         capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split("\n")[:2] == ["[] False", "boto3"]
+    assert out.stdout.split("\n")[:2] == ["[] False False", str(present)]
     assert list(tmp_path.glob("events.out.tfevents.*"))
 
 

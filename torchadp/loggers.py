@@ -92,16 +92,16 @@ def _wait_for_a_later_second(log_dir) -> None:
 
 
 def _summary_writer():
-    """torch's ``SummaryWriter``, its first import made without tensorboard's S3 file system.
+    """torch's ``SummaryWriter``, its first import made without tensorboard's remote file systems.
 
-    tensorboard's file layer imports ``boto3`` where it is installed (0.3-0.4 s here, more than
-    the rest of the writer's import): hidden from that one import, tensorboard's file layer
-    in this process has no S3 (these loggers write local paths), and ``boto3`` imports as
-    usual after it.
+    tensorboard's file layer imports ``boto3`` (S3) and ``fsspec`` where they are installed
+    (0.3-0.4 s and 0.09 s here, more than the rest of the writer's import): hidden from that
+    one import, tensorboard's file layer in this process has neither (these loggers write
+    local paths), and both import as usual after it.
     """
     import sys
 
-    hidden = [name for name in ("boto3", "botocore") if name not in sys.modules]
+    hidden = [name for name in ("boto3", "botocore", "fsspec") if name not in sys.modules]
     sys.modules.update(dict.fromkeys(hidden))  # None there: importing it raises ImportError
     try:
         from torch.utils.tensorboard import SummaryWriter
