@@ -8,9 +8,10 @@ the trajectory's arrays (:func:`draw_trajectory`, Figs. 1-6, drawn as soon as
 they come) and then the policy-cost curve or None (:func:`draw_cost`, Fig. 7),
 and writes the names of the files it made on stdout, as JSON. Nothing here
 imports torch: this process starts in a tenth of a second. Where the system
-forks (not Windows), Figs. 4-6 are drawn by a fork of this process, matplotlib
-imported already, beside Figs. 1-3 and 7 here: the seven took 0.75 s one after
-the other, 0.44 s so, on this project's 2-core machine.
+forks (not Windows), Figs. 2 and 4-6 (:data:`FORKED`) are drawn by a fork of
+this process, matplotlib imported already, beside Figs. 1, 3 and 7 here: the
+seven took 0.75 s one after the other, 0.44 s so, on this project's 2-core
+machine.
 """
 
 from __future__ import annotations
@@ -109,6 +110,9 @@ def _signal(number: int, name: str, key: str, title: str):
 TRAJECTORY_FIGURES = (_identifier, _critic, _excitation, _tracking,
                       _signal(5, "error", "e", "tracking error e = x - xd"),
                       _signal(6, "control", "u", "control u"))
+#: the figures a fork draws: half the drawing (CPU seconds on this project's machine: Figs. 1,
+#: 3 and 7 0.14, 0.16-0.22 and 0.10 here; Figs. 2, 4, 5 and 6 0.14, 0.12, 0.10 and 0.08 there)
+FORKED = (2, 4, 5, 6)
 
 
 def draw_trajectory(data: dict, out: Path, figures=TRAJECTORY_FIGURES) -> list[Path]:
@@ -180,10 +184,13 @@ class FigureProcess:
 
 
 class _Fork:
-    """``draw() -> paths`` in a fork of this process, on the other core; :meth:`paths` waits."""
+    """``draw() -> paths`` in a fork of this process, on the other core; :meth:`paths` waits.
 
-    def __init__(self, draw):
-        self.pipe, write = os.pipe()
+    ``what`` names what it draws, for its error.
+    """
+
+    def __init__(self, draw, what: str):
+        self.what, (self.pipe, write) = what, os.pipe()
         self.pid = os.fork()
         if self.pid == 0:  # the fork: its files' names to the pipe, then gone, nothing flushed
             code = 1
@@ -205,7 +212,7 @@ class _Fork:
             written = pipe.read()
         code = os.waitstatus_to_exitcode(os.waitpid(self.pid, 0)[1])
         if code != 0:
-            raise RuntimeError(f"drawing Figs. 4-6 failed (exit status {code})")
+            raise RuntimeError(f"drawing {self.what} failed (exit status {code})")
         return [Path(p) for p in json.loads(written)]
 
     def end(self) -> None:
@@ -229,8 +236,10 @@ def main() -> int:
     out = Path(out)
     here, there = TRAJECTORY_FIGURES, None
     if hasattr(os, "fork"):
-        here, share = TRAJECTORY_FIGURES[:3], TRAJECTORY_FIGURES[3:]
-        there = _Fork(lambda: draw_trajectory(data, out, share))
+        share = [draw for number, draw in enumerate(TRAJECTORY_FIGURES, 1) if number in FORKED]
+        here = [draw for draw in TRAJECTORY_FIGURES if draw not in share]
+        there = _Fork(lambda: draw_trajectory(data, out, share),
+                      f"Figs. {', '.join(map(str, FORKED))}")
     try:
         paths = draw_trajectory(data, out, here)
         try:

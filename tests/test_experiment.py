@@ -186,7 +186,7 @@ def test_a_started_figure_process_is_stopped_when_the_flags_want_no_figures(tmp_
     assert painter.process.poll() is not None and not list(tmp_path.glob("*.png"))
 
 
-def test_figs_4_to_6_are_drawn_by_a_fork_whose_failure_is_the_processs(tmp_path):
+def test_some_figures_are_drawn_by_a_fork_whose_failure_is_the_processs(tmp_path):
     pytest.importorskip("matplotlib")
     import pickle
 
@@ -200,13 +200,15 @@ def test_figs_4_to_6_are_drawn_by_a_fork_whose_failure_is_the_processs(tmp_path)
     data = {"t": t, "C_true": np.ones((3, 2)), "C_hat": np.ones((11, 3, 2)),
             "W_star": np.ones(3), "W_best": np.ones(3), "W_hat": np.ones((11, 3)),
             "excitation_identifier": t, "excitation_critic": t, "J_best": 1.0, "J_W0": 2.0}
-    # Figs. 1-3 and 7 can be drawn here, but not Figs. 4-6 (no x, xd, e, u): the fork fails
+    # Figs. 1-3 and 7 can be drawn, but not Figs. 4-6 (no x, xd, e, u): the fork fails after
+    # its Fig. 2
     messages = pickle.dumps((str(tmp_path), data)) + pickle.dumps({"t": [0.0], "J": [1.5]})
     proc = subprocess.run([sys.executable, "-m", na2014_figures.__name__], input=messages,
                           cwd=ROOT, capture_output=True, timeout=120)
     assert proc.returncode == 1
     err = proc.stderr.decode()
-    assert "KeyError: 'x'" in err and "drawing Figs. 4-6 failed (exit status 1)" in err
+    assert na2014_figures.FORKED == (2, 4, 5, 6)
+    assert "KeyError: 'x'" in err and "drawing Figs. 2, 4, 5, 6 failed (exit status 1)" in err
     assert sorted(p.stem for p in tmp_path.glob("*.png")) == [
         "fig1_identifier", "fig2_critic", "fig3_excitation", "fig7_policy_cost"]
 
