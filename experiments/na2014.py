@@ -701,5 +701,3 @@ def main(argv=None, painter: FigureProcess | None = None) -> int:
         print("matplotlib is not installed: figures skipped (pip install '.[plots]')")
     print(f"wrote {out / 'summary.json'}, {out / 'tb'}" + (f", {len(written)} figures" if written else ""))
     return 0
-
-
