@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+import time
 from collections import defaultdict
+from pathlib import Path
 
 
 class Logger:
@@ -82,9 +84,6 @@ def _wait_for_a_later_second(log_dir) -> None:
     one's may sort before it (counter 10 before 9), and then its purge comes
     first and hides nothing.
     """
-    import time
-    from pathlib import Path
-
     seconds = [int(f.name.split(".")[3]) for f in Path(log_dir).glob("events.out.tfevents.*")
                if f.name.split(".")[3].isdigit()]
     if seconds:
@@ -148,16 +147,13 @@ class TensorBoardLogger(Logger):
 
     def __init__(self, log_dir: str, purge_step: int | None = None, run: str | None = None,
                  flush_secs: float = 120.0):
-        import time
-        from pathlib import Path
-
         if run is not None and (not isinstance(run, str) or not run or "/" in run):
             raise ValueError(f"run must be a non-empty name without '/', got {run!r}")
         if not (isinstance(flush_secs, (int, float)) and not isinstance(flush_secs, bool)
                 and math.isfinite(flush_secs) and flush_secs >= 0):
             raise ValueError(f"flush_secs must be a finite number >= 0, got {flush_secs!r}")
-        self.own = Path(log_dir) if run is None else Path(log_dir) / run
-        self.own.mkdir(parents=True, exist_ok=True)  # a place it cannot write fails here
+        self._dir = Path(log_dir) if run is None else Path(log_dir) / run
+        self._dir.mkdir(parents=True, exist_ok=True)  # a place it cannot write fails here
         self.log_dir, self.purge_step, self.besides = log_dir, purge_step, {}
         self.flush_secs, self._held, self._written = flush_secs, [], time.monotonic()
         self._writer = None
@@ -168,26 +164,23 @@ class TensorBoardLogger(Logger):
         if self._writer is None:
             SummaryWriter = _summary_writer()
             if self.purge_step is not None:
-                _wait_for_a_later_second(self.own)
-            self._writer = SummaryWriter(log_dir=str(self.own), purge_step=self.purge_step,
+                _wait_for_a_later_second(self._dir)
+            self._writer = SummaryWriter(log_dir=str(self._dir), purge_step=self.purge_step,
                                          flush_secs=max(self.flush_secs, 1e-3))
         return self._writer
 
     def _hold(self, write, *args) -> None:
         """``write(writer, *args, walltime)`` now or at the next write (see ``flush_secs``)."""
-        import time
-
         self._held.append((write, args, time.time()))
         if time.monotonic() - self._written >= self.flush_secs:
             self._write_held()
-            self.writer.flush()
 
     def _write_held(self) -> None:
-        import time
-
+        """What is held, written in order and flushed to the event file."""
         held, self._held = self._held, []
         for write, args, walltime in held:
             write(self.writer, *args, walltime)
+        self.writer.flush()
         self._written = time.monotonic()
 
     def log_metrics(self, metrics, step):
@@ -214,21 +207,17 @@ class TensorBoardLogger(Logger):
 
     def beside(self, name):
         if name not in self.besides:
-            from pathlib import Path
-
             self.besides[name] = TensorBoardLogger(Path(self.log_dir) / name, self.purge_step,
                                                    flush_secs=self.flush_secs)
         return self.besides[name]
 
     def flush(self):
         self._write_held()
-        self.writer.flush()
         for logger in self.besides.values():
             logger.flush()
 
     def finalize(self):
         self._write_held()
-        self.writer.flush()
         self.writer.close()
         for logger in self.besides.values():
             logger.finalize()
