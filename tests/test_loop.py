@@ -88,17 +88,22 @@ def test_tensorboard_events_hold_the_scalars_and_hparams(tmp_path):
 
 
 
-def test_the_writers_import_leaves_boto3_and_fsspec_to_the_user(tmp_path):
-    # tensorboard's file layer imports boto3 (0.3-0.4 s) and fsspec (0.09 s) where it can;
-    # the logger hides them from its import
+def test_the_loggers_events_import_neither_tensorboards_writer_nor_boto3(tmp_path):
+    # torch's SummaryWriter imports most of tensorboard (0.15-0.2 s), and tensorboard's file
+    # layer boto3 (0.3-0.4 s) and fsspec (0.09 s) where it can: the logger's own events need
+    # tensorboard's protocol buffers only; its `writer` (torch's) is made without boto3
     pytest.importorskip("tensorboard")
     import importlib.util
 
     present = [name for name in ("boto3", "fsspec") if importlib.util.find_spec(name)]
-    if not present:
-        pytest.skip("neither boto3 nor fsspec is installed")
-    code = ("import sys, torchadp as ta; ta.TensorBoardLogger(sys.argv[1]).finalize(); "
-            "import tensorboard.compat.tensorflow_stub.io.gfile as g; "
+    code = ("import sys, torchadp as ta; lg = ta.TensorBoardLogger(sys.argv[1]); "
+            "lg.log_metrics({'a': 1.0}, 0); lg.log_hyperparams({'g': 1.0}, {'m': 2.0}); "
+            "lg.log_event('e', 't', 0); lg.group({'c': ['a']}); lg.finalize(); "
+            "heavy = ('boto3', 'botocore', 'fsspec', 'torch.utils.tensorboard', "
+            "'tensorboard.compat.tensorflow_stub', 'tensorboard.summary'); "
+            "print(sorted(m for m in sys.modules if m.startswith(heavy))); "
+            "w = ta.TensorBoardLogger(sys.argv[1] + '/w'); w.writer.add_scalar('b', 1.0); "
+            "w.finalize(); import tensorboard.compat.tensorflow_stub.io.gfile as g; "
             "print(sorted(m for m in sys.modules "
             "if m.split('.')[0] in ('boto3', 'botocore', 'fsspec')), "
             "g.S3_ENABLED, g.FSSPEC_ENABLED); import importlib; "
@@ -107,8 +112,47 @@ def test_the_writers_import_leaves_boto3_and_fsspec_to_the_user(tmp_path):
                          capture_output=True, text=True, timeout=120,
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split("\n")[:2] == ["[] False False", str(present)]
-    assert list(tmp_path.glob("events.out.tfevents.*"))
+    assert out.stdout.split("\n")[:3] == ["[]", "[] False False", str(present)]
+    assert len(list(tmp_path.glob("events.out.tfevents.*"))) == 1
+    # the writer's file beside the logger's own
+    assert sorted(f.name.endswith(".writer") for f in (tmp_path / "w").glob("events.*")) == [
+        False, True]
+
+
+def test_the_event_records_checksums_are_crc32c():
+    pytest.importorskip("tensorboard")
+    import random
+
+    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
+
+    from torchadp import _events
+
+    def masked(crc):  # TFRecord's mask of a CRC
+        return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+    assert _events.masked_crc32c([b"123456789"]) == [masked(0xE3069283)]  # CRC-32C's check
+    rng = random.Random(0)
+    # many records of each length up to 120 (taken across the records), a few long ones
+    # (their ends byte by byte) and an empty one
+    records = [bytes(rng.randrange(256) for _ in range(rng.randrange(121))) for _ in range(300)]
+    records += [bytes(rng.randrange(256) for _ in range(n)) for n in (3000, 700, 0)]
+    assert _events.masked_crc32c(records) == [masked_crc32c(r) for r in records]
+    assert _events.masked_crc32c([]) == []
+
+
+def test_the_loggers_summaries_are_those_torchs_writer_makes():
+    pytest.importorskip("tensorboard")
+    from torch.utils.tensorboard import summary
+
+    from torchadp import _events
+
+    assert _events.scalars({"a/b": 1.5}) == summary.scalar("a/b", 1.5)
+    assert _events.text("events/fault", "at 1.2 s") == summary.text("events/fault", "at 1.2 s")
+    assert _events.custom_scalars({"torchadp": {"C[0,0]": ["^a$", "^b$"]}}) == \
+        summary.custom_scalars({"torchadp": {"C[0,0]": ["Multiline", ["^a$", "^b$"]]}})
+    params = {"gamma1": 350.0, "batch": 4, "compile": True, "scenario": "noise-free"}
+    assert _events.hparams(params, {"final/c_err": 0.5}) == list(
+        summary.hparams(params, {"final/c_err": 0.5}))
 
 
 def test_tensorboard_events_are_held_until_a_write_with_their_wall_times(tmp_path):

@@ -7,6 +7,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from . import _events
+
 
 class Logger:
     """Where the online loop sends scalars (Lightning-style interface)."""
@@ -137,12 +139,13 @@ class TensorBoardLogger(Logger):
         time (torch's ``SummaryWriter`` default). What is logged is held in
         memory, each event with its wall time, and written in order at the
         first call ``flush_secs`` or more after the last write, at
-        :meth:`flush` and at :meth:`finalize`; tensorboard itself (its import
-        and its writer) waits for the first write. tensorboard's writer
-        checksums each record in pure Python on a thread of its own, which
-        holds the GIL beside the loop: written as they came, the paper's
-        run's scalars made its 0.25 s loop 0.36 s on this project's 2-core
-        machine. ``0`` writes each call at once.
+        :meth:`flush` and at :meth:`finalize`; the event file is made at the
+        first write. Written as they came, through torch's ``SummaryWriter``
+        (whose writer checksums each record in pure Python on a thread of its
+        own, holding the GIL beside the loop), the paper's run's scalars made
+        its 0.25 s loop 0.36 s on this project's 2-core machine. ``0`` writes
+        each call at once. The events are written by :mod:`torchadp._events`
+        (tensorboard's protocol buffers, not its writer).
     """
 
     def __init__(self, log_dir: str, purge_step: int | None = None, run: str | None = None,
@@ -156,54 +159,66 @@ class TensorBoardLogger(Logger):
         self._dir.mkdir(parents=True, exist_ok=True)  # a place it cannot write fails here
         self.log_dir, self.purge_step, self.besides = log_dir, purge_step, {}
         self.flush_secs, self._held, self._written = flush_secs, [], time.monotonic()
-        self._writer = None
+        self._file = self._writer = None
+        self._finalized = False
 
     @property
     def writer(self):
-        """torch's ``SummaryWriter`` of this run, made (and tensorboard imported) when first used."""
+        """torch's ``SummaryWriter`` in this run's directory, for what this logger does not write.
+
+        Images, histograms, graphs: made (and tensorboard's writer imported)
+        at first use, it writes a file of its own beside this logger's
+        (``*.writer``), flushed and closed with it.
+        """
         if self._writer is None:
             SummaryWriter = _summary_writer()
-            if self.purge_step is not None:
-                _wait_for_a_later_second(self._dir)
             self._writer = SummaryWriter(log_dir=str(self._dir), purge_step=self.purge_step,
-                                         flush_secs=max(self.flush_secs, 1e-3))
+                                         filename_suffix=".writer")
         return self._writer
 
-    def _hold(self, write, *args) -> None:
-        """``write(writer, *args, walltime)`` now or at the next write (see ``flush_secs``)."""
-        self._held.append((write, args, time.time()))
+    def _hold(self, summary, *args, step: int = 0) -> None:
+        """``summary(*args)`` at ``step`` now or at the next write (see ``flush_secs``)."""
+        self._held.append((summary, args, step, time.time()))
         if time.monotonic() - self._written >= self.flush_secs:
             self._write_held()
 
     def _write_held(self) -> None:
-        """What is held, written in order and flushed to the event file."""
+        """What is held, written in order to the event file (made at the first write)."""
+        if self._file is None:
+            if self.purge_step is not None:
+                _wait_for_a_later_second(self._dir)
+            self._file = _events.EventFile(self._dir, self.purge_step)
         held, self._held = self._held, []
-        for write, args, walltime in held:
-            write(self.writer, *args, walltime)
-        self.writer.flush()
+        events = []
+        for summary, args, step, walltime in held:
+            made = summary(*args)
+            events += [_events.event(one, step, walltime)
+                       for one in (made if isinstance(made, list) else [made])]
+        self._file.write(events)
         self._written = time.monotonic()
 
     def log_metrics(self, metrics, step):
         if metrics:
-            self._hold(_write_scalars, dict(metrics), step)
+            self._hold(_events.scalars, dict(metrics), step=step)
 
     def log_hyperparams(self, params, metrics=None):
         clean = {k: (v if isinstance(v, (int, float, str, bool)) else str(v))
                  for k, v in params.items()}
-        self._hold(_write_hyperparams, clean, dict(metrics or {}))
+        metrics = dict(metrics or {})
+        self._hold(_events.hparams, clean, metrics)
+        if metrics:  # the metrics' values, at step 0, where the HParams tab finds them
+            self._hold(_events.scalars, metrics)
 
     def group(self, charts):
         import re
 
         # a chart's tags are regular expressions to TensorBoard: anchored, so that a tag
         # does not also draw the tags it is a prefix of
-        layout = {"torchadp": {title: ["Multiline", [f"^{re.escape(t)}$" for t in tags]]
-                               for title, tags in charts.items()}}
-        self._hold(lambda writer, walltime: writer.add_custom_scalars(layout))
+        self._hold(_events.custom_scalars, {"torchadp": {
+            title: [f"^{re.escape(t)}$" for t in tags] for title, tags in charts.items()}})
 
     def log_event(self, tag, text, step):
-        self._hold(lambda writer, walltime: writer.add_text(tag, text, global_step=step,
-                                                            walltime=walltime))
+        self._hold(_events.text, tag, text, step=step)
 
     def beside(self, name):
         if name not in self.besides:
@@ -213,29 +228,17 @@ class TensorBoardLogger(Logger):
 
     def flush(self):
         self._write_held()
+        if self._writer is not None:
+            self._writer.flush()
         for logger in self.besides.values():
             logger.flush()
 
     def finalize(self):
-        self._write_held()
-        self.writer.close()
+        if self._held or not self._finalized:  # a file even if nothing was logged
+            self._write_held()
+            self._file.close()
+            self._file, self._finalized = None, True
+        if self._writer is not None:
+            self._writer.close()
         for logger in self.besides.values():
             logger.finalize()
-
-
-def _write_scalars(writer, metrics: dict, step: int, walltime: float) -> None:
-    # one event holding every value of the step: an event a value cost the paper's
-    # run 0.46 s of its 1.6 s loop (8,000 events, written one by one)
-    from tensorboard.compat.proto.summary_pb2 import Summary
-
-    values = [Summary.Value(tag=tag, simple_value=float(v)) for tag, v in metrics.items()]
-    writer.file_writer.add_summary(Summary(value=values), global_step=step, walltime=walltime)
-
-
-def _write_hyperparams(writer, params: dict, metrics: dict, walltime: float) -> None:
-    from torch.utils.tensorboard.summary import hparams
-
-    for summary in hparams(params, metrics):
-        writer.file_writer.add_summary(summary, walltime=walltime)
-    for tag, value in metrics.items():
-        writer.add_scalar(tag, float(value), walltime=walltime)
