@@ -71,9 +71,16 @@ _FRESH = """
 import json, sys
 import torch
 from experiments import na2014 as experiment
+from torchadp import _threads
 settings = json.loads(sys.argv[1])
 loop = experiment.build(settings, compile=True, chunk_steps={chunk})
 run = loop.run()
+chunk = loop._chunk
+inputs = {{k: v for k, v in loop._chunk_inputs(1, {chunk}).items() if k != "active"}}
+carried, groups = chunk._prepare(loop._live(), inputs)
+args = chunk._args(chunk._layouts_of(carried, groups)[0], carried, groups)
+# the model from the tiles' threads, there when Python shuts down
+_threads.in_parallel([lambda: 0] + [lambda: chunk._compiled(*args)] * 4)
 print(json.dumps({{"packaged": str(loop._chunk.packaged), "W_hat": run.W_hat[-1].tolist(),
                   "x": run.x[-1].tolist(), "first_step_s": run.extra["first_step_s"],
                   "dynamo": "torch._dynamo" in sys.modules,
@@ -106,13 +113,16 @@ def test_a_packaged_chunk_matches_eager_and_loads_in_a_fresh_process_without_dyn
     kept = [t.clone() for t in ours]
     chunk._compiled(args[0] * 0.5, args[1])
     assert all(torch.equal(a, b) for a, b in zip(ours, kept))
-    # a later process with the same loop loads it: the same numbers, and no trace
+    # a later process with the same loop loads it: the same numbers, and no trace; and it
+    # ends cleanly with the model run from the tiles' threads (a model's small outputs are
+    # cached by the thread: made Python objects, and that thread ending while Python shut
+    # down, they aborted the process, 2 in 5 with threads of a ThreadPoolExecutor)
     env = {**os.environ, "TORCHADP_CACHE_DIR": str(package_cache), "OMP_NUM_THREADS": "1",
            "PYTHONPATH": str(ROOT)}
     out = subprocess.run([sys.executable, "-c", _FRESH.format(chunk=CHUNK),
                           json.dumps(settings)], env=env, cwd=ROOT, capture_output=True,
                          text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
+    assert out.returncode == 0 and "terminate" not in out.stderr, out.stderr
     fresh = json.loads(out.stdout.splitlines()[-1])
     assert fresh["packaged"] == str(path)
     assert not fresh["dynamo"] and not fresh["inductor"]

@@ -90,6 +90,34 @@ def test_sensitivities_give_the_cost_and_gradient_autograd_gives(graph):
     assert grad.abs().max() > 1e-2
 
 
+def test_an_evaluation_split_among_threads_gives_what_one_thread_gives(monkeypatch):
+    import threading
+
+    from torchadp.improvement import sensitivity
+
+    controller, improvement, runs, scale, tables, dt = _sensitivity_inputs(batch=2, count=8)
+    W = torch.tensor([[0.7, 0.3, 1.4], [1.0, 0.9, 0.8]])
+    ran = set()
+
+    def packaged(graph, sample, args, sample_args, options, key=None, runners=1):
+        def run(*inputs):  # the eager rollouts in the package's place (packages are off here)
+            ran.add(threading.get_ident())
+            return sample(*inputs)
+        return run, None
+
+    monkeypatch.setattr(ta.aot, "packaged", packaged)
+    whole = sensitivity.cost_and_gradient(controller, dt, improvement.decay)(W, *tables)
+    for tiles, parts in ((1, 1), (4, 4), (3, 2)):  # 3 does not divide 8 starts: 2 parts
+        split = sensitivity.Packaged(controller, dt, improvement.decay, tiles)
+        ran.clear()
+        assert len(split.split(*tables)) == parts
+        for got, expected in zip(split(W, split.split(*tables)), whole):
+            assert torch.equal(got, expected)
+        assert len(ran) == parts  # each part in a thread of its own
+    with pytest.raises(ValueError, match="threads must be 'auto' or a positive integer"):
+        ModelPolicyImprovement(threads=0)
+
+
 def test_sensitivities_need_a_quadratic_critic_a_constant_b_and_a_written_jacobian():
     from torchadp.improvement import sensitivity
 

@@ -65,6 +65,32 @@ def test_compiled_chunk_tiles_are_chosen_by_batch_and_cores(monkeypatch, threads
     assert batch % tiles == 0
 
 
+def test_calls_in_parallel_give_their_results_in_order_and_raise_after_all_ended():
+    import threading
+    import time
+
+    from torchadp import _threads
+
+    assert _threads.in_parallel([lambda: 1, lambda: 2, lambda: 3]) == [1, 2, 3]
+    # each call in a thread of its own (a compiled graph's small outputs are its thread's),
+    # the first in this one, the others in threads kept for later calls
+    ran = _threads.in_parallel([threading.get_ident] * 3)
+    assert ran[0] == threading.get_ident() and len(set(ran)) == 3
+    assert _threads.in_parallel([threading.get_ident] * 3) == ran
+    ended = []
+
+    def slow():
+        time.sleep(0.05)
+        ended.append(threading.get_ident())
+
+    def fails():
+        raise KeyError("in a thread")
+
+    with pytest.raises(KeyError, match="in a thread"):
+        _threads.in_parallel([slow, fails, slow])
+    assert len(ended) == 2  # both had ended when the error came
+
+
 def test_bad_thread_count_is_refused():
     with pytest.raises(ValueError, match="threads must be 'auto', None or a positive integer"):
         loop_for(na2014.dynamics, T=0.01, threads=0)

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import os
+import queue
+import threading
+from concurrent.futures import Future, wait
 from contextlib import contextmanager
 
 import torch
@@ -36,23 +40,79 @@ def choose(threads, batch_size: int) -> int | None:
 TILE_RUNS = 512
 
 
-def tiles(threads, batch_size: int) -> int:
+def tiles(threads, batch_size: int, least: int = TILE_RUNS) -> int:
     """How many threads a compiled chunk runs its batch in (equal tiles of the runs).
 
-    ``'auto'``: one per core the process may use, at most one per
-    :data:`TILE_RUNS` runs; an integer: that many, at most one per run; None:
-    one (torch's intra-op threads inside the chunk's kernels instead). Then
-    the largest count at most that which divides ``batch_size``.
+    ``'auto'``: one per core the process may use, at most one per ``least``
+    (:data:`TILE_RUNS`) runs; an integer: that many, at most one per run;
+    None: one (torch's intra-op threads inside the chunk's kernels instead).
+    Then the largest count at most that which divides ``batch_size``.
     """
     if threads is None:
         return 1
     if threads == "auto":
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
             os.cpu_count() or 1)
-        want = min(cores, batch_size // TILE_RUNS)
+        want = min(cores, batch_size // least)
     else:
         want = min(choose(threads, batch_size), batch_size)
     return next(t for t in range(max(want, 1), 0, -1) if batch_size % t == 0)
+
+
+class _Worker(threading.Thread):
+    """A thread kept for the process that runs the calls it is given, one after another."""
+
+    def __init__(self):
+        # a daemon: at the process's end it is waiting for work, and is not waited for
+        super().__init__(name="torchadp-tile", daemon=True)
+        self.calls = queue.SimpleQueue()
+        self.start()
+
+    def run(self):
+        while True:
+            call, future = self.calls.get()
+            try:
+                future.set_result(call())
+            except BaseException as err:  # noqa: BLE001  (the caller's to raise)
+                future.set_exception(err)
+
+
+#: each calling thread's workers (made for each call, a pool of threads cost 1.5 ms a call: a
+#: policy improvement's 4.5 ms rollouts in two tiles took 4.0 ms so, 2.5 ms with kept threads)
+_workers = threading.local()
+
+
+def in_parallel(calls: list) -> list:
+    """The results of ``calls`` (callables without arguments), run at the same time.
+
+    The first runs in this thread, each other one in a thread of its own,
+    kept for this thread's later calls, with this thread's intra-op thread
+    count (a new thread has OpenMP's default) and grad mode. Each call has a
+    thread to itself: a compiled graph's small outputs are its thread's (the
+    next call in that thread writes them again). For work that releases the
+    GIL (a compiled graph's C++). All have ended when this returns or raises.
+    """
+    if len(calls) <= 1:
+        return [call() for call in calls]
+    grad, threads = torch.is_grad_enabled(), torch.get_num_threads()
+
+    def run(call):
+        torch.set_num_threads(threads)
+        with torch.set_grad_enabled(grad):  # thread-local, and a guard of a compiled graph
+            return call()
+
+    workers = getattr(_workers, "threads", [])
+    workers += [_Worker() for _ in range(len(calls) - 1 - len(workers))]
+    _workers.threads = workers
+    rest = []
+    for worker, call in zip(workers, calls[1:]):
+        rest.append(Future())
+        worker.calls.put((functools.partial(run, call), rest[-1]))
+    try:
+        first = calls[0]()
+    finally:
+        wait(rest)
+    return [first, *(future.result() for future in rest)]  # a thread's error raised here
 
 
 @contextmanager

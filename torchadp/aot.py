@@ -362,8 +362,44 @@ def _library(path: Path) -> Path | None:
     return target
 
 
+@functools.cache
+def _shim():
+    """torch's C shim for AOTInductor (``aoti_torch/c/shim.h``): the calls made here, typed."""
+    import ctypes
+    from types import SimpleNamespace
+
+    shim = ctypes.PyDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"))
+    handle, size = ctypes.c_void_p, ctypes.POINTER(ctypes.c_int64)
+    calls = {"new": ("aoti_torch_new_tensor_handle", [handle, handle]),
+             "copy": ("aoti_torch_copy_", [handle, handle, ctypes.c_int32]),
+             "delete": ("aoti_torch_delete_tensor_object", [handle]),
+             "dim": ("aoti_torch_get_dim", [handle, size]),
+             "sizes": ("aoti_torch_get_sizes", [handle, ctypes.POINTER(size)]),
+             "dtype": ("aoti_torch_get_dtype", [handle, ctypes.POINTER(ctypes.c_int32)])}
+    out = {}
+    for name, (symbol, args) in calls.items():
+        out[name] = f = getattr(shim, symbol)
+        f.argtypes, f.restype = args, ctypes.c_int32
+    dtypes = {}
+    for name, dtype in (("float64", torch.float64), ("float32", torch.float32),
+                        ("int64", torch.int64), ("int32", torch.int32), ("bool", torch.bool)):
+        code = getattr(shim, f"aoti_torch_dtype_{name}")
+        code.restype = ctypes.c_int32
+        dtypes[code()] = dtype
+    return SimpleNamespace(**out, dtypes=dtypes)
+
+
 class _CModel:
-    """An AOTInductor model library run through its C interface (``aoti_runtime/interface.h``)."""
+    """An AOTInductor model library run through its C interface (``aoti_runtime/interface.h``).
+
+    Its outputs are copied into new tensors by torch's C shim, and the
+    model's own released there, never made Python objects: a model with
+    small outputs keeps them in a cache of the calling thread, and such a
+    tensor with a Python object needs the GIL when the thread's cache is freed
+    at its end. For a thread of :func:`torchadp._threads.in_parallel` that
+    end comes while Python shuts down, which aborted the process
+    (``terminate called without an active exception``).
+    """
 
     def __init__(self, library: Path, runners: int):
         import ctypes
@@ -380,12 +416,11 @@ class _CModel:
         run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_void_p,
                         ctypes.c_size_t, ctypes.c_void_p, ctypes.c_void_p]
         self._run, self._arrays = run, {}  # the ctypes array types by length, made once
+        self._made = None  # the outputs' (shape, dtype), read at the first call
         api = ctypes.pythonapi
-        self.pointer, self.capsule = api.PyCapsule_GetPointer, api.PyCapsule_New
+        self.pointer = api.PyCapsule_GetPointer
         self.pointer.restype, self.pointer.argtypes = ctypes.c_void_p, [ctypes.py_object,
                                                                         ctypes.c_char_p]
-        self.capsule.restype = ctypes.py_object
-        self.capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
         weakref.finalize(self, self.lib.AOTInductorModelContainerDelete, self.handle)
 
     @staticmethod
@@ -398,18 +433,36 @@ class _CModel:
             self._arrays[length] = self.ctypes.c_void_p * length
         return self._arrays[length]
 
+    def handles(self, tensors) -> list:
+        """New tensor handles (``AtenTensorHandle``) of ``tensors``, the caller's to free."""
+        return [self.pointer(c, None) for c in
+                torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(list(tensors))]
+
+    def _shape(self, handle) -> tuple:
+        ctypes, shim = self.ctypes, _shim()
+        dim, sizes, dtype = ctypes.c_int64(), ctypes.POINTER(ctypes.c_int64)(), ctypes.c_int32()
+        for code in (shim.dim(handle, ctypes.byref(dim)), shim.sizes(handle, ctypes.byref(sizes)),
+                     shim.dtype(handle, ctypes.byref(dtype))):
+            self._check(code, "ask an output")
+        return tuple(sizes[i] for i in range(dim.value)), shim.dtypes[dtype.value]
+
     def __call__(self, *inputs):
-        pointer, capsule = self.pointer, self.capsule
-        handles = [pointer(c, None) for c in
-                   torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(_flat(inputs))]
+        handles = self.handles(_flat(inputs))
         outputs = self._array(self.outputs)()
         # the run takes the input handles and gives the caller the output handles
         code = self._run(self.handle, self._array(len(handles))(*handles), len(handles),
                          outputs, self.outputs, None, None)
         if code:
             self._check(code, "run")
-        return tuple(t.clone() for t in torch._C._aoti.alloc_tensors_by_stealing_from_void_ptrs(
-            [capsule(h, None, None) for h in outputs]))
+        if self._made is None:
+            self._made = [self._shape(h) for h in outputs]
+        results = tuple(torch.empty(shape, dtype=dtype) for shape, dtype in self._made)
+        shim = _shim()
+        for target, out in zip(self.handles(results), outputs):
+            shim.copy(target, out, 0)
+            shim.delete(out)
+            shim.delete(target)
+        return results
 
 
 class Bound:
@@ -427,16 +480,10 @@ class Bound:
     def __init__(self, model: "_CModel", inputs: list, outputs: list):
         import ctypes
 
-        shim = ctypes.PyDLL(str(Path(torch.__file__).parent / "lib" / "libtorch_cpu.so"))
-        self._new, self._copy = shim.aoti_torch_new_tensor_handle, shim.aoti_torch_copy_
-        self._delete = shim.aoti_torch_delete_tensor_object
-        for f, args in ((self._new, [ctypes.c_void_p, ctypes.c_void_p]),
-                        (self._copy, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int32]),
-                        (self._delete, [ctypes.c_void_p])):
-            f.argtypes, f.restype = args, ctypes.c_int32
+        shim = _shim()
+        self._new, self._copy, self._delete = shim.new, shim.copy, shim.delete
         self.model, self._tensors = model, list(inputs) + list(outputs)  # kept alive
-        handles = [model.pointer(c, None) for c in
-                   torch._C._aoti.unsafe_alloc_void_ptrs_from_tensors(self._tensors)]
+        handles = model.handles(self._tensors)
         self._masters_in, self._masters_out = handles[:len(inputs)], handles[len(inputs):]
         size = ctypes.sizeof(ctypes.c_void_p)
         self._ins = (ctypes.c_void_p * len(inputs))()

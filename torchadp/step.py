@@ -21,13 +21,14 @@ hold the two together.
 
 from __future__ import annotations
 
+import functools
 import math
 import types
-from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
 from . import _small as small
+from . import _threads
 from . import aot
 from ._inductor import OPTION, stack_allocation_options
 from .optim.base import regression_sample
@@ -401,22 +402,13 @@ class CompiledChunk:
                           _rows_of(inputs, slice(t * size, (t + 1) * size), B, dim=1))
             for t in range(self.tiles)]
         layouts, ready = self._layouts_of(*parts[0])
-        # a graph's first call compiles it: alone, before the other tiles use it
-        first = None if ready else self._run(layouts, *parts[0])
-        if len(parts) == 1:
-            done = [first or self._run(layouts, *parts[0])]
-        else:
-            grad, threads = torch.is_grad_enabled(), torch.get_num_threads()
-
-            def run(part):
-                torch.set_num_threads(threads)  # a new thread has OpenMP's default count
-                with torch.set_grad_enabled(grad):  # thread-local, and a guard of the graph
-                    return self._run(layouts, *part)
-
-            # the graph's C++ runs without the GIL: the other tiles run in threads beside this one
-            with ThreadPoolExecutor(self.tiles - 1) as pool:
-                rest = pool.map(run, parts[1:])
-                done = [first or self._run(layouts, *parts[0]), *rest]
+        # a graph's first call compiles it: alone, before the other tiles use it (its outputs
+        # copied: a compiled graph's small outputs are its thread's, and the next tile may run
+        # in this thread too)
+        done = [] if ready else [tuple(t.clone() for t in self._run(layouts, *parts[0]))]
+        # the graph's C++ runs without the GIL: the other tiles run in threads beside this one
+        done += _threads.in_parallel([functools.partial(self._run, layouts, *part)
+                                      for part in parts[len(done):]])
         # one tile's outputs are the caller's already (a package's are copied: torchadp.aot.load)
         flat_state, records = done[0][:2] if len(done) == 1 else (
             torch.cat([d[i] for d in done], dim=-1) for i in (0, 1))

@@ -7,6 +7,7 @@ import math
 import torch
 
 from .. import _small as small
+from .. import _threads
 from .. import _validation as check
 from .. import aot
 from . import sensitivity
@@ -16,6 +17,8 @@ from .base import PolicyImprovement
 #: rollouts in one evaluation of the improvement's objective at most (runs beyond go in
 #: groups): each holds about 40 kB of autograd graph (1024 runs of 256 starts in one: 11 GB)
 ROLLOUTS = 16384
+#: the fewest rollouts a thread of a packaged evaluation takes (``threads='auto'``)
+TILE_ROLLOUTS = 128
 
 #: the fractional parts of k GOLDEN, k = 0, 1, ..., are the most evenly spread sequence in [0, 1)
 GOLDEN = (math.sqrt(5) - 1) / 2
@@ -343,6 +346,12 @@ class ModelPolicyImprovement(PolicyImprovement):
         1e-6 0.013, for 4.6, 5.1 and 5.9 s of improving.
     decay : float, default 0.1
         See :func:`closed_loop_cost`.
+    threads : 'auto' or int, default 'auto'
+        Threads the packaged rollouts of an evaluation run in, each on an
+        equal part of every run's starts (:class:`.sensitivity.Packaged`; the
+        numbers do not depend on it). ``'auto'``: one per core the process
+        may use, at most one per 128 rollouts (the paper's run: 256, so two on
+        two cores; an evaluation took 4.5 ms in one thread, 2.5 ms in two).
     every, gate, model_change :
         When to improve: see :class:`PolicyImprovement`.
     """
@@ -350,7 +359,8 @@ class ModelPolicyImprovement(PolicyImprovement):
     def __init__(self, horizon: float = 5.0, dt: float = 0.1, directions: int | None = None,
                  radii=(0.1, 0.5), floor: float = 1e-2, count: int = 256,
                  window: float | None = None,
-                 iterations: int = 8, tol: float = 1e-5, decay: float = 0.1, **when):
+                 iterations: int = 8, tol: float = 1e-5, decay: float = 0.1,
+                 threads="auto", **when):
         super().__init__(**when)
         self.horizon = check.positive_float("horizon", horizon)
         self.dt = check.positive_float("dt", dt)
@@ -368,6 +378,10 @@ class ModelPolicyImprovement(PolicyImprovement):
         self.iterations = check.positive_int("iterations", iterations)
         self.tol = check.positive_float("tol", tol)
         self.decay = check.positive_float("decay", decay)
+        if threads != "auto" and (isinstance(threads, bool) or not isinstance(threads, int)
+                                  or threads < 1):
+            raise ValueError(f"threads must be 'auto' or a positive integer, got {threads!r}")
+        self.threads = threads
         self.H = None  # (B, l, l): each run's inverse-Hessian estimate (nan: none yet)
         self._fast = None  # (controller, its packaged objective): see _packaged
 
@@ -411,8 +425,10 @@ class ModelPolicyImprovement(PolicyImprovement):
             return None
         if self._fast is None or self._fast[0] is not controller:
             steps = max(1, round(self.horizon / self.dt))
+            rollouts = min(ROLLOUTS // self.count, controller.critic.batch_size) * self.count
+            tiles = _threads.tiles(self.threads, rollouts, least=TILE_ROLLOUTS)
             self._fast = controller, sensitivity.Packaged(controller, self.horizon / steps,
-                                                          self.decay)
+                                                          self.decay, tiles)
         return self._fast[1]
 
     def prepare(self, controller, reference) -> None:
@@ -471,10 +487,10 @@ class ModelPolicyImprovement(PolicyImprovement):
                     pad = torch.arange(width, device=rows.device).clamp(max=count - 1)
                     key = tuple(rows.tolist())
                     if key not in memo:
-                        memo[key] = self._stage_tables(controller, t, reference,
-                                                       scale[part][rows][pad],
-                                                       runs[part][rows][pad])
-                    out = packaged(w.detach()[pad], *memo[key])
+                        memo[key] = packaged.split(*self._stage_tables(
+                            controller, t, reference, scale[part][rows][pad],
+                            runs[part][rows][pad]))
+                    out = packaged(w.detach()[pad], memo[key])
                     if out is not None:
                         return out[0][:count], out[2][:count]
                 return self.objective(controller, w, t, reference, scale[part][rows],

@@ -23,10 +23,12 @@ C++.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
 
+from .. import _threads
 from .. import aot
 from .. import _small as small
 from ..bases import Basis, Concatenated, Custom
@@ -53,7 +55,8 @@ def _closed_form(basis) -> bool:
     return type(basis)._jacobian is not Basis._jacobian
 
 
-def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False):
+def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
+                      per_rollout: bool = False):
     """``f(W, C_hat, e0, xd, us) -> (J, stable, dJ/dW)`` of the identified model's rollouts.
 
     The arguments are those of :func:`~torchadp.improvement.rollout.closed_loop_cost`
@@ -64,6 +67,8 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False):
     Returns ``J (B,)`` and ``stable (B,)`` as ``closed_loop_cost`` does and the
     gradient ``(B, l)`` (zero where ``J`` is not finite). ``graph=True``: the
     steps as a ``scan`` (for export), else a Python loop; the same arithmetic.
+    ``per_rollout=True``: each rollout's figures instead (:func:`reduce_starts` makes
+    the runs' of them), so that the starts can be split among threads.
     """
     ident, critic = controller.identifier, controller.critic
     A, Bm, G, Q, R = ident.A, ident.B, critic.G, critic.Q, critic.R
@@ -124,14 +129,28 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False):
         x, _, cost, dcost = carry
         norm0 = (e0 * e0).sum(-1)
         e_end = x - xd[-1, 2]
-        finite = (torch.isfinite(x).all(-1) & torch.isfinite(cost)).reshape(Bn, S).all(-1)
-        stable = ((e_end * e_end).sum(-1) <= decay ** 2 * norm0).reshape(Bn, S).all(-1) & finite
-        J = (cost / norm0).reshape(Bn, S).mean(-1)
-        grad = (dcost / norm0[:, None]).reshape(Bn, S, l).mean(1)
-        return (torch.where(finite, J, torch.full_like(J, math.inf)), stable,
-                torch.where(finite[:, None], grad, torch.zeros_like(grad)))
+        rollouts = (cost / norm0, dcost / norm0[:, None],
+                    torch.isfinite(x).all(-1) & torch.isfinite(cost),
+                    (e_end * e_end).sum(-1) <= decay ** 2 * norm0)
+        return rollouts if per_rollout else reduce_starts(*(v.reshape(Bn, S, *v.shape[1:])
+                                                      for v in rollouts))
 
     return run
+
+
+def reduce_starts(J, grad, finite, decayed):
+    """``(J (B,), stable (B,), dJ/dW (B, l))`` of the rollouts' ``(B, S)`` figures.
+
+    ``J``: each rollout's cost over ``|e0|^2``; ``grad (B, S, l)`` its
+    gradient; ``finite``: its state and cost finite; ``decayed``: its error
+    fell to ``decay`` of its start. A run's ``J`` is the mean over its starts
+    (inf where one is not finite, its gradient zero there); stable where
+    every start decayed and all are finite.
+    """
+    finite = finite.all(-1)
+    J, grad = J.mean(-1), grad.mean(1)
+    return (torch.where(finite, J, torch.full_like(J, math.inf)), decayed.all(-1) & finite,
+            torch.where(finite[:, None], grad, torch.zeros_like(grad)))
 
 
 def stage_tables(table: torch.Tensor) -> torch.Tensor:
@@ -143,30 +162,55 @@ def stage_tables(table: torch.Tensor) -> torch.Tensor:
 class Packaged:
     """:func:`cost_and_gradient` built into a package per input shape (:mod:`torchadp.aot`).
 
+    ``tiles``: the starts are split into that many equal parts (or the most
+    at most that which divide them), each run by the package in a thread of
+    its own (its C++ releases the GIL): every run's rollouts from each part
+    of its starts, joined before the runs' figures are made of them
+    (:func:`reduce_starts`), so the numbers do not depend on the split.
     ``None`` is returned by :meth:`__call__` where packages are off or the
     graph could not be built: the caller takes its autograd path then.
     """
 
-    def __init__(self, controller, dt: float, decay: float):
-        self.eager = cost_and_gradient(controller, dt, decay)
-        self.graph = cost_and_gradient(controller, dt, decay, graph=True)
-        self.built = {}
+    def __init__(self, controller, dt: float, decay: float, tiles: int = 1):
+        self.eager = cost_and_gradient(controller, dt, decay, per_rollout=True)
+        self.graph = cost_and_gradient(controller, dt, decay, graph=True, per_rollout=True)
+        self.tiles, self.built = tiles, {}
 
     #: scalar C++, as the chunk's (rows of 2 to 5 numbers: SIMD would be masked tails)
     OPTIONS = {"cpp.vec_isa_ok": False}
+
+    def split(self, C_hat, e0, xd, us) -> list:
+        """The ``W``-free tables (:func:`cost_and_gradient`'s) of each tile: every run, a part of its starts."""
+        Bn = C_hat.shape[0]
+        S = e0.shape[0] // Bn
+        count = next(t for t in range(min(self.tiles, S), 0, -1) if S % t == 0)
+        size = S // count
+
+        def part(table, k):  # (..., B S, d): the starts k size .. (k + 1) size of every run
+            lead, d = table.shape[:-2], table.shape[-1]
+            rows = table.reshape(*lead, Bn, S, d)[..., k * size:(k + 1) * size, :]
+            return rows.reshape(*lead, Bn * size, d).contiguous()  # a package reads it so
+
+        return [(C_hat, *(part(table, k) for table in (e0, xd, us))) for k in range(count)]
 
     def _package_args(self, args):
         first = (*args[:3], args[3][:1], args[4][:1])  # one step: what the key records
         return self.graph, self.eager, args, first, self.OPTIONS
 
-    def prepare(self, *args) -> None:
-        """Start building the package for ``args``' shapes (:func:`torchadp.aot.prepare`)."""
-        aot.prepare(*self._package_args(args))
+    def prepare(self, W, *tables) -> None:
+        """Start building the package for the tiles of these shapes (:func:`torchadp.aot.prepare`)."""
+        aot.prepare(*self._package_args((W, *self.split(*tables)[0])))
 
-    def __call__(self, *args):
-        key = tuple((tuple(a.shape), a.dtype, a.device.type) for a in args)
+    def __call__(self, W, tiles: list):
+        """``(J, stable, dJ/dW)`` of the runs' weights ``W`` on the tables :meth:`split` made."""
+        key = tuple((tuple(a.shape), a.dtype, a.device.type) for a in (W, *tiles[0]))
         if key not in self.built:
-            built = aot.packaged(*self._package_args(args))
+            built = aot.packaged(*self._package_args((W, *tiles[0])), runners=len(tiles))
             self.built[key] = None if built is None else built[0]
         run = self.built[key]
-        return None if run is None else run(*args)
+        if run is None:
+            return None
+        parts = _threads.in_parallel([functools.partial(run, W, *tile) for tile in tiles])
+        Bn = W.shape[0]
+        return reduce_starts(*(torch.cat([part[i].reshape(Bn, -1, *part[i].shape[1:])
+                                          for part in parts], 1) for i in range(4)))
