@@ -99,7 +99,7 @@ def test_an_evaluation_split_among_threads_gives_what_one_thread_gives(monkeypat
     W = torch.tensor([[0.7, 0.3, 1.4], [1.0, 0.9, 0.8]])
     ran = set()
 
-    def packaged(graph, sample, args, sample_args, options, key=None, runners=1):
+    def packaged(graph, sample, args, sample_args, options, key=None, runners=1, path=None):
         def run(*inputs):  # the eager rollouts in the package's place (packages are off here)
             ran.add(threading.get_ident())
             return sample(*inputs)

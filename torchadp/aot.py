@@ -237,7 +237,8 @@ def _package_path(sample, args: tuple, sample_args: tuple, options: dict, key) -
                    + SUFFIX)
 
 
-def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=None) -> None:
+def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict,
+            key=None) -> Path | None:
     """Start building the package a later :func:`packaged` (same arguments) will load.
 
     A build is an export (a fifth of it; it traces this process's Python)
@@ -248,15 +249,17 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=N
     cores. :func:`packaged` waits for it. Nothing is done where packages are
     off, the package is stored or on its way, or the export fails
     (:func:`packaged` then meets the failure and says so). A build that no
-    :func:`packaged` waited for is stopped when this process exits.
+    :func:`packaged` waited for is stopped when this process exits. Returns
+    the package's path (None where packages are off), which :func:`packaged`
+    takes as ``path``.
     """
     path = _package_path(sample, args, sample_args, options, key)
     if path is None or path.exists() or path in _building:
-        return
+        return path
     try:
         program = export(graph, args)
     except Exception:  # noqa: BLE001  (anything export may raise: packaged() says it)
-        return
+        return path
     import subprocess
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -271,6 +274,7 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict, key=N
              "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)},
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _building[path] = (process, saved)
+    return path
 
 
 def _wait_for(path: Path) -> None:
@@ -292,7 +296,7 @@ def _stop_building() -> None:
 
 
 def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=None,
-             runners: int = 1):
+             runners: int = 1, path: Path | None = None):
     """``(run, path)``: ``graph`` built into a package (or found built) and loaded; or None.
 
     The key is :func:`fingerprint` of ``sample(*sample_args)`` (a part of the graph's work: one
@@ -300,9 +304,11 @@ def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=
     shapes of ``args``, the graph's inputs. On CPU inductor's temporaries go on the stack where
     it can (:mod:`torchadp._inductor`; built without if that fails). None where packages are off
     (:func:`cache_dir`) or the graph cannot be exported or built (with a warning): the caller
-    compiles or runs it otherwise.
+    compiles or runs it otherwise. ``path``: what :func:`prepare` returned for the same
+    arguments (the key is not taken again: a fingerprint runs the sample once, eagerly).
     """
-    path = _package_path(sample, args, sample_args, options, key)
+    if path is None:
+        path = _package_path(sample, args, sample_args, options, key)
     if path is None:
         return None
     _wait_for(path)

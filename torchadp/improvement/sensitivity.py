@@ -174,7 +174,7 @@ class Packaged:
     def __init__(self, controller, dt: float, decay: float, tiles: int = 1):
         self.eager = cost_and_gradient(controller, dt, decay, per_rollout=True)
         self.graph = cost_and_gradient(controller, dt, decay, graph=True, per_rollout=True)
-        self.tiles, self.built = tiles, {}
+        self.tiles, self.built, self._paths = tiles, {}, {}  # paths: those prepare() found
 
     #: scalar C++, as the chunk's (rows of 2 to 5 numbers: SIMD would be masked tails)
     OPTIONS = {"cpp.vec_isa_ok": False}
@@ -197,15 +197,21 @@ class Packaged:
         first = (*args[:3], args[3][:1], args[4][:1])  # one step: what the key records
         return self.graph, self.eager, args, first, self.OPTIONS
 
+    @staticmethod
+    def _key(args) -> tuple:
+        return tuple((tuple(a.shape), a.dtype, a.device.type) for a in args)
+
     def prepare(self, W, *tables) -> None:
         """Start building the package for the tiles of these shapes (:func:`torchadp.aot.prepare`)."""
-        aot.prepare(*self._package_args((W, *self.split(*tables)[0])))
+        args = (W, *self.split(*tables)[0])
+        self._paths[self._key(args)] = aot.prepare(*self._package_args(args))
 
     def __call__(self, W, tiles: list):
         """``(J, stable, dJ/dW)`` of the runs' weights ``W`` on the tables :meth:`split` made."""
-        key = tuple((tuple(a.shape), a.dtype, a.device.type) for a in (W, *tiles[0]))
+        key = self._key((W, *tiles[0]))
         if key not in self.built:
-            built = aot.packaged(*self._package_args((W, *tiles[0])), runners=len(tiles))
+            built = aot.packaged(*self._package_args((W, *tiles[0])), runners=len(tiles),
+                                 path=self._paths.get(key))
             self.built[key] = None if built is None else built[0]
         run = self.built[key]
         if run is None:
