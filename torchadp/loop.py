@@ -373,8 +373,9 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
             return False
         new, ys = done
         self._put(new)
-        steps = [i for i in range(first, last + 1)
-                 if i % self.record_every == 0 or self.log.due(i)]
+        # the samples booked: the recorder's and the logger's (multiples of their periods)
+        periods = {self.record_every, *([self.log.every] if self.log.active else [])}
+        steps = sorted({i for k in periods for i in range(-(-first // k) * k, last + 1, k)})
         stride = (self._chunk if last - first + 1 == self.runner.K else self._part_chunk).stride
         if "learning" in ys:  # record r is of sample first + (r + 1) stride - 1
             self.sampled.learning = ys["learning"][(last - first + 1) // stride - 1]
