@@ -77,8 +77,8 @@ class _Worker(threading.Thread):
                 future.set_exception(err)
 
 
-#: each calling thread's workers (made for each call, a pool of threads cost 1.5 ms a call: a
-#: policy improvement's 4.5 ms rollouts in two tiles took 4.0 ms so, 2.5 ms with kept threads)
+#: each calling thread's workers, kept: a pool of threads made for each call cost 1.5 ms a call
+#: (a policy improvement's 4.5 ms rollouts in two tiles took 4.0 ms so, 2.5 ms with these)
 _workers = threading.local()
 
 

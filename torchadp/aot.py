@@ -388,7 +388,9 @@ def _shim():
         f.argtypes, f.restype = args, ctypes.c_int32
     dtypes = {}
     for name, dtype in (("float64", torch.float64), ("float32", torch.float32),
-                        ("int64", torch.int64), ("int32", torch.int32), ("bool", torch.bool)):
+                        ("float16", torch.float16), ("bfloat16", torch.bfloat16),
+                        ("int64", torch.int64), ("int32", torch.int32), ("int16", torch.int16),
+                        ("int8", torch.int8), ("uint8", torch.uint8), ("bool", torch.bool)):
         code = getattr(shim, f"aoti_torch_dtype_{name}")
         code.restype = ctypes.c_int32
         dtypes[code()] = dtype
@@ -402,9 +404,9 @@ class _CModel:
     model's own released there, never made Python objects: a model with
     small outputs keeps them in a cache of the calling thread, and such a
     tensor with a Python object needs the GIL when the thread's cache is freed
-    at its end. For a thread of :func:`torchadp._threads.in_parallel` that
-    end comes while Python shuts down, which aborted the process
-    (``terminate called without an active exception``).
+    at its end. A thread that ended while Python shut down (a
+    ``ThreadPoolExecutor``'s) then aborted the process (``terminate called
+    without an active exception``, 2 in 5 such processes).
     """
 
     def __init__(self, library: Path, runners: int):

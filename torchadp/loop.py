@@ -377,8 +377,9 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         periods = {self.record_every, *([self.log.every] if self.log.active else [])}
         steps = sorted({i for k in periods for i in range(-(-first // k) * k, last + 1, k)})
         stride = (self._chunk if last - first + 1 == self.runner.K else self._part_chunk).stride
-        if "learning" in ys:  # record r is of sample first + (r + 1) stride - 1
-            self.sampled.learning = ys["learning"][(last - first + 1) // stride - 1]
+        if "learning" in ys:  # record r is of sample first + (r + 1) stride - 1; a copy: a
+            # compiled graph's outputs may be its thread's, written again by its next call
+            self.sampled.learning = ys["learning"][(last - first + 1) // stride - 1].clone()
         if steps:
             idx = torch.tensor([(i - first + 1) // stride - 1 for i in steps],
                                device=self.x.device)

@@ -409,7 +409,8 @@ class CompiledChunk:
         # the graph's C++ runs without the GIL: the other tiles run in threads beside this one
         done += _threads.in_parallel([functools.partial(self._run, layouts, *part)
                                       for part in parts[len(done):]])
-        # one tile's outputs are the caller's already (a package's are copied: torchadp.aot.load)
+        # one tile's outputs as they came (a package's are copies, torchadp.aot.load; a compiled
+        # graph's are its thread's until its next call there: the loop takes them out before)
         flat_state, records = done[0][:2] if len(done) == 1 else (
             torch.cat([d[i] for d in done], dim=-1) for i in (0, 1))
         new = layouts[0].unpack(flat_state)
