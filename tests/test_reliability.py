@@ -281,6 +281,27 @@ def test_cli_interrupt_saves_and_resume_finishes_the_run(tmp_path):
     assert '"steps": 20000' in (out / "summary.json").read_text()
 
 
+def test_a_resumed_loggers_purge_hides_neither_its_events_nor_its_writers(tmp_path):
+    """The purge of the interrupted run's later events is the logger's file's; the writer's
+    file (torch's SummaryWriter, for what the logger does not write) sorts after it."""
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    first = ta.TensorBoardLogger(tmp_path)
+    for step in (0, 10, 20):
+        first.log_metrics({"a": 1.0}, step)
+        first.writer.add_scalar("b", 1.0, step)
+    first.finalize()
+    resumed = ta.TensorBoardLogger(tmp_path, purge_step=11)  # from a checkpoint at step 10
+    resumed.writer.add_scalar("b", 2.0, 20)
+    resumed.log_metrics({"a": 2.0}, 20)
+    resumed.finalize()
+    acc = EventAccumulator(str(tmp_path))
+    acc.Reload()
+    for tag in ("a", "b"):
+        assert [(e.step, e.value) for e in acc.Scalars(tag)] == [(0, 1.0), (10, 1.0), (20, 2.0)]
+
+
 def test_a_resumed_tensorboard_file_sorts_after_the_interrupted_one(tmp_path):
     """TensorBoard reads event files in name order: second made, then the process's counter
     (10 sorts before 9), so a resumed file is made in a later second than those before it."""

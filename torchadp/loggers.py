@@ -172,9 +172,20 @@ class TensorBoardLogger(Logger):
         """
         if self._writer is None:
             SummaryWriter = _summary_writer()
-            self._writer = SummaryWriter(log_dir=str(self._dir), purge_step=self.purge_step,
-                                         filename_suffix=".writer")
+            if self.purge_step is not None:
+                # this logger's file purges the interrupted run's later events; the writer's
+                # is made after it and sorts after it, so that purge does not hide its events
+                self._open()
+                _wait_for_a_later_second(self._dir)
+            self._writer = SummaryWriter(log_dir=str(self._dir), filename_suffix=".writer")
         return self._writer
+
+    def _open(self) -> None:
+        """Make the event file, if not made yet."""
+        if self._file is None:
+            if self.purge_step is not None:
+                _wait_for_a_later_second(self._dir)
+            self._file = _events.EventFile(self._dir, self.purge_step)
 
     def _hold(self, summary, *args, step: int = 0) -> None:
         """``summary(*args)`` at ``step`` now or at the next write (see ``flush_secs``)."""
@@ -184,10 +195,7 @@ class TensorBoardLogger(Logger):
 
     def _write_held(self) -> None:
         """What is held, written in order to the event file (made at the first write)."""
-        if self._file is None:
-            if self.purge_step is not None:
-                _wait_for_a_later_second(self._dir)
-            self._file = _events.EventFile(self._dir, self.purge_step)
+        self._open()
         held, self._held = self._held, []
         events = []
         for summary, args, step, walltime in held:
