@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import contextlib
+import gc
 import os
 import shutil
 import sys
@@ -36,6 +37,28 @@ def exit_process(code: int):
     atexit._run_exitfuncs()
     _flush()
     os._exit(code)
+
+
+@contextlib.contextmanager
+def imports_frozen():
+    """A command's imports with the cyclic garbage collector off, their objects frozen after.
+
+    For a command's ``__main__`` only. ``import torch`` and the experiment's imports make
+    about a million objects that live as long as the process; the collector's full passes
+    over them (three in the main command's warm process, 13, 42 and 72 ms on this
+    project's 2-core machine, the last during the summary) find nothing to free.
+    Collected nowhere during the imports, then moved to the collector's permanent
+    generation (``gc.freeze``), they are passed over by no later collection; the
+    collector runs as usual on what is made after.
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if enabled:
+            gc.enable()
 
 
 def _flush():

@@ -14,7 +14,7 @@ from __future__ import annotations
 import importlib.util
 import sys
 
-from ._cli import exit_process
+from ._cli import exit_process, imports_frozen
 
 
 def na2014(argv: list[str] | None = None) -> None:
@@ -25,6 +25,7 @@ def na2014(argv: list[str] | None = None) -> None:
         from .na2014_figures import FigureProcess
 
         painter = FigureProcess()  # main() stops it if the flags want no figures
-    from . import na2014
+    with imports_frozen():
+        from . import na2014
 
     exit_process(na2014.main(argv, painter=painter))

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._cli import exit_process
+from ._cli import exit_process, imports_frozen
 
 #: matplotlib's figure size and resolution for every figure
 SIZE, DPI = (7, 4), 110
@@ -226,7 +226,8 @@ class _Fork:
 def main() -> int:
     import importlib
 
-    importlib.import_module("matplotlib.figure")  # while the data is on its way
+    with imports_frozen():  # and frozen before the fork: its pages stay shared
+        importlib.import_module("matplotlib.figure")  # while the data is on its way
 
     messages = sys.stdin.buffer
     try:

@@ -224,6 +224,22 @@ def test_the_command_exits_with_mains_status_after_its_exit_handlers(tmp_path):
     assert proc.stdout == "buffered outexit handler ran\n"
 
 
+def test_a_commands_imports_are_not_collected_and_stay_frozen_after(tmp_path):
+    # experiments._cli.imports_frozen: a fresh process, so that freezing touches no test's objects
+    code = ("import gc; from experiments._cli import imports_frozen\n"
+            "before = gc.get_freeze_count()\n"
+            "with imports_frozen():\n"
+            "    inside = gc.isenabled(); import fractions; made = [[] for _ in range(1000)]\n"
+            "print(inside, gc.isenabled(), gc.get_freeze_count() - before >= 1000)\n"
+            "gc.disable()\n"
+            "with imports_frozen():\n"
+            "    pass\n"
+            "print(gc.isenabled())")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                          text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert proc.stdout.split() == ["False", "True", "True", "False"], proc.stderr
+
+
 def test_the_main_command_draws_its_figures_from_a_process_started_before_torch(tmp_path):
     pytest.importorskip("matplotlib")
     code = ("import sys; from experiments import _command; "
