@@ -47,6 +47,36 @@ def test_the_key_sees_constants_literals_and_shapes_but_not_input_values():
     assert aot.fingerprint(body, (x, xs), {}) == key
 
 
+def test_a_loop_bodys_small_constants_are_written_into_it_and_large_ones_stay_inputs():
+    from torch._higher_order_ops.scan import scan
+
+    small = torch.tensor([[0.5, -1.0], [2.0, 0.25]])
+    exponents = torch.tensor([1, 2])
+    large = torch.linspace(0.0, 1.0, aot.INLINE_ENTRIES + 1)
+
+    def graph(x, xs):
+        def inner(c, v):
+            return (c @ small + v * large.mean()).pow(exponents) * 0.1, c.new_zeros(0)
+
+        def body(c, v):  # a scan in a scan, as in a chunk with a stride
+            c, _ = scan(inner, c, v)
+            return c, c + small.sum(0)
+
+        return scan(body, x, xs)
+
+    x, xs = torch.full((3, 2), 0.3), torch.rand(4, 5, 3, 2)
+    program = aot.export(graph, (x, xs))
+    outer = next(n for n in program.graph_module.graph.nodes if aot._is_scan(n))
+    body = getattr(program.graph_module, outer.args[0].target)
+    inner = next(n for n in body.graph.nodes if aot._is_scan(n))
+    sizes = [[a.meta["val"].numel() for a in n.args[3]] for n in (outer, inner)]
+    assert sizes == [[aot.INLINE_ENTRIES + 1]] * 2  # small and exponents: in the bodies' code
+    expected = graph(x, xs)
+    got = program.module()(x, xs)
+    for a, b in zip(got, expected):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
 def test_the_cache_directory_is_set_cleared_and_checked(tmp_path, monkeypatch):
     aot.set_cache_dir(tmp_path)
     assert aot.cache_dir() == tmp_path

@@ -186,7 +186,75 @@ def export(graph, args: tuple):
         if spec.kind == InputKind.CONSTANT_TENSOR:
             program.state_dict[spec.target] = program.constants.pop(spec.target)
             specs[i] = InputSpec(InputKind.BUFFER, spec.arg, spec.target, persistent=True)
+    small = {spec.arg.name: program.state_dict[spec.target] for spec in specs
+             if spec.kind in (InputKind.BUFFER, InputKind.PARAMETER)
+             and spec.target in program.state_dict
+             and program.state_dict[spec.target].numel() <= INLINE_ENTRIES}
+    for node in list(program.graph_module.graph.nodes):
+        if _is_scan(node):
+            for arg in [a for a in node.args[3] if getattr(a, "name", None) in small]:
+                _inline(program.graph_module, node, list(node.args[3]).index(arg),
+                        small[arg.name])
+    program.graph_module.recompile()
     return program
+
+
+#: a loop body's constant tensors of at most this many entries are written into its code
+#: (:func:`_inline`); larger ones stay inputs of the loop
+INLINE_ENTRIES = 64
+
+
+def _is_scan(node) -> bool:
+    return node.op == "call_function" and node.target is torch.ops.higher_order.scan
+
+
+def _inline(owner, scan, index: int, value: torch.Tensor) -> None:
+    """Write ``value``, the ``index``-th additional input of ``scan`` (a node of ``owner``), into its body.
+
+    AOTInductor runs a ``scan`` as a C++ loop that makes a tensor handle for
+    each of the body's inputs at every iteration, on the heap: the paper's
+    chunk passed its 8 constants (``A``, ``B``, ``Q``, ``R``, the basis's
+    exponents, the fault bounds; 35 numbers) so, which was a fifth of a
+    packaged sample's 3.1 us. Made from literals inside the body
+    (``scalar_tensor`` and ``stack``), they become numbers in its kernels. A
+    scan inside the body that takes the constant gets it the same way. The
+    numbers are the same to the last bit.
+    """
+    body = getattr(owner, scan.args[0].target)
+    holders = [n for n in body.graph.nodes if n.op == "placeholder"]
+    holder = holders[len(scan.args[1]) + len(scan.args[2]) + index]
+    made = None
+    for user in list(holder.users):
+        if _is_scan(user) and holder in user.args[3]:
+            _inline(body, user, list(user.args[3]).index(holder), value)
+        if holder in user.all_input_nodes:
+            if made is None:
+                made = _literal(body.graph, value, holder.meta["val"],
+                                next(n for n in body.graph.nodes if n.op != "placeholder"))
+            user.replace_input_with(holder, made)
+    body.graph.erase_node(holder)
+    body.recompile()
+    extra = list(scan.args[3])
+    del extra[index]
+    scan.args = (*scan.args[:3], tuple(extra), *scan.args[4:])
+
+
+def _literal(graph, value: torch.Tensor, like, before):
+    """Nodes of ``graph`` (before ``before``) that make ``value`` from its numbers; ``like``: its fake."""
+    aten = torch.ops.aten
+
+    def add(op, args, kwargs=None):
+        node = graph.call_function(op, args, kwargs or {})
+        with like.fake_mode:  # the value inductor reads the node's shape and dtype from
+            node.meta["val"] = op(*torch.fx.node.map_arg(args, lambda n: n.meta["val"]),
+                                  **(kwargs or {}))
+        return node
+
+    with graph.inserting_before(before):
+        numbers = [add(aten.scalar_tensor.default, (v,), {"dtype": value.dtype,
+                                                          "device": like.device})
+                   for v in value.detach().cpu().reshape(-1).tolist()]
+        return add(aten.view.default, (add(aten.stack.default, (numbers,)), list(value.shape)))
 
 
 def compile_program(program, options: dict, path: Path) -> None:
