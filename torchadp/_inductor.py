@@ -29,7 +29,9 @@ OPTION = "aot_inductor.allow_stack_allocation"
 def stack_allocation_options() -> dict:
     """Inductor options for a chunk with stack-allocated temporaries, or ``{}`` if unsupported."""
     try:
+        import torch
         from torch._inductor import config, ir
+        from torch._inductor.codegen.cpp_utils import DTYPE_TO_CPP
         from torch._inductor.codegen import common
         from torch._inductor.codegen import cpp_wrapper_cpu_array_ref as array_ref
         from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
@@ -40,12 +42,21 @@ def stack_allocation_options() -> dict:
             and hasattr(common, "device_codegens") and hasattr(ir, "ShapeAsConstantBuffer")
             and hasattr(array_ref, "MAX_STACK_ALLOCATION_SIZE")
             and all(hasattr(CppWrapperCpuArrayRef, name) for name in (
-                "codegen_subgraph_suffix", "memory_plan_reuse",
-                "static_shape_for_buffer_or_none"))):
+                "codegen_subgraph_suffix", "memory_plan_reuse", "codegen_tensor_item",
+                "codegen_while_loop", "static_shape_for_buffer_or_none"))):
         return {}
 
     class StackCarryWrapper(CppWrapperCpuArrayRef):
-        """The array-ref wrapper, with a loop's stack-allocated carry copied to the heap."""
+        """The array-ref wrapper, with a loop's stack-allocated carry copied to the heap.
+
+        And a loop's index and condition read from their data, not through the
+        shim: its ``item`` goes through torch's dispatcher, and the condition
+        was copied to the heap first (a packaged sample of the paper's chunk
+        took 2.5 us so, 2.0 us now).
+        """
+
+        #: the loops' conditions (``<loop>_cond_result``): read as a bool in the loop
+        conditions: set = set()
 
         @staticmethod
         def create(*args, **kwargs):
@@ -65,6 +76,22 @@ def stack_allocation_options() -> dict:
                                            and config.aot_inductor.allow_stack_allocation
                                            and total <= array_ref.MAX_STACK_ALLOCATION_SIZE)
 
+        def codegen_while_loop(self, while_loop, stack_output=False):
+            self.conditions = self.conditions | {f"{while_loop.get_name()}_cond_result"}
+            super().codegen_while_loop(while_loop, stack_output)
+
+        def codegen_tensor_item(self, dtype, tensor, scalar, indented_buffer=None):
+            writer = indented_buffer or self
+            if tensor in self.conditions:  # read where the condition's subgraph wrote it
+                writer.writeline(f"bool {scalar} = {tensor}_read;")
+                return
+            if dtype in (torch.float16, torch.bfloat16):
+                super().codegen_tensor_item(dtype, tensor, scalar, indented_buffer)
+                return
+            ctype = DTYPE_TO_CPP[dtype]
+            writer.writeline(f"{ctype} {scalar} = *static_cast<const {ctype}*>("
+                             f"static_cast<const void*>(get_data_ptr_wrapper({tensor})));")
+
         def codegen_subgraph_suffix(self, subgraph, outer_inputs, outer_outputs):
             # which buffers go on the stack is settled after this line is written,
             # so the C++ picks the copy or the move by the buffer's type
@@ -72,6 +99,10 @@ def stack_allocation_options() -> dict:
                 src = inner.codegen_reference()
                 if isinstance(inner, ir.ShapeAsConstantBuffer):
                     self.writeline(f"{outer} = {src};")
+                    continue
+                if outer in self.conditions:  # a bool, read before the loop body runs
+                    self.writeline(f"bool {outer}_read = *static_cast<const bool*>("
+                                   f"static_cast<const void*>(get_data_ptr_wrapper({src})));")
                     continue
                 self.writeline(f"{outer}.reset();")
                 self.writeline(
