@@ -42,7 +42,8 @@ def stack_allocation_options() -> dict:
             and hasattr(common, "device_codegens") and hasattr(ir, "ShapeAsConstantBuffer")
             and hasattr(array_ref, "MAX_STACK_ALLOCATION_SIZE")
             and all(hasattr(CppWrapperCpuArrayRef, name) for name in (
-                "codegen_subgraph_suffix", "memory_plan_reuse", "codegen_tensor_item",
+                "codegen_subgraph_prefix", "codegen_subgraph_suffix", "memory_plan_reuse",
+                "codegen_tensor_item",
                 "codegen_while_loop", "static_shape_for_buffer_or_none"))):
         return {}
 
@@ -75,6 +76,24 @@ def stack_allocation_options() -> dict:
             self.allow_stack_allocation = (self.allow_stack_allocation is not False
                                            and config.aot_inductor.allow_stack_allocation
                                            and total <= array_ref.MAX_STACK_ALLOCATION_SIZE)
+
+        def codegen_subgraph_prefix(self, subgraph, outer_inputs, outer_outputs):
+            # a handle (a heap tensor) for each input the subgraph reads, not for all: a
+            # loop's condition reads its index alone, not the state and the inputs
+            read = {subgraph.graph.qualify_name(node.target)
+                    for node in subgraph.graph_module.graph.nodes
+                    if node.op == "placeholder" and node.users}
+            for (inner, value), outer in zip(subgraph.graph.graph_inputs.items(), outer_inputs):
+                if not isinstance(value, ir.TensorBox) or inner not in read:
+                    continue
+                self.writeline(f"AtenTensorHandle {inner}_handle;")
+                self.writeline(
+                    "[&](auto&& _t) { if constexpr (::torch::aot_inductor::is_arrayref_tensor_type_v"
+                    "<std::decay_t<decltype(_t)>>) { AOTI_TORCH_ERROR_CODE_CHECK("
+                    f"aoti_torch_assign_tensors_out(borrow_arrayref_tensor_as_tensor(_t), &{inner}"
+                    "_handle)); } else { AOTI_TORCH_ERROR_CODE_CHECK(aoti_torch_assign_tensors_out("
+                    f"_t, &{inner}_handle)); }} }}({outer});")
+                self.writeline(f"RAIIAtenTensorHandle {inner}({inner}_handle);")
 
         def codegen_while_loop(self, while_loop, stack_output=False):
             self.conditions = self.conditions | {f"{while_loop.get_name()}_cond_result"}
