@@ -365,7 +365,7 @@ class CompiledChunk:
     or not) and the records each travel as one flat tensor
     (:class:`Packing`), and on CPU the body's small temporaries live on the
     C++ stack (:mod:`torchadp._inductor`): at one run that took a sample of
-    the paper's example from 35 to 3.5 us (2.3 us packaged). Writing records
+    the paper's example from 35 to 3.5 us (1.7 us packaged). Writing records
     for only the samples the loop books saves their stores: at 1024 runs a
     record of every sample cost a fifth of the chunk.
 
