@@ -137,24 +137,28 @@ def _state_tensors(loop):
 
 
 def test_interrupted_and_resumed_run_equals_the_uninterrupted_one_bit_for_bit(tmp_path):
-    """20 s noise run of the experiment, interrupted mid-step at 10 s, resumed from disk."""
+    """13 s noise run of the experiment, interrupted mid-step at 11.5 s, resumed from disk.
+
+    Its policy improvements come at 11 and 12 s: one before the interruption, one after.
+    """
     # eager: the plant is called, and interrupted, step by step
-    settings = dict(experiment.DEFAULTS, scenario="noise", noise=0.1, checkpoint_every=5.0,
-                    compile="off")
+    settings = dict(experiment.DEFAULTS, scenario="noise", noise=0.1, checkpoint_every=1.0,
+                    compile="off", T=13.0)
     whole = experiment.build(settings)
-    whole.run()
+    taken = [h["t"] for h in whole.run().extra["improvements"] if h["taken"][0]]
 
     path = tmp_path / "checkpoint.pt"
     first = experiment.build(settings, checkpoint_path=path)
-    first.plant = FaultyPlant(step_call(10_000) + 2, raises=KeyboardInterrupt)  # mid-step
+    first.plant = FaultyPlant(step_call(11_500) + 2, raises=KeyboardInterrupt)  # mid-step
     with pytest.raises(KeyboardInterrupt):
         first.run()
     state = torch.load(path, weights_only=True)
-    assert state["step"] == 9_999
+    assert state["step"] == 11_499
     second = experiment.build(state["metadata"]["settings"], checkpoint_path=path)
     second.load_state_dict(state)
     second.run()
 
+    assert taken == [11.0, 12.0]
     a, b = _state_tensors(whole), _state_tensors(second)
     assert a.keys() == b.keys() and len(a) > 20
     for key in a:
@@ -257,7 +261,7 @@ def test_cli_checkpoints_and_resumes(tmp_path):
 
 def test_cli_interrupt_saves_and_resume_finishes_the_run(tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "experiments.na2014", "--T", "20", "--no-figures", "--out",
+    cmd = [sys.executable, "-m", "experiments.na2014", "--T", "4", "--no-figures", "--out",
            str(out), "--checkpoint-every", "0.5", "--compile", "off"]
     # a shell starts background jobs with SIGINT ignored, and Python then installs no handler:
     # give the run the default disposition, whatever started the tests
@@ -273,12 +277,12 @@ def test_cli_interrupt_saves_and_resume_finishes_the_run(tmp_path):
     assert proc.returncode == 130
     assert "resume with --resume" in err.strip().splitlines()[-1] and "Traceback" not in err
     state = torch.load(out / "checkpoint.pt", weights_only=True)
-    assert 500 <= state["step"] < 20_000
+    assert 500 <= state["step"] < 4_000
     done = subprocess.run([sys.executable, "-m", "experiments.na2014", "--resume",
                            str(out / "checkpoint.pt"), "--no-figures"], cwd=ROOT,
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    assert '"steps": 20000' in (out / "summary.json").read_text()
+    assert '"steps": 4000' in (out / "summary.json").read_text()
 
 
 def test_a_resumed_loggers_purge_hides_neither_its_events_nor_its_writers(tmp_path):
