@@ -31,9 +31,9 @@ def stack_allocation_options() -> dict:
     try:
         import torch
         from torch._inductor import config, ir
-        from torch._inductor.codegen.cpp_utils import DTYPE_TO_CPP
         from torch._inductor.codegen import common
         from torch._inductor.codegen import cpp_wrapper_cpu_array_ref as array_ref
+        from torch._inductor.codegen.cpp_utils import DTYPE_TO_CPP
         from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
         from torch._inductor.codegen.wrapper import AllocateLine, PythonWrapperCodegen
     except ImportError:
@@ -42,18 +42,19 @@ def stack_allocation_options() -> dict:
             and hasattr(common, "device_codegens") and hasattr(ir, "ShapeAsConstantBuffer")
             and hasattr(array_ref, "MAX_STACK_ALLOCATION_SIZE")
             and all(hasattr(CppWrapperCpuArrayRef, name) for name in (
-                "codegen_subgraph_prefix", "codegen_subgraph_suffix", "memory_plan_reuse",
-                "codegen_tensor_item",
-                "codegen_while_loop", "static_shape_for_buffer_or_none"))):
+                "codegen_subgraph_prefix", "codegen_subgraph_suffix", "codegen_tensor_item",
+                "codegen_while_loop", "memory_plan_reuse",
+                "static_shape_for_buffer_or_none"))):
         return {}
 
     class StackCarryWrapper(CppWrapperCpuArrayRef):
         """The array-ref wrapper, with a loop's stack-allocated carry copied to the heap.
 
-        And a loop's index and condition read from their data, not through the
-        shim: its ``item`` goes through torch's dispatcher, and the condition
-        was copied to the heap first (a packaged sample of the paper's chunk
-        took 2.5 us so, 2.0 us now).
+        And less of AOTInductor's bookkeeping at each iteration of a loop: its
+        index and condition read from their data, not through the shim's
+        ``item`` (torch's dispatcher) after a heap copy of the condition, and
+        no tensor handle for an input a subgraph does not read. A packaged
+        sample of the paper's chunk took 2.5 us before these, 1.7 us now.
         """
 
         #: the loops' conditions (``<loop>_cond_result``): read as a bool in the loop
@@ -88,7 +89,8 @@ def stack_allocation_options() -> dict:
                     continue
                 self.writeline(f"AtenTensorHandle {inner}_handle;")
                 self.writeline(
-                    "[&](auto&& _t) { if constexpr (::torch::aot_inductor::is_arrayref_tensor_type_v"
+                    "[&](auto&& _t) { if constexpr "
+                    "(::torch::aot_inductor::is_arrayref_tensor_type_v"
                     "<std::decay_t<decltype(_t)>>) { AOTI_TORCH_ERROR_CODE_CHECK("
                     f"aoti_torch_assign_tensors_out(borrow_arrayref_tensor_as_tensor(_t), &{inner}"
                     "_handle)); } else { AOTI_TORCH_ERROR_CODE_CHECK(aoti_torch_assign_tensors_out("

@@ -209,7 +209,7 @@ def _is_scan(node) -> bool:
 
 
 def _inline(owner, scan, index: int, value: torch.Tensor) -> None:
-    """Write ``value``, the ``index``-th additional input of ``scan`` (a node of ``owner``), into its body.
+    """Write ``value``, additional input ``index`` of ``scan`` (a node of ``owner``), into its body.
 
     AOTInductor runs a ``scan`` as a C++ loop that makes a tensor handle for
     each of the body's inputs at every iteration, on the heap: the paper's
@@ -240,7 +240,7 @@ def _inline(owner, scan, index: int, value: torch.Tensor) -> None:
 
 
 def _literal(graph, value: torch.Tensor, like, before):
-    """Nodes of ``graph`` (before ``before``) that make ``value`` from its numbers; ``like``: its fake."""
+    """Nodes of ``graph``, before ``before``, making ``value`` from its numbers (``like``: fake)."""
     aten = torch.ops.aten
 
     def add(op, args, kwargs=None):
