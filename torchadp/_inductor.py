@@ -57,8 +57,9 @@ def stack_allocation_options() -> dict:
         sample of the paper's chunk took 2.5 us before these, 1.7 us now.
         """
 
-        #: the loops' conditions (``<loop>_cond_result``): read as a bool in the loop
-        conditions: set = set()
+        def __init__(self):
+            super().__init__()
+            self.conditions = set()  # the loops' conditions (<loop>_cond_result), read as bools
 
         @staticmethod
         def create(*args, **kwargs):
@@ -98,7 +99,7 @@ def stack_allocation_options() -> dict:
                 self.writeline(f"RAIIAtenTensorHandle {inner}({inner}_handle);")
 
         def codegen_while_loop(self, while_loop, stack_output=False):
-            self.conditions = self.conditions | {f"{while_loop.get_name()}_cond_result"}
+            self.conditions.add(f"{while_loop.get_name()}_cond_result")
             super().codegen_while_loop(while_loop, stack_output)
 
         def codegen_tensor_item(self, dtype, tensor, scalar, indented_buffer=None):
