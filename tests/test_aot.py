@@ -82,9 +82,10 @@ def test_the_cache_directory_is_set_cleared_and_checked(tmp_path, monkeypatch):
     assert aot.cache_dir() == tmp_path
     (tmp_path / "a.pt2").write_bytes(b"x")
     (tmp_path / "a.so").write_bytes(b"x")  # its unpacked model library
+    (tmp_path / "aoti-interface-0.o").write_bytes(b"x")  # what the builds share
     (tmp_path / "notes.txt").write_text("kept")
     assert aot.clear_cache() == 1 and (tmp_path / "notes.txt").exists()
-    assert not (tmp_path / "a.so").exists()
+    assert not (tmp_path / "a.so").exists() and not (tmp_path / "aoti-interface-0.o").exists()
     assert aot.clear_cache() == 0
     with pytest.raises(ValueError, match="path"):
         aot.set_cache_dir(3)
@@ -126,6 +127,8 @@ def test_a_packaged_chunk_matches_eager_and_loads_in_a_fresh_process_without_dyn
     run = loop.run()
     path = loop._chunk.packaged
     assert path is not None and path.parent == package_cache and path.exists()
+    # its wrapper was built as the interface (an object the builds share) and the rest
+    assert len(list(package_cache.glob("aoti-interface-*.o"))) == 1
     for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
         torch.testing.assert_close(getattr(run, name), getattr(eager, name), rtol=0,
                                    atol=1e-10, msg=name)

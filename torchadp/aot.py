@@ -50,6 +50,8 @@ from pathlib import Path
 import torch
 from torch.overrides import TorchFunctionMode
 
+from . import _aoti_interface
+
 __all__ = ["cache_dir", "set_cache_dir", "clear_cache"]
 
 SUFFIX = ".pt2"
@@ -88,6 +90,8 @@ def clear_cache() -> int:
     for path in found:
         path.unlink(missing_ok=True)
         path.with_suffix(".so").unlink(missing_ok=True)  # its unpacked model library
+    for path in root.glob(f"{_aoti_interface.PREFIX}*.o"):  # what the builds share
+        path.unlink(missing_ok=True)
     return len(found)
 
 
@@ -271,7 +275,7 @@ def compile_program(program, options: dict, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         # written beside, then renamed: a process that stops mid-build leaves no half package
         with tempfile.TemporaryDirectory(dir=path.parent) as scratch, \
-                warnings.catch_warnings():
+                warnings.catch_warnings(), _aoti_interface.shared(path.parent):
             warnings.filterwarnings("ignore", ".*LeafSpec", FutureWarning)  # torch's own
             built = aoti_compile_and_package(program, package_path=str(Path(scratch) / path.name),
                                              inductor_configs=configs)
@@ -314,7 +318,9 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict,
     ``g++``). Here the export runs now, in this process, and the rest in a
     new one (one thread) from the saved program while this process goes on:
     a first run that needs two packages builds them side by side on two
-    cores. :func:`packaged` waits for it. Nothing is done where packages are
+    cores. That process is started before the export, so that its imports
+    (torch and inductor, 3 to 4 s) are made while the program is traced here.
+    :func:`packaged` waits for it. Nothing is done where packages are
     off, the package is stored or on its way, or the export fails
     (:func:`packaged` then meets the failure and says so). A build that no
     :func:`packaged` waited for is stopped when this process exits. Returns
@@ -324,25 +330,36 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict,
     path = _package_path(sample, args, sample_args, options, key)
     if path is None or path.exists() or path in _building:
         return path
-    try:
-        program = export(graph, args)
-    except Exception:  # noqa: BLE001  (anything export may raise: packaged() says it)
-        return path
     import subprocess
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, saved = tempfile.mkstemp(suffix=".ep", dir=path.parent)
-    with os.fdopen(handle, "wb") as out:  # a file object: torch warns of a path not *.pt2
-        torch.export.save(program, out)
     process = subprocess.Popen(
-        [sys.executable, "-c", "import sys, torchadp.aot as a; a._build_saved(*sys.argv[1:])",
-         saved, str(path), repr(sorted(options.items()))],
+        [sys.executable, "-c", "import torchadp.aot as a; a._builder()"],
         # one thread; this process's import path (torchadp may be found by a path set here)
         env={**os.environ, "OMP_NUM_THREADS": "1",
              "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)},
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True)
+    saved = None
+    try:
+        program = export(graph, args)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle, saved = tempfile.mkstemp(suffix=".ep", dir=path.parent)
+        with os.fdopen(handle, "wb") as out:  # a file object: torch warns of a path not *.pt2
+            torch.export.save(program, out)
+        process.stdin.write(f"{saved}\n{path}\n{sorted(options.items())!r}\n")
+        process.stdin.close()
+    except Exception:  # noqa: BLE001  (anything export may raise: packaged() says it)
+        _stop(process, saved)
+        return path
     _building[path] = (process, saved)
     return path
+
+
+def _stop(process, saved) -> None:
+    """End a build :func:`prepare` started, and delete its saved program."""
+    process.kill()
+    process.wait()
+    if saved is not None:
+        Path(saved).unlink(missing_ok=True)
 
 
 def _wait_for(path: Path) -> None:
@@ -357,9 +374,7 @@ def _wait_for(path: Path) -> None:
 @atexit.register
 def _stop_building() -> None:
     for process, saved in _building.values():
-        process.kill()
-        process.wait()
-        Path(saved).unlink(missing_ok=True)
+        _stop(process, saved)
     _building.clear()
 
 
@@ -588,9 +603,20 @@ def _delete_all(delete, handles):
         delete(handle)
 
 
-def _build_saved(saved: str, target: str, options: str) -> None:
-    """:func:`prepare`'s other process: the package of the program saved at ``saved``."""
+def _builder() -> None:
+    """:func:`prepare`'s other process: what a build imports, then the build stdin names.
+
+    Stdin holds three lines: the saved program's path, the package's, and the
+    inductor options (a ``repr``); an empty one (the export failed) ends it.
+    """
     import ast
 
+    from torch._inductor import aoti_compile_and_package  # noqa: F401  (imported while the
+    from ._inductor import stack_allocation_options  # other process exports the program)
+
+    stack_allocation_options()
+    saved, target, options = (sys.stdin.readline().rstrip("\n") for _ in range(3))
+    if not saved:
+        return
     with open(saved, "rb") as program:
         compile_program(torch.export.load(program), dict(ast.literal_eval(options)), Path(target))

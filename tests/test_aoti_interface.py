@@ -1,0 +1,56 @@
+"""AOTInductor's runtime interface compiled once (torchadp._aoti_interface).
+
+The split build itself runs in ``tests/test_aot.py``'s package test (the
+package it builds matches eager and torch's own loader there).
+"""
+
+import subprocess
+import sys
+
+from torchadp import _aoti_interface as interface
+
+WRAPPER = """#include <a.h>
+// Definition of AOTI runtime interface functions
+#include <b.h>
+extern "C" {
+int AOTInductorModelContainerCreateWithDevice() { return 0; }
+} // extern "C"
+int model_part() { return 1; }
+"""
+
+
+def test_a_wrapper_splits_after_its_interface_with_the_includes_kept_for_the_rest():
+    head, rest = interface.split(WRAPPER)
+    end = WRAPPER.index(interface.END) + len(interface.END)
+    assert head == WRAPPER[:end] + "\n"
+    assert rest == "#include <a.h>\n#include <b.h>\n" + WRAPPER[end:]
+    # not the shape expected: compiled whole
+    assert interface.split(WRAPPER.replace('} // extern "C"', "}")) is None
+    assert interface.split(WRAPPER.replace("CreateWithDevice", "Other")) is None
+    assert interface.split(WRAPPER + WRAPPER) is None
+
+
+def test_only_a_wrappers_compile_is_split(tmp_path):
+    kernel = tmp_path / "x.kernel.cpp"
+    kernel.write_text(WRAPPER)
+    assert not interface._build_split(f"g++ {kernel} -c -o {tmp_path / 'x.o'}", tmp_path,
+                                      tmp_path)
+    wrapper = tmp_path / "x.wrapper.cpp"
+    wrapper.write_text("int f() { return 0; }\n")
+    assert not interface._build_split(f"g++ {wrapper} -c -o {tmp_path / 'x.o'}", tmp_path,
+                                      tmp_path)
+    assert not list(tmp_path.glob("*.o"))
+
+
+def test_the_interfaces_lock_is_held_by_one_process_and_taken_from_an_ended_one(tmp_path):
+    lock = tmp_path / "i.lock"
+    assert interface._claim(lock) and lock.read_text().isdigit()
+    assert not interface._claim(lock)  # held by this process, which runs
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                           capture_output=True, text=True, check=True)
+    lock.write_text(ended.stdout.strip())
+    assert not interface._alive(lock)
+    interface._wait(lock, timeout=5.0)  # returns at once: its holder has ended
+    assert interface._claim(lock)
+    lock.write_text("")  # being written by its holder: held
+    assert interface._alive(lock)
