@@ -30,7 +30,6 @@ import torch
 
 from .. import _threads
 from .. import aot
-from .. import _small as small
 from ..bases import Basis, Concatenated, Custom
 
 
@@ -68,57 +67,69 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
     gradient ``(B, l)`` (zero where ``J`` is not finite). ``graph=True``: the
     steps as a ``scan`` (for export), else a Python loop; the same arithmetic.
     ``per_rollout=True``: each rollout's figures instead (:func:`reduce_starts` makes
-    the runs' of them), so that the starts can be split among threads.
+    the runs' of them), so that the starts can be split among threads. Inside,
+    the rollouts lie along the trailing dimensions (``x`` as ``(n, B, S)``), so
+    that a built graph's loops run over them innermost.
     """
     ident, critic = controller.identifier, controller.critic
     A, Bm, G, Q, R = ident.A, ident.B, critic.G, critic.Q, critic.R
     T = critic.basis.quadratic_form().to(A)
     T_sym = T + T.mT                                          # (l, n, n)
     regressor = ident.regressor
+    # the rollouts lie along the last dimensions, the small ones lead: a graph's loops run
+    # over the rollouts innermost, where SIMD serves; constants as (., ., 1, 1)
+    A_, B_, G_, Q_, R_ = (c[..., None, None] for c in (A, Bm, G, Q, R))
+    T_ = T_sym.permute(1, 2, 0)[..., None, None]              # (n, n, l, 1, 1): [i, j, k]
+
+    def mv(M, v):  # sum_j M[i, j, ...] v[j, ...]
+        return (M * v.unsqueeze(0)).sum(1)
 
     def run(W, C_hat, e0, xd, us):
         Bn, l = W.shape
-        n = e0.shape[-1]
+        n, m = e0.shape[-1], us.shape[-1]
         S = e0.shape[0] // Bn
-        # M + M^T per run, and C_hat^T, as (B, 1, ., .) for the products with (B, S, ., .);
-        # copies, not views: the loop's inputs may not alias one another
-        M = torch.einsum("bk,kij->bij", W, T_sym).unsqueeze(1)
-        C_hat_T = C_hat.mT.unsqueeze(1).contiguous()
+        M = torch.einsum("bk,kij->ijb", W, T_sym)[..., None]       # M + M^T: (n, n, B, 1)
+        C_T = C_hat.permute(2, 1, 0)[..., None].contiguous()        # C_hat^T: (n, p, B, 1)
 
-        def per_run(v):  # (B S, ...) -> (B, S, ...)
-            return v.reshape(Bn, S, *v.shape[1:])
+        def lead(v, d):  # (..., B S, d) -> (..., d, B, S)
+            return v.unflatten(-2, (Bn, S)).movedim(-1, -3)
 
-        def rate(x, Sx, xr, u_s):
-            # products of small blocks by torchadp._small: in the graph they fuse with the rest
+        def rows(v):  # (..., B, S) -> (B S, ...)
+            return v.movedim((-2, -1), (0, 1)).flatten(0, 1)
+
+        def rate(x, Sx, xr, u_s):  # x (n, B, S), Sx (n, l, B, S)
             e = x - xr
-            dV = small.matmul(per_run(e).unsqueeze(2), M).reshape(-1, n)  # e M = (M e)^T
-            ue = -small.linear(dV, G)
-            # d(M e)/dW_k = (T_k + T_k^T) e + M Sx_k
-            dVdW = ((T_sym * e[:, None, None, :]).sum(-1).mT                 # (B S, n, l)
-                    + small.matmul(M, per_run(Sx)).reshape(-1, n, l))
-            duedW = -small.matmul(G, dVdW)                                    # (B S, m, l)
-            f, Jf = regressor(x), regressor.jacobian(x)      # (B S, p), (B S, p, n)
-            x_dot = (small.linear(x, A) + small.matmul(per_run(f), C_hat).reshape(-1, n)
-                     + small.linear(u_s + ue, Bm))
-            # d x'/dx = A + C_hat^T df/dx
-            Jx = A + small.matmul(C_hat_T, per_run(Jf)).reshape(-1, n, n)
-            S_dot = small.matmul(Jx, Sx) + small.matmul(Bm, duedW)
-            Qe, Rue = small.linear(e, Q), small.linear(ue, R)
-            running = (Qe * e).sum(-1) + (Rue * ue).sum(-1)
-            d_running = 2 * ((Qe.unsqueeze(-1) * Sx).sum(1) + (Rue.unsqueeze(-1) * duedW).sum(1))
+            dV = mv(M, e)                                           # (M + M^T) e
+            ue = -mv(G_, dV)
+            # d((M + M^T) e)/dW_k = (T_k + T_k^T) e + (M + M^T) Sx_k
+            dVdW = (T_ * e[None, :, None]).sum(1) + mv(M[:, :, None], Sx)   # (n, l, B, S)
+            duedW = -mv(G_[:, :, None], dVdW)                        # (m, l, B, S)
+            flat = rows(x)
+            f = regressor(flat).unflatten(0, (Bn, S)).permute(2, 0, 1)               # (p, B, S)
+            Jf = regressor.jacobian(flat).unflatten(0, (Bn, S)).permute(2, 3, 0, 1)  # (p, n, B, S)
+            x_dot = mv(A_, x) + mv(C_T, f) + mv(B_, u_s + ue)
+            Jx = A_ + mv(C_T[:, :, None], Jf)                        # d x'/dx = A + C_hat^T df/dx
+            S_dot = mv(Jx[:, :, None], Sx) + mv(B_[:, :, None], duedW)
+            Qe, Rue = mv(Q_, e), mv(R_, ue)
+            running = (Qe * e).sum(0) + (Rue * ue).sum(0)
+            d_running = 2 * ((Qe[:, None] * Sx).sum(0) + (Rue[:, None] * duedW).sum(0))
             return x_dot, S_dot, running, d_running
 
-        def step(carry, tables):  # carry: the state, its sensitivities, the cost and its own
+        def step(carry, tables):
+            # carried with the runs and starts as one dimension: one layout whatever B (a
+            # unit dimension's stride may differ between the loop's input and its output)
+            carry = tuple(v.unflatten(-1, (Bn, S)) for v in carry)
             (x, Sx), (xr, u_s) = carry[:2], tables
             k1 = rate(x, Sx, xr[0], u_s[0])
             k2 = rate(x + (0.5 * dt) * k1[0], Sx + (0.5 * dt) * k1[1], xr[1], u_s[1])
             k3 = rate(x + (0.5 * dt) * k2[0], Sx + (0.5 * dt) * k2[1], xr[1], u_s[1])
             k4 = rate(x + dt * k3[0], Sx + dt * k3[1], xr[2], u_s[2])
-            return tuple(v + (dt / 6) * (a + 2 * (b + c) + d)
+            return tuple((v + (dt / 6) * (a + 2 * (b + c) + d)).flatten(-2)
                          for v, a, b, c, d in zip(carry, k1, k2, k3, k4))
 
-        carry = (xd[0, 0] + e0, e0.new_zeros(Bn * S, n, l), e0.new_zeros(Bn * S),
-                 e0.new_zeros(Bn * S, l))
+        xd, us, e0 = lead(xd, n).contiguous(), lead(us, m).contiguous(), lead(e0, n)
+        carry = tuple(v.flatten(-2) for v in (xd[0, 0] + e0, e0.new_zeros(n, l, Bn, S),
+                                               e0.new_zeros(Bn, S), e0.new_zeros(l, Bn, S)))
         if graph:
             from torch._higher_order_ops.scan import scan
 
@@ -126,12 +137,12 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
         else:
             for i in range(xd.shape[0]):
                 carry = step(carry, (xd[i], us[i]))
-        x, _, cost, dcost = carry
-        norm0 = (e0 * e0).sum(-1)
+        x, _, cost, dcost = (v.unflatten(-1, (Bn, S)) for v in carry)
+        norm0 = (e0 * e0).sum(0)
         e_end = x - xd[-1, 2]
-        rollouts = (cost / norm0, dcost / norm0[:, None],
-                    torch.isfinite(x).all(-1) & torch.isfinite(cost),
-                    (e_end * e_end).sum(-1) <= decay ** 2 * norm0)
+        rollouts = (rows(cost / norm0), rows(dcost / norm0),
+                    rows(torch.isfinite(x).all(0) & torch.isfinite(cost)),
+                    rows((e_end * e_end).sum(0) <= decay ** 2 * norm0))
         return rollouts if per_rollout else reduce_starts(*(v.reshape(Bn, S, *v.shape[1:])
                                                       for v in rollouts))
 
@@ -176,8 +187,10 @@ class Packaged:
         self.graph = cost_and_gradient(controller, dt, decay, graph=True, per_rollout=True)
         self.tiles, self.built, self._paths = tiles, {}, {}  # paths: those prepare() found
 
-    #: scalar C++, as the chunk's (rows of 2 to 5 numbers: SIMD would be masked tails)
-    OPTIONS = {"cpp.vec_isa_ok": False}
+    #: a tile of at least this many rollouts is built with SIMD C++ (its loops run over the
+    #: rollouts): 11 against 17 us a rollout on the paper's plant, for 5 to 8 s more to build
+    #: (the paper's run, 128 rollouts a tile, keeps the scalar build: a first run's time)
+    SIMD_ROLLOUTS = 2048
 
     def split(self, C_hat, e0, xd, us) -> list:
         """The ``W``-free tables (:func:`cost_and_gradient`'s) of each tile: every run, a part of its starts."""
@@ -195,7 +208,8 @@ class Packaged:
 
     def _package_args(self, args):
         first = (*args[:3], args[3][:1], args[4][:1])  # one step: what the key records
-        return self.graph, self.eager, args, first, self.OPTIONS
+        options = {"cpp.vec_isa_ok": args[2].shape[0] >= self.SIMD_ROLLOUTS}
+        return self.graph, self.eager, args, first, options
 
     @staticmethod
     def _key(args) -> tuple:
