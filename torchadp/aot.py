@@ -29,9 +29,11 @@ else ``~/.cache/torchadp``; :func:`set_cache_dir` moves the cache for this
 process (``None``: no packages; the chunk compiles with ``torch.compile`` in
 each process, the path GPUs take too, and the improvement differentiates by
 autograd) and :func:`clear_cache` deletes the packages. Building one costs
-10 to 30 s (the paper's chunk about 15 s, cold); loading it 2 ms. Where a
-process will need two, :func:`prepare` starts the second's build in another
-process (after its export here), so the two are built side by side.
+10 to 30 s (the paper's chunk about 15 s, cold); loading it 2 ms. The builds
+share one compiled object of AOTInductor's runtime interface, kept beside the
+packages (:mod:`torchadp._aoti_interface`: 5 s of ``g++`` a build, after the
+first). Where a process will need two, :func:`prepare` starts the second's
+build in another process, so the two are built side by side.
 """
 
 from __future__ import annotations
