@@ -50,7 +50,7 @@ def test_the_interfaces_lock_is_held_by_one_process_and_taken_from_an_ended_one(
                            capture_output=True, text=True, check=True)
     lock.write_text(ended.stdout.strip())
     assert not interface._alive(lock)
-    interface._wait(lock, timeout=5.0)  # returns at once: its holder has ended
+    interface._wait(tmp_path / "i.o", lock, timeout=5.0)  # at once: its holder has ended
     assert interface._claim(lock)
     lock.write_text("")  # being written by its holder: held
     assert interface._alive(lock)

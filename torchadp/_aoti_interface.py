@@ -10,12 +10,15 @@ rest alone. :func:`shared` splits a package's wrapper there while
 inductor builds it: the interface is compiled into an object kept in a
 directory (keyed by its text and the compile command), the rest on its own,
 and the two are joined into the object file inductor expects (``-r``, a
-relocatable link). Where the wrapper does not have the expected shape, or
+relocatable link). The build that makes the interface compiles the two halves
+at once (two ``g++``); another build meanwhile compiles its rest and waits for
+the interface. Where the wrapper does not have the expected shape, or
 anything of this fails, the wrapper is compiled whole, as inductor would.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import hashlib
 import os
@@ -83,10 +86,11 @@ def _alive(lock: Path) -> bool:
     return not pid or _pid_alive(pid)
 
 
-def _wait(lock: Path, timeout: float = WAIT_S) -> None:
-    """Until ``lock`` is released, its holder has ended, or ``timeout`` seconds have passed."""
+def _wait(made: Path, lock: Path, timeout: float = WAIT_S) -> None:
+    """Until ``made`` exists, ``lock`` is released or its holder has ended, or ``timeout`` s."""
     end = time.monotonic() + timeout
-    while lock.exists() and _alive(lock) and time.monotonic() < end:
+    while (not made.exists() and lock.exists() and _alive(lock)
+           and time.monotonic() < end):
         time.sleep(0.05)
 
 
@@ -108,19 +112,23 @@ def _build_split(command_line: str, cwd, directory: Path) -> bool:
     model = target.with_suffix(".model.o")
     directory.mkdir(parents=True, exist_ok=True)
     lock = shared.with_suffix(".lock")
-    # the first build that needs the interface compiles it; another one beside it (the
-    # improvement's package and the chunk's, built at once) compiles its rest meanwhile
-    # and waits for it
+    # the first build that needs the interface compiles it beside its rest (two g++ at
+    # once); another one at the same time (a first run builds the improvement's package and
+    # the chunk's) compiles its rest meanwhile and waits for it
     owner = not shared.exists() and _claim(lock)
     try:
-        if owner:
-            _compile(tokens, source, output, interface, shared, cwd)
+        with concurrent.futures.ThreadPoolExecutor(1) as beside:
+            made = None
+            if owner:
+                made = beside.submit(_compile, tokens, source, output, interface, shared, cwd)
+            _compile(tokens, source, output, rest, model, cwd)
+            if made is not None:
+                made.result()
     finally:
         if owner:
             lock.unlink(missing_ok=True)
-    _compile(tokens, source, output, rest, model, cwd)
     if not shared.exists():
-        _wait(lock)
+        _wait(shared, lock)
         if not shared.exists():  # its builder failed or was stopped: built here
             _compile(tokens, source, output, interface, shared, cwd)
     subprocess.run([tokens[0], "-r", "-nostdlib", str(shared), str(model), "-o", str(target)],

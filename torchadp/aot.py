@@ -609,7 +609,8 @@ def _builder() -> None:
     """:func:`prepare`'s other process: what a build imports, then the build stdin names.
 
     Stdin holds three lines: the saved program's path, the package's, and the
-    inductor options (a ``repr``); an empty one (the export failed) ends it.
+    inductor options (a ``repr``); its end without them (the process that
+    started this one has ended) ends it.
     """
     import ast
 
