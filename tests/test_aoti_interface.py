@@ -1,4 +1,4 @@
-"""AOTInductor's runtime interface compiled once (torchadp._aoti_interface).
+"""Packages' builds: AOTInductor's runtime interface compiled once, each build's own SIMD.
 
 The split build itself runs in ``tests/test_aot.py``'s package test (the
 package it builds matches eager and torch's own loader there).
@@ -54,3 +54,20 @@ def test_the_interfaces_lock_is_held_by_one_process_and_taken_from_an_ended_one(
     assert interface._claim(lock)
     lock.write_text("")  # being written by its holder: held
     assert interface._alive(lock)
+
+
+def test_each_build_picks_its_simd_by_its_own_options():
+    import torch
+    from torch._inductor import config, cpu_vec_isa
+
+    from torchadp._inductor import fresh_vec_isa
+
+    fresh_vec_isa()
+    with config.patch({"cpp.vec_isa_ok": False}):
+        assert cpu_vec_isa.valid_vec_isa_list() == []  # a scalar build: none, kept by inductor
+    with config.patch({"cpp.vec_isa_ok": True}):
+        fresh_vec_isa()
+        found = cpu_vec_isa.valid_vec_isa_list()
+    if torch.backends.cpu.get_cpu_capability() != "DEFAULT":  # a CPU with SIMD
+        assert found
+    fresh_vec_isa()

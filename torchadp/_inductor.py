@@ -25,6 +25,24 @@ import math
 OPTION = "aot_inductor.allow_stack_allocation"
 
 
+def fresh_vec_isa() -> None:
+    """Let the next build pick its SIMD by its own ``cpp.vec_isa_ok``.
+
+    Inductor keeps the SIMD instruction sets it found for the whole process
+    (``cpu_vec_isa.valid_vec_isa_list`` is cached), and finds none while
+    ``cpp.vec_isa_ok`` is False: after one scalar build every later build of
+    the process was scalar too (the policy improvement's SIMD package built
+    after a scalar one ran 2.63 ms a call, as the scalar one, against 1.47 ms).
+    """
+    try:
+        from torch._inductor import cpu_vec_isa
+    except ImportError:
+        return
+    clear = getattr(cpu_vec_isa.valid_vec_isa_list, "cache_clear", None)
+    if clear is not None:
+        clear()
+
+
 @functools.cache
 def stack_allocation_options() -> dict:
     """Inductor options for a chunk with stack-allocated temporaries, or ``{}`` if unsupported."""

@@ -271,9 +271,10 @@ def compile_program(program, options: dict, path: Path) -> None:
     """
     from torch._inductor import aoti_compile_and_package
 
-    from ._inductor import stack_allocation_options
+    from ._inductor import fresh_vec_isa, stack_allocation_options
 
     def write(configs):
+        fresh_vec_isa()
         path.parent.mkdir(parents=True, exist_ok=True)
         # written beside, then renamed: a process that stops mid-build leaves no half package
         with tempfile.TemporaryDirectory(dir=path.parent) as scratch, \
