@@ -15,6 +15,7 @@ import torch
 
 from experiments import na2014 as experiment
 from torchadp import aot
+from torchadp.step import CompiledChunk
 
 CHUNK = 400
 ROOT = Path(__file__).resolve().parents[1]
@@ -167,9 +168,13 @@ def test_a_packaged_chunk_matches_eager_and_loads_in_a_fresh_process_without_dyn
         raise RuntimeError("no build here")
 
     monkeypatch.setattr(aot, "build", fails)
+    # compiled in the process instead: here the graph is run as it is (torch.compile's
+    # trace of it is the compiled tests' and would cost a second cold compile)
+    traced = []
+    monkeypatch.setattr(CompiledChunk, "_jit", lambda self, graph: traced.append(graph) or graph)
     with pytest.warns(RuntimeWarning, match="could not package"):
-        other.run()  # compiled in the process instead
-    assert other._chunk.packaged is None
+        other.run()
+    assert other._chunk.packaged is None and len(traced) == 1
 
 
 def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cache,

@@ -60,7 +60,8 @@ def test_baseline_laws_compiled_match_eager(law):
     settings = {**cmp.DEFAULTS, "batch": 1}
     runs = {}
     for compile in (False, True):
-        loop, _ = cmp.build("linear", law, settings, 0.6, compile=compile, chunk_steps=250)
+        # two whole chunks: one graph
+        loop, _ = cmp.build("linear", law, settings, 0.6, compile=compile, chunk_steps=300)
         runs[compile] = loop.run()
     for name in ("x", "u", "C_hat", "W_hat"):
         torch.testing.assert_close(getattr(runs[True], name), getattr(runs[False], name),

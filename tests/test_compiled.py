@@ -1,8 +1,9 @@
 """The compiled loop against the eager one: trajectories, faults, resume.
 
-Each distinct shape compiles once (about 15 s on a cold cache, a few seconds
+Each distinct graph compiles once (about 15 s on a cold cache, a few seconds
 from inductor's disk cache), so these tests share one setting: the paper's
-experiment, B = 1, chunks of 400 samples (3000 samples end in a part-filled chunk).
+experiment, B = 1, chunks of 400 samples. A run that ends in a part-filled chunk
+needs a second, masked graph: only the tests of that chunk run one.
 """
 
 import pytest
@@ -19,20 +20,21 @@ def _settings(**changes):  # the critic law (38): its graph holds the most
             **changes}
 
 
-def _pair(settings, **options):
+def _pair(settings, chunk=CHUNK, **options):
     """The same loop run eagerly and compiled."""
     eager = experiment.build(settings, compile=False, **options).run()
-    compiled = experiment.build(settings, compile=True, chunk_steps=CHUNK, **options).run()
+    compiled = experiment.build(settings, compile=True, chunk_steps=chunk, **options).run()
     return eager, compiled
 
 
 @pytest.mark.parametrize("scenario,noise,gate", [("noise-free", 0.0, None), ("noise", 0.1, 0.05)])
 def test_compiled_matches_eager_on_both_scenarios(scenario, noise, gate):
-    # 3 s: the identifier's transient, 3 s of noise (held 1 ms); without noise the critic
-    # learns from t = 0 (the paper's way), with noise behind the default gate. (Noise and
-    # learning from t = 0 together amplify rounding: there the two differ by 2e-7 at 3 s.)
-    eager, compiled = _pair(_settings(scenario=scenario, noise=noise, T=3.0, critic_gate=gate))
-    assert compiled.steps == eager.steps == 3000
+    # 2.8 s (7 whole chunks): the identifier's transient, 2.8 s of noise (held 1 ms); without
+    # noise the critic learns from t = 0 (the paper's way), with noise behind the default gate.
+    # (Noise and learning from t = 0 together amplify rounding: there the two differ by 2e-7
+    # at 3 s.)
+    eager, compiled = _pair(_settings(scenario=scenario, noise=noise, T=2.8, critic_gate=gate))
+    assert compiled.steps == eager.steps == 2800
     for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
         torch.testing.assert_close(getattr(compiled, name), getattr(eager, name),
                                    rtol=0, atol=1e-10, msg=name)
@@ -69,15 +71,15 @@ class _StopAtLog(ta.Logger):
             raise KeyboardInterrupt
 
 
-def _interrupted_and_resumed(settings, at, path):
+def _interrupted_and_resumed(settings, at, path, chunk=CHUNK):
     """``(checkpoint, resumed trajectory)`` of a compiled run stopped where it logs step ``at``."""
     first = experiment.build(settings, logger=_StopAtLog(at), checkpoint_path=path,
-                             compile=True, chunk_steps=CHUNK)
+                             compile=True, chunk_steps=chunk)
     with pytest.raises(KeyboardInterrupt):
         first.run()
     state = torch.load(path, weights_only=True)
     second = experiment.build(state["metadata"]["settings"], checkpoint_path=path,
-                              compile=True, chunk_steps=CHUNK)
+                              compile=True, chunk_steps=chunk)
     second.load_state_dict(state)
     return state, second.run()
 
@@ -94,11 +96,12 @@ def test_compiled_run_interrupted_and_resumed_equals_the_whole_run_bit_for_bit(t
 def test_compiled_policy_improvement_matches_eager_and_resumes_bit_for_bit(tmp_path,
                                                                          monkeypatch):
     # the main command's critic: no critic law, W_hat improved between chunks at 3 and 4 s
-    settings = _settings(critic="improvement", T=4.0)
+    # (chunks of 500: whole chunks between the improvements, one graph)
+    settings, chunk = _settings(critic="improvement", T=4.0), 500
     prepared = []  # a compiled loop prepares the improvement's package once, before its chunks
     monkeypatch.setattr(ta.improvement.ModelPolicyImprovement, "prepare",
                         lambda self, controller, reference: prepared.append(self))
-    eager, whole = _pair(settings)
+    eager, whole = _pair(settings, chunk)
     assert len(prepared) == 1
     # nothing to compare C_hat with at 1 s, C_hat still moving at 2 s
     assert [h["t"] for h in whole.extra["improvements"]] == [3.0, 4.0]
@@ -106,7 +109,7 @@ def test_compiled_policy_improvement_matches_eager_and_resumes_bit_for_bit(tmp_p
     for name in ("x", "u", "C_hat", "W_hat"):
         torch.testing.assert_close(getattr(whole, name), getattr(eager, name), rtol=0,
                                    atol=1e-10, msg=name)
-    state, resumed = _interrupted_and_resumed(settings, 3100, tmp_path / "ck.pt")
+    state, resumed = _interrupted_and_resumed(settings, 3100, tmp_path / "ck.pt", chunk)
     assert len(prepared) == 2  # the interrupted run's start; not the resumed one's
     assert state["step"] == 3000 and len(state["improvement"]["history"]) == 1
     for name in ("x", "u", "C_hat", "W_hat"):
@@ -157,7 +160,7 @@ def test_compiled_run_logs_what_the_eager_run_logs():
 
 
 def test_compiled_probing_matches_eager():
-    settings = _settings(T=0.9)
+    settings = _settings(T=0.8)
     probe = ta.SumOfSinusoids(0.5, (1, 1), seed=3)
     eager = experiment.build(settings, probing=probe, compile=False).run()
     compiled = experiment.build(settings, probing=probe, compile=True, chunk_steps=CHUNK).run()
