@@ -137,28 +137,28 @@ def _state_tensors(loop):
 
 
 def test_interrupted_and_resumed_run_equals_the_uninterrupted_one_bit_for_bit(tmp_path):
-    """13 s noise run of the experiment, interrupted mid-step at 11.5 s, resumed from disk.
+    """7 s noise run of the experiment (noise for 1 s), interrupted mid-step at 5.5 s, resumed.
 
-    Its policy improvements come at 11 and 12 s: one before the interruption, one after.
+    Its policy improvements are taken at 5 and 7 s: one before the interruption, one after.
     """
     # eager: the plant is called, and interrupted, step by step
-    settings = dict(experiment.DEFAULTS, scenario="noise", noise=0.1, checkpoint_every=1.0,
-                    compile="off", T=13.0)
+    settings = dict(experiment.DEFAULTS, scenario="noise", noise=0.1, noise_until=1.0,
+                    checkpoint_every=1.0, compile="off", T=7.0)
     whole = experiment.build(settings)
     taken = [h["t"] for h in whole.run().extra["improvements"] if h["taken"][0]]
 
     path = tmp_path / "checkpoint.pt"
     first = experiment.build(settings, checkpoint_path=path)
-    first.plant = FaultyPlant(step_call(11_500) + 2, raises=KeyboardInterrupt)  # mid-step
+    first.plant = FaultyPlant(step_call(5_500) + 2, raises=KeyboardInterrupt)  # mid-step
     with pytest.raises(KeyboardInterrupt):
         first.run()
     state = torch.load(path, weights_only=True)
-    assert state["step"] == 11_499
+    assert state["step"] == 5_499
     second = experiment.build(state["metadata"]["settings"], checkpoint_path=path)
     second.load_state_dict(state)
     second.run()
 
-    assert taken == [11.0, 12.0]
+    assert taken == [5.0, 7.0]
     a, b = _state_tensors(whole), _state_tensors(second)
     assert a.keys() == b.keys() and len(a) > 20
     for key in a:
