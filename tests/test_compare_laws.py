@@ -63,6 +63,7 @@ def test_baseline_laws_compiled_match_eager(law):
         # two whole chunks: one graph
         loop, _ = cmp.build("linear", law, settings, 0.6, compile=compile, chunk_steps=300)
         runs[compile] = loop.run()
+    assert loop._part_chunk is None  # the compiled loop built no masked graph
     for name in ("x", "u", "C_hat", "W_hat"):
         torch.testing.assert_close(getattr(runs[True], name), getattr(runs[False], name),
                                    rtol=0, atol=1e-10, msg=name)
