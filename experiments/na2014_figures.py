@@ -32,6 +32,9 @@ from ._cli import exit_process, imports_frozen
 
 #: matplotlib's figure size and resolution for every figure
 SIZE, DPI = (7, 4), 110
+#: the PNG writer's options: zlib's fastest level (PIL's default, 6, took 32 ms a figure
+#: here against 18 ms, for files 12% smaller; the pixels are the same)
+PNG = {"compress_level": 1}
 
 
 def _axes(out: Path, name: str):
@@ -47,7 +50,7 @@ def _axes(out: Path, name: str):
 def _save(fig, ax, path: Path, title: str, **legend) -> Path:
     ax.set(title=title, xlabel="t [s]")
     ax.legend(**legend)
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=DPI, pil_kwargs=PNG)
     return path
 
 
@@ -131,7 +134,7 @@ def draw_cost(cost: dict, data: dict, out: Path) -> list[Path]:
     ax.set(title="Fig. 7: cost of the critic's policy while it learns\n(run 0; gaps: not "
                  "admissible)", xlabel="t [s]", ylabel="J")
     ax.legend()
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=DPI, pil_kwargs=PNG)
     return [path]
 
 

@@ -197,8 +197,9 @@ def test_whole_chunks_are_chosen_where_they_fit_the_run():
     from torchadp.loop import _chunk_steps
 
     loop = experiment.build(_settings(T=20.0, batch=256), compile=True)
-    # records every 10th sample (the ones booked): 1000 samples of 256 runs fit
-    assert (loop._chunk_steps, loop._chunk.stride) == (1000, 10)
+    # records every 10th sample (the ones booked): 4880 samples of 256 runs fit; the largest
+    # length below that which divides the run (20,000 samples) is 4000
+    assert (loop._chunk_steps, loop._chunk.stride) == (4000, 10)
     ident, critic = loop.controller.identifier, loop.controller.critic
     # 2048 runs: at most 610 by memory; 20000 = 40 x 500
     assert _chunk_steps(None, 2048, ident, critic, 10, 0, 20000, 10) == 500

@@ -388,3 +388,15 @@ def test_the_callback_sees_the_run_so_far_every_period_and_can_stop_it():
     with pytest.raises(ValueError, match="callback must be callable"):
         ta.OnlineLoop(na2014.dynamics, *paper_setup(), [0.0, 0.0], 1.0, 1e-3,
                       na2014.reference, callback=3)
+
+
+def test_booked_samples_index_as_slices_where_evenly_spaced():
+    from torchadp.recorder import index_of
+
+    x = torch.arange(40.0).reshape(20, 2)
+    for values in ([3], [0, 5, 10, 15], [2, 3, 4], [1, 2, 7], [4, 2]):
+        index = index_of(values, x.device)
+        evenly = len(values) == 1 or values == list(range(values[0], values[-1] + 1,
+                                                           values[1] - values[0]))
+        assert isinstance(index, slice) == evenly, values
+        assert torch.equal(x[index], x[torch.tensor(values)]), values

@@ -110,37 +110,50 @@ def _sources_hash() -> str:
 class _Recorder(TorchFunctionMode):
     """Writes every torch call into ``digest``: the function, its arguments, constants by value."""
 
-    def __init__(self, digest, known):
+    def __init__(self, digest, inputs):
         super().__init__()
-        self.digest, self.known = digest, known
+        self.digest = digest
+        # the token of each tensor seen, by id: the inputs and the calls' results named once, in
+        # the order they came (a tensor used again is a look-up: most arguments are such)
+        self.tokens = {}
         self.alive = []  # keeps recorded tensors from being freed, so no id is reused
+        for value in inputs:
+            self._mark(value)
+
+    def _name(self, value):
+        self.tokens[id(value)] = (f"T{len(self.tokens)}{tuple(value.shape)}{value.dtype}"
+                                  f"{value.device.type}")
+        self.alive.append(value)
+
+    def _constant(self, value):
+        """A tensor neither an input nor a result of an earlier call: its token holds its values."""
+        index = len(self.tokens)
+        try:
+            data = value.detach().cpu().contiguous().reshape(-1)
+            body = hashlib.sha256(data.view(torch.uint8).numpy().tobytes()).hexdigest()
+            token = f"C{index}{tuple(value.shape)}{value.dtype}:{body}"
+        except RuntimeError:  # a transform's wrapper (inside vmap): made of inputs
+            token = f"V{index}{tuple(value.shape)}{value.dtype}"
+        self.tokens[id(value)] = token
+        self.alive.append(value)
+        return token
 
     def _token(self, value):
         if isinstance(value, torch.Tensor):
-            index = self.known.get(id(value))
-            if index is None:  # not an input or a result of an earlier call: a constant
-                index = self.known[id(value)] = len(self.known)
-                self.alive.append(value)
-                try:
-                    data = value.detach().cpu().contiguous().reshape(-1)
-                    body = hashlib.sha256(data.view(torch.uint8).numpy().tobytes()).hexdigest()
-                except RuntimeError:  # a transform's wrapper (inside vmap): made of inputs
-                    return f"V{index}{tuple(value.shape)}{value.dtype}"
-                return f"C{index}{tuple(value.shape)}{value.dtype}:{body}"
-            return f"T{index}{tuple(value.shape)}{value.dtype}{value.device.type}"
+            token = self.tokens.get(id(value))
+            return self._constant(value) if token is None else token
         if isinstance(value, (list, tuple)):
-            return "(" + ",".join(self._token(v) for v in value) + ")"
+            return "(" + ",".join([self._token(v) for v in value]) + ")"
         if isinstance(value, dict):
-            return "{" + ",".join(f"{k!r}:{self._token(v)}" for k, v in value.items()) + "}"
+            return "{" + ",".join([f"{k!r}:{self._token(v)}" for k, v in value.items()]) + "}"
         if callable(value):
             return getattr(value, "__qualname__", type(value).__qualname__)
         return repr(value)
 
     def _mark(self, value):
         if isinstance(value, torch.Tensor):
-            if id(value) not in self.known:
-                self.known[id(value)] = len(self.known)
-                self.alive.append(value)
+            if id(value) not in self.tokens:
+                self._name(value)
         elif isinstance(value, (list, tuple)):
             for v in value:
                 self._mark(v)
@@ -165,7 +178,7 @@ def fingerprint(body, args: tuple, options: dict) -> str:
                   sorted(options.items()), [(tuple(a.shape), a.dtype, a.device.type)
                                              for a in flat]):
         digest.update(repr(value).encode())
-    recorder = _Recorder(digest, {id(a): i for i, a in enumerate(flat)})
+    recorder = _Recorder(digest, flat)
     with torch.no_grad(), recorder:
         body(*args)
     return digest.hexdigest()[:32]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import collections
 import math
 
+from .recorder import index_of
+
 #: the critic's HJB residual is also drawn as its mean over this many seconds
 WINDOW_S = 1.0
 #: a policy improvement's relative gain below this (float64's resolution) is drawn at it
@@ -200,8 +202,8 @@ class RunLog:
             return
         # the due rows of the logged runs, each tensor moved to Python once (a transfer and a
         # conversion per value had cost a third of the paper's loop, profiled)
-        rows, runs = [r for r, _ in due], self.runs
-        x, xd = x[rows], xd[[i for _, i in due]]
+        rows, runs = index_of([r for r, _ in due], x.device), self.runs
+        x, xd = x[rows], xd[index_of([i for _, i in due], x.device)]
         tensors = {"x": x, "xd": xd, "e": x - xd, "u": u[rows], "C_hat": C_hat[rows],
                    "W_hat": W_hat[rows], "ex1": lam["P1"][rows], "ex2": lam["P2"][rows]}
         signals = {name: t[:, runs].tolist() for name, t in tensors.items()}

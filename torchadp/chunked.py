@@ -9,6 +9,11 @@ from .step import CompiledChunk
 
 #: a chunk's records are kept under this many numbers
 _CHUNK_RECORD_NUMBERS = 4_000_000
+#: samples per chunk at most: between two chunks the loop's bookkeeping (packing the state,
+#: booking and logging the records, the guard) costs 1 to 2 ms, as much as a chunk of 1000
+#: samples of one run computes (the paper's run, 20,000 samples: 0.086 s in chunks of 1000,
+#: 0.062 s in chunks of 5000); longer, a fault's eager replay from the chunk's start grows
+CHUNK_MAX_STEPS = 5000
 
 
 def chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps, N,
@@ -20,7 +25,7 @@ def chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps, N
         return chunk_steps
     n, m, p, l = ident.n, ident.m, ident.p, critic.l
     per_record = B * (n + m + p * n + l + p * p + l * l + 2)  # every record_stride-th sample
-    steps = max(1, min(1000, _CHUNK_RECORD_NUMBERS * record_stride // per_record))
+    steps = max(1, min(CHUNK_MAX_STEPS, _CHUNK_RECORD_NUMBERS * record_stride // per_record))
     steps = max(record_every, steps // record_every * record_every)
     if checkpoint_steps:  # whole chunks between checkpoints: the faster, unmasked graph
         fits = [k for k in range(steps, 0, -1)

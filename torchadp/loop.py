@@ -141,7 +141,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         ``'auto'``: compiled for runs of at least :data:`COMPILE_MIN_STEPS`
         steps and sizes up to :data:`COMPILE_MAX_FEATURES`, else eager.
     chunk_steps : int, optional
-        Samples per compiled chunk; default: up to 1000, fewer for large
+        Samples per compiled chunk; default: up to 5000
+        (:data:`torchadp.chunked.CHUNK_MAX_STEPS`), fewer for large
         batches, so a chunk's records stay under about 32 MB, and where it can
         (not below half that) a length that divides the checkpoint period or
         the run, so that no chunk ends early (that takes a second graph).

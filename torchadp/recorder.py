@@ -42,6 +42,15 @@ class Trajectory:
         return Trajectory(**cut, steps=self.steps, wall_s=self.wall_s, extra=dict(self.extra))
 
 
+def index_of(values: list, device):
+    """``values`` (ascending) as an index: a slice where they are evenly spaced (a chunk's
+    samples: views and copies, cheaper than gathers and scatters), else a tensor."""
+    step = values[1] - values[0] if len(values) > 1 else 1
+    if values and step > 0 and all(b - a == step for a, b in zip(values, values[1:])):
+        return slice(values[0], values[-1] + 1, step)
+    return torch.tensor(values, device=device)
+
+
 class Recorder:
     """Keeps every ``every``-th sample of a run in a :class:`Trajectory` allocated for all of it.
 
@@ -82,9 +91,9 @@ class Recorder:
         ``{'P1': ..., 'P2': ...}`` of ``lambda_min`` there, ``(R, B)`` each.
         """
         rec = self.trajectory
-        ks = [steps[r] // self.every for r in rows]
-        idx = torch.tensor(rows, device=x.device)
-        ref_idx = torch.tensor([steps[r] for r in rows], device=x.device)
+        ks = index_of([steps[r] // self.every for r in rows], x.device)
+        idx = index_of(rows, x.device)
+        ref_idx = index_of([steps[r] for r in rows], x.device)
         rec.x[ks], rec.xd[ks], rec.u[ks] = x[idx], xd[ref_idx], u[idx]
         rec.C_hat[ks], rec.W_hat[ks] = C_hat[idx], W_hat[idx]
         rec.excitation_identifier[ks] = lam["P1"][idx]
