@@ -45,6 +45,11 @@ def test_the_key_sees_constants_literals_and_shapes_but_not_input_values():
     def other(x, xs):  # the same, with another literal
         return (x @ A.T.to(x.dtype)).mul(0.25) + xs[0]
     assert aot.fingerprint(other, (x, xs), {}) != key
+
+    def swapped(x, xs):  # the same calls, on the inputs the other way round
+        return (xs[0] @ A.T.to(x.dtype)).mul(0.5) + x
+    assert aot.fingerprint(swapped, (x, xs), {}) != key
+    assert aot.fingerprint(body, (x, (x,)), {}) != key  # one tensor as both inputs
     assert aot.fingerprint(body, (x, xs), {}) == key
 
 

@@ -113,17 +113,12 @@ class _Recorder(TorchFunctionMode):
     def __init__(self, digest, inputs):
         super().__init__()
         self.digest = digest
-        # the token of each tensor seen, by id: the inputs and the calls' results named once, in
-        # the order they came (a tensor used again is a look-up: most arguments are such)
+        # each tensor seen, by id: the inputs and the calls' results numbered in the order they
+        # came, their tokens written at their first use and kept (most arguments are such)
         self.tokens = {}
         self.alive = []  # keeps recorded tensors from being freed, so no id is reused
         for value in inputs:
             self._mark(value)
-
-    def _name(self, value):
-        self.tokens[id(value)] = (f"T{len(self.tokens)}{tuple(value.shape)}{value.dtype}"
-                                  f"{value.device.type}")
-        self.alive.append(value)
 
     def _constant(self, value):
         """A tensor neither an input nor a result of an earlier call: its token holds its values."""
@@ -141,7 +136,12 @@ class _Recorder(TorchFunctionMode):
     def _token(self, value):
         if isinstance(value, torch.Tensor):
             token = self.tokens.get(id(value))
-            return self._constant(value) if token is None else token
+            if token is None:
+                return self._constant(value)
+            if type(token) is int:
+                token = self.tokens[id(value)] = (f"T{token}{tuple(value.shape)}{value.dtype}"
+                                                  f"{value.device.type}")
+            return token
         if isinstance(value, (list, tuple)):
             return "(" + ",".join([self._token(v) for v in value]) + ")"
         if isinstance(value, dict):
@@ -153,7 +153,8 @@ class _Recorder(TorchFunctionMode):
     def _mark(self, value):
         if isinstance(value, torch.Tensor):
             if id(value) not in self.tokens:
-                self._name(value)
+                self.tokens[id(value)] = len(self.tokens)
+                self.alive.append(value)
         elif isinstance(value, (list, tuple)):
             for v in value:
                 self._mark(v)
