@@ -73,7 +73,7 @@ def main(argv=None):
         first = time_run(batch, args.T, True)[0]
         second, _, steady, threads = time_run(batch, args.T, True)
         cols = [f"{batch:>5}", f"{eager:8.2f}" if eager else f"{'-':>8}", f"{first:19.2f}",
-                f"{second:9.2f}", f"{steady:17.3f}", f"{steady / steps * 1e6:7.1f}",
+                f"{second:9.3f}", f"{steady:17.3f}", f"{steady / steps * 1e6:7.1f}",
                 f"{eager / steady:14.1f}" if eager else f"{'-':>14}",
                 f"{ref_wall / steady:14.1f}" if ref_wall and batch == 1 else f"{'-':>14}",
                 f"{threads:>7}"]

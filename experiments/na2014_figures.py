@@ -32,8 +32,8 @@ from ._cli import exit_process, imports_frozen
 
 #: matplotlib's figure size and resolution for every figure
 SIZE, DPI = (7, 4), 110
-#: the PNG writer's options: zlib's fastest level (PIL's default, 6, took 32 ms a figure
-#: here against 18 ms, for files 12% smaller; the pixels are the same)
+#: the PNG writer's options: zlib's fastest level (at PIL's default, 6, the seven figures'
+#: encoding took 109 ms here against 77 ms, for files 14 to 25% smaller; the same pixels)
 PNG = {"compress_level": 1}
 
 
