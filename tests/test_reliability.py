@@ -1,5 +1,6 @@
 """Faults, loss of excitation, checkpoint and exact resume."""
 
+import copy
 import os
 import signal
 import subprocess
@@ -154,6 +155,8 @@ def test_interrupted_and_resumed_run_equals_the_uninterrupted_one_bit_for_bit(tm
         first.run()
     state = torch.load(path, weights_only=True)
     assert state["step"] == 5_499
+    # the records taken, every 10th sample from 0: not the room kept for the rest of the run
+    assert state["trajectory"]["x"].shape == (550, 1, 2)
     second = experiment.build(state["metadata"]["settings"], checkpoint_path=path)
     second.load_state_dict(state)
     second.run()
@@ -316,3 +319,23 @@ def test_a_resumed_tensorboard_file_sorts_after_the_interrupted_one(tmp_path):
     first, resumed = sorted((f.name.split(".") for f in tmp_path.glob("events.out.tfevents.*")),
                             key=lambda fields: int(fields[-1]))
     assert int(resumed[3]) > int(first[3])
+
+
+def test_a_checkpoints_records_are_those_taken_and_its_shape_is_checked():
+    settings = dict(experiment.DEFAULTS, scenario="noise-free", noise=0.0, compile="off", T=0.1)
+    states = []
+    loop = experiment.build(settings, callback_every=0.05,  # a copy: as a checkpoint holds it
+                            callback=lambda lp: states.append(copy.deepcopy(lp.state_dict())))
+    loop.run()
+    state = states[0]  # at 0.05 s of 0.1
+    assert state["step"] == 50 and state["trajectory"]["x"].shape == (6, 1, 2)  # 0, 10, .., 50
+    full = dict(state, trajectory={k: v.clone() for k, v in loop.recorder.state_dict().items()})
+    for saved in (state, full):  # the records taken; all the run's, as checkpoints held before
+        again = experiment.build(settings)
+        again.load_state_dict(saved)
+        again.run()
+        assert torch.equal(again.rec.x, loop.rec.x) and torch.equal(again.rec.W_hat, loop.rec.W_hat)
+    other = experiment.build(dict(settings, batch=2))
+    with pytest.raises(ValueError, match=r"checkpoint holds a run of shape \(6, 1, 2\) but this "
+                                         r"loop records \(11, 2, 2\)"):
+        other.load_state_dict(state)

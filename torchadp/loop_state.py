@@ -51,7 +51,7 @@ class CheckpointState:
             "metadata": self.metadata, "step": self.step, "x": self.x, "wall_s": self._wall(),
             **self.sampled.state_dict(),
             "noise": noise.state_dict() if hasattr(noise, "state_dict") else None,
-            "trajectory": self.recorder.state_dict(),
+            "trajectory": self.recorder.state_dict(max(self.step, 0) // self.record_every + 1),
             "masked": dict(self.masked), "alive": self.alive,
             **self.monitor.state_dict(), "error_scale": self.error_scale,
             "improvement": None if self.improvement is None else self.improvement.state_dict(),

@@ -102,13 +102,18 @@ class Recorder:
             e = x[idx] - xd[ref_idx]
             self.error_scale = torch.maximum(self.error_scale, e.norm(dim=-1).amax(0))
 
-    def state_dict(self) -> dict:
-        return {k: v for k, v in vars(self.trajectory).items() if isinstance(v, torch.Tensor)}
+    def state_dict(self, samples: int | None = None) -> dict:
+        """The recorded signals; with ``samples``, their first ``samples`` records only (copies:
+        a checkpoint holds what was recorded, not the room kept for the rest of the run)."""
+        return {k: v if samples is None else v[:samples].clone()
+                for k, v in vars(self.trajectory).items() if isinstance(v, torch.Tensor)}
 
     def load_state_dict(self, tensors: dict) -> None:
-        if tensors["x"].shape != self.trajectory.x.shape:
-            raise ValueError(f"checkpoint holds a run of shape {tuple(tensors['x'].shape)} but "
-                             f"this loop records {tuple(self.trajectory.x.shape)}: build the "
+        """Put back :meth:`state_dict`'s records (all of the run's, or its first ones)."""
+        x, room = tensors["x"], self.trajectory.x
+        if x.shape[1:] != room.shape[1:] or x.shape[0] > room.shape[0]:
+            raise ValueError(f"checkpoint holds a run of shape {tuple(x.shape)} but "
+                             f"this loop records {tuple(room.shape)}: build the "
                              f"loop with the checkpoint's settings")
         for key, value in tensors.items():
-            getattr(self.trajectory, key).copy_(value)
+            getattr(self.trajectory, key)[:len(value)].copy_(value)
