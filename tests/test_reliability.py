@@ -335,7 +335,8 @@ def test_a_checkpoints_records_are_those_taken_and_its_shape_is_checked():
         again.load_state_dict(saved)
         again.run()
         assert torch.equal(again.rec.x, loop.rec.x) and torch.equal(again.rec.W_hat, loop.rec.W_hat)
-    other = experiment.build(dict(settings, batch=2))
-    with pytest.raises(ValueError, match=r"checkpoint holds a run of shape \(6, 1, 2\) but this "
-                                         r"loop records \(11, 2, 2\)"):
-        other.load_state_dict(state)
+    for changes, room in (({"batch": 2}, "11, 2, 2"), ({"T": 0.2}, "21, 1, 2")):
+        other = experiment.build(dict(settings, **changes))
+        with pytest.raises(ValueError, match=rf"checkpoint holds a run of shape \(11, 1, 2\) but "
+                                             rf"this loop records \({room}\)"):
+            other.load_state_dict(state)

@@ -104,16 +104,18 @@ class Recorder:
 
     def state_dict(self, samples: int | None = None) -> dict:
         """The recorded signals; with ``samples``, their first ``samples`` records only (copies:
-        a checkpoint holds what was recorded, not the room kept for the rest of the run)."""
-        return {k: v if samples is None else v[:samples].clone()
+        a checkpoint holds what was recorded, not the room kept for the rest of the run), and
+        the sample times ``t`` whole (they say how long the run is)."""
+        return {k: v if samples is None or k == "t" else v[:samples].clone()
                 for k, v in vars(self.trajectory).items() if isinstance(v, torch.Tensor)}
 
     def load_state_dict(self, tensors: dict) -> None:
         """Put back :meth:`state_dict`'s records (all of the run's, or its first ones)."""
         x, room = tensors["x"], self.trajectory.x
-        if x.shape[1:] != room.shape[1:] or x.shape[0] > room.shape[0]:
-            raise ValueError(f"checkpoint holds a run of shape {tuple(x.shape)} but "
-                             f"this loop records {tuple(room.shape)}: build the "
-                             f"loop with the checkpoint's settings")
+        run = (len(tensors["t"]), *x.shape[1:])
+        if run != tuple(room.shape) or len(x) > len(room):
+            raise ValueError(f"checkpoint holds a run of shape {run} but this loop records "
+                             f"{tuple(room.shape)}: build the loop with the checkpoint's "
+                             f"settings")
         for key, value in tensors.items():
             getattr(self.trajectory, key)[:len(value)].copy_(value)
