@@ -64,7 +64,7 @@ class FaultHandling:
                 path = self.save_checkpoint()
         self.logger.flush()
         where = f"; the last good state (step {self.step}) is in {path}" if path else ""
-        recorded = self.rec.trimmed(self.step // self.record_every + 1 if self.step >= 0 else 0)
+        recorded = self.rec.trimmed(self._records_taken)
         recorded.steps, recorded.wall_s = self.step, self._wall()
         recorded.extra["masked"] = dict(self.masked)
         raise Divergence(f"run stopped: {text}{where}", i, i * self.dt, run, signal, path,

@@ -290,7 +290,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
 
     def recorded(self) -> Trajectory:
         """A copy of the :class:`Trajectory` recorded so far (its samples up to :attr:`time`)."""
-        part = self.rec.trimmed(max(self.step, 0) // self.record_every + 1)
+        part = self.rec.trimmed(self._records_taken)
         part.steps, part.wall_s = max(self.step, 0), self._wall()
         return part
 

@@ -19,6 +19,11 @@ class CheckpointState:
     :meth:`state_dict` and :meth:`load_state_dict` over every role.
     """
 
+    @property
+    def _records_taken(self) -> int:
+        """How many samples the recorder holds: every ``record_every``-th of those taken."""
+        return self.step // self.record_every + 1 if self.step >= 0 else 0
+
     def _live(self) -> dict:
         """References to every tensor that changes from step to step: the plant's and the controller's."""
         return {"x": self.sim.x, **self.sampled.live()}
@@ -51,7 +56,7 @@ class CheckpointState:
             "metadata": self.metadata, "step": self.step, "x": self.x, "wall_s": self._wall(),
             **self.sampled.state_dict(),
             "noise": noise.state_dict() if hasattr(noise, "state_dict") else None,
-            "trajectory": self.recorder.state_dict(max(self.step, 0) // self.record_every + 1),
+            "trajectory": self.recorder.state_dict(self._records_taken),
             "masked": dict(self.masked), "alive": self.alive,
             **self.monitor.state_dict(), "error_scale": self.error_scale,
             "improvement": None if self.improvement is None else self.improvement.state_dict(),

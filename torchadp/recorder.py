@@ -106,8 +106,9 @@ class Recorder:
         """The recorded signals; with ``samples``, their first ``samples`` records only (copies:
         a checkpoint holds what was recorded, not the room kept for the rest of the run), and
         the sample times ``t`` whole (they say how long the run is)."""
-        return {k: v if samples is None or k == "t" else v[:samples].clone()
-                for k, v in vars(self.trajectory).items() if isinstance(v, torch.Tensor)}
+        kept = self.trajectory if samples is None else self.trajectory.trimmed(samples)
+        return {k: self.trajectory.t if k == "t" else v
+                for k, v in vars(kept).items() if isinstance(v, torch.Tensor)}
 
     def load_state_dict(self, tensors: dict) -> None:
         """Put back :meth:`state_dict`'s records (all of the run's, or its first ones)."""
