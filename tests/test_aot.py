@@ -83,6 +83,41 @@ def test_a_loop_bodys_small_constants_are_written_into_it_and_large_ones_stay_in
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("lead", [False, True], ids=["as-shaped", "lead_joins"])
+def test_a_graph_with_lead_joins_builds_its_joins_rows_first_to_the_same_values(lead):
+    from torch._higher_order_ops.scan import scan
+
+    aten = torch.ops.aten
+
+    def features(x):  # a basis's way: (R, n) -> (R, F), its Jacobian (R, F, n)
+        c = torch.cos(2 * x[:, 0])
+        jacobian = torch.stack([torch.stack([torch.zeros_like(c), torch.ones_like(c)], -1),
+                                torch.cat([x[:, :1] * c[:, None], c[:, None]], 1)], -2)
+        return torch.stack([x[:, 1], x[:, 1] * c], dim=-1), jacobian
+
+    def graph(x, xs):
+        def body(c, v):
+            f, J = features(c.T)
+            return c + 0.1 * (f.T + J.sum(-1).T) * v, c.new_zeros(0)
+
+        return scan(body, x, xs)[0]
+
+    if lead:
+        graph.lead_joins = True
+    x, xs = torch.rand(2, 37, dtype=torch.float64), torch.rand(5, 1, 37, dtype=torch.float64)
+    program = aot.export(graph, (x, xs))
+    scan_node = next(n for n in program.graph_module.graph.nodes if aot._is_scan(n))
+    body = getattr(program.graph_module, scan_node.args[0].target)
+    joins = [n for n in body.graph.nodes if n.target in (aten.stack.default, aten.cat.default)]
+    assert len(joins) == 4
+    # rows first: each join along dim 0, of its parts with their rows (dim 0) moved last
+    assert all((n.args[1] == 0) == lead for n in joins)
+    if lead:
+        assert all(n.meta["val"].shape[-1] == 37 and n.meta["val"].is_contiguous()
+                   for n in joins)
+    torch.testing.assert_close(program.module()(x, xs), graph(x, xs), rtol=0, atol=0)
+
+
 def test_the_cache_directory_is_set_cleared_and_checked(tmp_path, monkeypatch):
     aot.set_cache_dir(tmp_path)
     assert aot.cache_dir() == tmp_path

@@ -74,10 +74,14 @@ def _sensitivity_inputs(batch=2, count=8, horizon=1.0):
                                                   stage_tables(us)), dt
 
 
+@pytest.mark.parametrize("written_out", [True, False], ids=["written-out", "as-tensors"])
 @pytest.mark.parametrize("graph", [False, True], ids=["loop", "scan"])
-def test_sensitivities_give_the_cost_and_gradient_autograd_gives(graph):
+def test_sensitivities_give_the_cost_and_gradient_autograd_gives(graph, written_out,
+                                                                 monkeypatch):
     from torchadp.improvement import sensitivity
 
+    if not written_out:  # the layout of large sizes
+        monkeypatch.setattr(sensitivity, "WRITTEN_OUT_MAX", 0)
     controller, improvement, runs, scale, tables, dt = _sensitivity_inputs()
     assert sensitivity.applies(controller)
     W = torch.tensor([[0.7, 0.3, 1.4], [1.0, 0.9, 0.8]], requires_grad=True)
@@ -107,13 +111,16 @@ def test_an_evaluation_split_among_threads_gives_what_one_thread_gives(monkeypat
 
     monkeypatch.setattr(ta.aot, "packaged", packaged)
     whole = sensitivity.cost_and_gradient(controller, dt, improvement.decay)(W, *tables)
-    for tiles, parts in ((1, 1), (4, 4), (3, 2)):  # 3 does not divide 8 starts: 2 parts
-        split = sensitivity.Packaged(controller, dt, improvement.decay, tiles)
+    # 2 runs of 8 starts: tiles of at most 16, 4, 6 and 1 rollouts are 1, 4 (4 starts of a
+    # run), 4 and 16 parts of them
+    for threads, most, parts in ((2, 16, 1), (2, 4, 4), (3, 6, 4), (1, 1, 16)):
+        monkeypatch.setattr(sensitivity, "TILE_ROLLOUTS", most)
+        split = sensitivity.Packaged(controller, dt, improvement.decay, threads)
         ran.clear()
         assert len(split.split(*tables)) == parts
         for got, expected in zip(split(W, split.split(*tables)), whole):
             assert torch.equal(got, expected)
-        assert len(ran) == parts  # each part in a thread of its own
+        assert len(ran) == min(threads, parts)  # the tiles shared among that many threads
     with pytest.raises(ValueError, match="threads must be 'auto' or a positive integer"):
         ModelPolicyImprovement(threads=0)
 
@@ -130,8 +137,13 @@ def test_sensitivities_need_a_quadratic_critic_a_constant_b_and_a_written_jacobi
     assert not sensitivity.applies(controller)
 
 
-def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cache,
-                                                                   monkeypatch):
+@pytest.mark.parametrize("large", [False, True], ids=["as-tensors-scalar", "written-out-simd"])
+def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cache, monkeypatch,
+                                                                   large):
+    from torchadp.improvement import sensitivity
+
+    if large:  # the build of evaluations of many rollouts
+        monkeypatch.setattr(sensitivity.Packaged, "SIMD_ROLLOUTS", 16)
     controller, _, runs, scale, _, _ = _sensitivity_inputs(batch=2, count=8)
     W = controller.critic.W_hat.detach().clone()
     proposals = []
@@ -151,6 +163,7 @@ def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cach
                                              scale, runs))
         fast = improvement._fast
         assert (fast is not None and None not in fast[1].built.values()) == (cache is not None)
+        assert fast is None or fast[1].written_out == large
     assert not ta.aot._building and not list(package_cache.glob("*.ep"))
     assert len(list(package_cache.glob("*.pt2"))) == 1
     for autograd, packaged in zip(*proposals):

@@ -215,8 +215,57 @@ def export(graph, args: tuple):
             for arg in [a for a in node.args[3] if getattr(a, "name", None) in small]:
                 _inline(program.graph_module, node, list(node.args[3]).index(arg),
                         small[arg.name])
+    if getattr(graph, "lead_joins", False):
+        _lead_joins(program.graph_module)
     program.graph_module.recompile()
     return program
+
+
+def _lead_joins(module) -> None:
+    """Every ``stack``/``cat`` of ``module``'s graphs (and its loops') built with its dim 0 last in memory.
+
+    ``join(parts, d)`` with ``d > 0`` becomes ``join(parts moved so dim 0 is
+    last, d - 1)`` moved back: the same values, in a buffer whose rows are
+    the parts' dim 0. Inductor builds a join into a buffer of its own on CPU,
+    laid out as the join's shape: a basis's features stacked along their last
+    dimension (``(R, F)``) are written a number at a time, ``F`` apart, and
+    read so. A graph whose rollouts lie last (:mod:`torchadp.improvement.sensitivity`)
+    says so by ``graph.lead_joins = True``; its bases' joins then write and
+    read whole rows of rollouts, in SIMD.
+    """
+    aten = torch.ops.aten
+    for owner in module.modules():
+        if not isinstance(owner, torch.fx.GraphModule):
+            continue
+        graph = owner.graph
+        for node in list(graph.nodes):
+            if node.op != "call_function" or node.target not in (aten.stack.default,
+                                                                  aten.cat.default):
+                continue
+            parts = list(node.args[0])
+            vals = [part.meta.get("val") for part in parts]
+            out = node.meta.get("val")
+            if out is None or any(v is None or v.ndim == 0 for v in vals):
+                continue
+            dim = (node.args[1] if len(node.args) > 1 else node.kwargs.get("dim", 0)) % out.ndim
+            if dim == 0 or len({v.shape[0] for v in vals}) != 1:
+                continue
+
+            def add(op, args, like):
+                made = graph.call_function(op, args)
+                with like.fake_mode:
+                    made.meta["val"] = op(*torch.fx.node.map_arg(args, lambda n: n.meta["val"]))
+                return made
+
+            with graph.inserting_before(node):
+                moved = [add(aten.permute.default, (part, [*range(1, v.ndim), 0]), v)
+                         for part, v in zip(parts, vals)]
+                joined = add(node.target, (moved, dim - 1), out)
+                back = add(aten.permute.default, (joined, [out.ndim - 1, *range(out.ndim - 1)]),
+                           out)
+            node.replace_all_uses_with(back)
+            graph.erase_node(node)
+        owner.recompile()
 
 
 #: a loop body's constant tensors of at most this many entries are written into its code

@@ -17,8 +17,6 @@ from .base import PolicyImprovement
 #: rollouts in one evaluation of the improvement's objective at most (runs beyond go in
 #: groups): each holds about 40 kB of autograd graph (1024 runs of 256 starts in one: 11 GB)
 ROLLOUTS = 16384
-#: the fewest rollouts a thread of a packaged evaluation takes (``threads='auto'``)
-TILE_ROLLOUTS = 128
 
 #: the fractional parts of k GOLDEN, k = 0, 1, ..., are the most evenly spread sequence in [0, 1)
 GOLDEN = (math.sqrt(5) - 1) / 2
@@ -347,11 +345,11 @@ class ModelPolicyImprovement(PolicyImprovement):
     decay : float, default 0.1
         See :func:`closed_loop_cost`.
     threads : 'auto' or int, default 'auto'
-        Threads the packaged rollouts of an evaluation run in, each on an
-        equal part of every run's starts (:class:`.sensitivity.Packaged`; the
-        numbers do not depend on it). ``'auto'``: one per core the process
-        may use, at most one per 128 rollouts (the paper's run: 256, so two on
-        two cores; an evaluation took 4.5 ms in one thread, 2.5 ms in two).
+        Threads the packaged rollouts of an evaluation run in: its tiles of
+        at most 128 rollouts, each an equal part of every run's starts, shared
+        among them (:class:`.sensitivity.Packaged`; the numbers do not depend
+        on it). ``'auto'``: one per core the process may use, at most one per
+        tile (the paper's run: 256 rollouts, so two on two cores).
     every, gate, model_change :
         When to improve: see :class:`PolicyImprovement`.
     """
@@ -426,9 +424,10 @@ class ModelPolicyImprovement(PolicyImprovement):
         if self._fast is None or self._fast[0] is not controller:
             steps = max(1, round(self.horizon / self.dt))
             rollouts = min(ROLLOUTS // self.count, controller.critic.batch_size) * self.count
-            tiles = _threads.tiles(self.threads, rollouts, least=TILE_ROLLOUTS)
+            # at most one thread per tile
+            threads = _threads.tiles(self.threads, rollouts, least=sensitivity.TILE_ROLLOUTS)
             self._fast = controller, sensitivity.Packaged(controller, self.horizon / steps,
-                                                          self.decay, tiles)
+                                                          self.decay, threads, rollouts)
         return self._fast[1]
 
     def prepare(self, controller, reference) -> None:

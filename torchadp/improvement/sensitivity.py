@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 
 import torch
 
@@ -55,7 +56,7 @@ def _closed_form(basis) -> bool:
 
 
 def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
-                      per_rollout: bool = False):
+                      per_rollout: bool = False, written_out: bool | None = None):
     """``f(W, C_hat, e0, xd, us) -> (J, stable, dJ/dW)`` of the identified model's rollouts.
 
     The arguments are those of :func:`~torchadp.improvement.rollout.closed_loop_cost`
@@ -68,25 +69,23 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
     steps as a ``scan`` (for export), else a Python loop; the same arithmetic.
     ``per_rollout=True``: each rollout's figures instead (:func:`reduce_starts` makes
     the runs' of them), so that the starts can be split among threads. Inside,
-    the rollouts lie along the trailing dimensions (``x`` as ``(n, B, S)``), so
-    that a built graph's loops run over them innermost.
+    the rollouts lie along the trailing dimensions, so that a built graph's
+    loops run over them innermost: each number of a rollout a ``(B, S)`` tensor
+    where the sizes are small (:data:`WRITTEN_OUT_MAX`; ``written_out`` says
+    which, None: by the sizes), else tensors such as ``x (n, B, S)``; the
+    same numbers to rounding.
     """
     ident, critic = controller.identifier, controller.critic
-    A, Bm, G, Q, R = ident.A, ident.B, critic.G, critic.Q, critic.R
-    T = critic.basis.quadratic_form().to(A)
+    T = critic.basis.quadratic_form().to(ident.A)
     T_sym = T + T.mT                                          # (l, n, n)
-    regressor = ident.regressor
-    # the rollouts lie along the last dimensions, the small ones lead: a graph's loops run
-    # over the rollouts innermost, where SIMD serves; constants as (., ., 1, 1)
-    A_, B_, G_, Q_, R_ = (c[..., None, None] for c in (A, Bm, G, Q, R))
-    T_ = T_sym.permute(1, 2, 0)[..., None, None]              # (n, n, l, 1, 1): [i, j, k]
-
-    def mv(M, v):  # sum_j M[i, j, ...] v[j, ...]
-        return (M * v.unsqueeze(0)).sum(1)
+    l, n = T_sym.shape[:2]
+    constants = (ident.A, ident.B, critic.G, critic.Q, critic.R, T_sym)
+    if written_out is None:
+        written_out = max(ident.regressor.n_features, l, ident.B.shape[1]) <= WRITTEN_OUT_MAX
+    split, rate = (_written_out if written_out else _as_tensors)(*constants, ident.regressor)
 
     def run(W, C_hat, e0, xd, us):
-        Bn, l = W.shape
-        n, m = e0.shape[-1], us.shape[-1]
+        Bn, m = W.shape[0], us.shape[-1]
         S = e0.shape[0] // Bn
         M = torch.einsum("bk,kij->ijb", W, T_sym)[..., None]       # M + M^T: (n, n, B, 1)
         C_T = C_hat.permute(2, 1, 0)[..., None].contiguous()        # C_hat^T: (n, p, B, 1)
@@ -97,39 +96,20 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
         def rows(v):  # (..., B, S) -> (B S, ...)
             return v.movedim((-2, -1), (0, 1)).flatten(0, 1)
 
-        def rate(x, Sx, xr, u_s):  # x (n, B, S), Sx (n, l, B, S)
-            e = x - xr
-            dV = mv(M, e)                                           # (M + M^T) e
-            ue = -mv(G_, dV)
-            # d((M + M^T) e)/dW_k = (T_k + T_k^T) e + (M + M^T) Sx_k
-            dVdW = (T_ * e[None, :, None]).sum(1) + mv(M[:, :, None], Sx)   # (n, l, B, S)
-            duedW = -mv(G_[:, :, None], dVdW)                        # (m, l, B, S)
-            flat = rows(x)
-            f = regressor(flat).unflatten(0, (Bn, S)).permute(2, 0, 1)               # (p, B, S)
-            Jf = regressor.jacobian(flat).unflatten(0, (Bn, S)).permute(2, 3, 0, 1)  # (p, n, B, S)
-            x_dot = mv(A_, x) + mv(C_T, f) + mv(B_, u_s + ue)
-            Jx = A_ + mv(C_T[:, :, None], Jf)                        # d x'/dx = A + C_hat^T df/dx
-            S_dot = mv(Jx[:, :, None], Sx) + mv(B_[:, :, None], duedW)
-            Qe, Rue = mv(Q_, e), mv(R_, ue)
-            running = (Qe * e).sum(0) + (Rue * ue).sum(0)
-            d_running = 2 * ((Qe[:, None] * Sx).sum(0) + (Rue[:, None] * duedW).sum(0))
-            return x_dot, S_dot, running, d_running
-
         def step(carry, tables):
-            # carried with the runs and starts as one dimension: one layout whatever B (a
-            # unit dimension's stride may differ between the loop's input and its output)
-            carry = tuple(v.unflatten(-1, (Bn, S)) for v in carry)
-            (x, Sx), (xr, u_s) = carry[:2], tables
-            k1 = rate(x, Sx, xr[0], u_s[0])
-            k2 = rate(x + (0.5 * dt) * k1[0], Sx + (0.5 * dt) * k1[1], xr[1], u_s[1])
-            k3 = rate(x + (0.5 * dt) * k2[0], Sx + (0.5 * dt) * k2[1], xr[1], u_s[1])
-            k4 = rate(x + dt * k3[0], Sx + dt * k3[1], xr[2], u_s[2])
-            return tuple((v + (dt / 6) * (a + 2 * (b + c) + d)).flatten(-2)
-                         for v, a, b, c, d in zip(carry, k1, k2, k3, k4))
+            # the carry (N, B S): the state, its sensitivities, the cost and its gradient;
+            # the runs and starts one dimension there, so that a loop's input and output
+            # have one layout whatever B (a unit dimension's stride may differ)
+            y, (xr, u_s) = split(carry.unflatten(-1, (Bn, S))), tables
+            k1 = rate(y, xr[0], u_s[0], M, C_T)
+            k2 = rate([v + (0.5 * dt) * k for v, k in zip(y, k1)], xr[1], u_s[1], M, C_T)
+            k3 = rate([v + (0.5 * dt) * k for v, k in zip(y, k2)], xr[1], u_s[1], M, C_T)
+            k4 = rate([v + dt * k for v, k in zip(y, k3)], xr[2], u_s[2], M, C_T)
+            return torch.cat([(v + (dt / 6) * (a + 2 * (b + c) + d)).reshape(-1, Bn * S)
+                              for v, a, b, c, d in zip(y, k1, k2, k3, k4)])
 
         xd, us, e0 = lead(xd, n).contiguous(), lead(us, m).contiguous(), lead(e0, n)
-        carry = tuple(v.flatten(-2) for v in (xd[0, 0] + e0, e0.new_zeros(n, l, Bn, S),
-                                               e0.new_zeros(Bn, S), e0.new_zeros(l, Bn, S)))
+        carry = torch.cat([xd[0, 0] + e0, e0.new_zeros(n * l + 1 + l, Bn, S)]).flatten(-2)
         if graph:
             from torch._higher_order_ops.scan import scan
 
@@ -137,7 +117,8 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
         else:
             for i in range(xd.shape[0]):
                 carry = step(carry, (xd[i], us[i]))
-        x, _, cost, dcost = (v.unflatten(-1, (Bn, S)) for v in carry)
+        y = carry.unflatten(-1, (Bn, S))
+        x, cost, dcost = y[:n], y[n + n * l], y[n + n * l + 1:]
         norm0 = (e0 * e0).sum(0)
         e_end = x - xd[-1, 2]
         rollouts = (rows(cost / norm0), rows(dcost / norm0),
@@ -146,7 +127,111 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
         return rollouts if per_rollout else reduce_starts(*(v.reshape(Bn, S, *v.shape[1:])
                                                       for v in rollouts))
 
+    run.lead_joins = True  # the regressor's joins built rollouts last (torchadp.aot._lead_joins)
     return run
+
+
+#: the rollouts are written out number by number (:func:`_written_out`) where the regressor's
+#: features, the critic's weights and the inputs are at most this many (as the loop's solves,
+#: :data:`torchadp.step.COMPILE_MAX_FEATURES`); above, as tensors of them (:func:`_as_tensors`)
+WRITTEN_OUT_MAX = 16
+
+
+def _features(regressor, x: torch.Tensor):
+    """``f (p, B, S)`` and ``df/dx (p, n, B, S)`` at the rollouts' states ``x (n, B, S)``.
+
+    The regressor takes ``(R, n)``: here the rows of ``x`` transposed, so its
+    reads of a coordinate are whole rows of rollouts; its joins too, in a
+    built graph (:func:`torchadp.aot._lead_joins`).
+    """
+    flat = x.flatten(1).T
+    shape = x.shape[1:]
+    return (regressor(flat).T.unflatten(-1, shape),
+            regressor.jacobian(flat).permute(1, 2, 0).unflatten(-1, shape))
+
+
+def _written_out(A, Bm, G, Q, R, T_sym, regressor):
+    """``(split, rate)`` of the rollouts with each of their numbers a ``(B, S)`` tensor.
+
+    Every operation of a step is then elementwise over the rollouts: a built
+    graph runs it in a few loops over them, in SIMD, where the tensors' small
+    products and sums (:func:`_as_tensors`) are loops of their own (the
+    paper's, a tile of 128 rollouts, one thread: 5.0 against 9.8 us a rollout
+    in SIMD, 14.0 against 22.5 in scalar C++). Its graph is twice the size
+    (1,325 nodes against 576): longer to export and build. The constants are
+    numbers in the code; a 0 drops its term, a 1 its product.
+    """
+    Af, Bf, Gf, Qf, Rf, Tf = (c.tolist() for c in (A, Bm, G, Q, R, T_sym))
+    l, n, m = len(Tf), len(Af), len(Rf)
+
+    def lin(coeffs, values):  # sum_j c_j v_j; a constant 0 drops its term, a 1 its product
+        terms = [v if isinstance(c, float) and c == 1.0 else c * v
+                 for c, v in zip(coeffs, values) if not (isinstance(c, float) and c == 0.0)]
+        return functools.reduce(operator.add, terms) if terms else 0.0
+
+    def split(y):  # (N, B, S) -> N tensors (B, S)
+        return list(y)
+
+    def rate(y, xr, u_s, M, C_T):
+        x = y[:n]
+        Sx = [y[n + i * l:n + (i + 1) * l] for i in range(n)]   # Sx[i][k] = dx_i/dW_k
+        e = [x[i] - xr[i] for i in range(n)]
+        dV = [lin(M[i], e) for i in range(n)]                    # (M + M^T) e
+        ue = [-lin(Gf[a], dV) for a in range(m)]
+        dVdW = [[lin(Tf[k][i], e) + lin(M[i], [Sx[j][k] for j in range(n)])
+                 for k in range(l)] for i in range(n)]
+        duedW = [[-lin(Gf[a], [dVdW[i][k] for i in range(n)]) for k in range(l)]
+                 for a in range(m)]
+        f, Jf = _features(regressor, torch.stack(x))
+        u = [u_s[a] + ue[a] for a in range(m)]
+        x_dot = [lin(Af[i], x) + lin(C_T[i], f) + lin(Bf[i], u) for i in range(n)]
+        Jx = [[Af[i][j] + lin(C_T[i], Jf[:, j]) for j in range(n)] for i in range(n)]
+        S_dot = [lin(Jx[i], [Sx[j][k] for j in range(n)])
+                 + lin(Bf[i], [duedW[a][k] for a in range(m)])
+                 for i in range(n) for k in range(l)]
+        Qe, Rue = [lin(Qf[i], e) for i in range(n)], [lin(Rf[a], ue) for a in range(m)]
+        running = lin(Qe, e) + lin(Rue, ue)
+        d_running = [2 * (lin(Qe, [Sx[i][k] for i in range(n)])
+                          + lin(Rue, [duedW[a][k] for a in range(m)])) for k in range(l)]
+        return [*x_dot, *S_dot, running, *d_running]
+
+    return split, rate
+
+
+def _as_tensors(A, Bm, G, Q, R, T_sym, regressor):
+    """``(split, rate)`` of the rollouts as tensors ``x (n, B, S)``, ``Sx (n, l, B, S)``, ...
+
+    The small dimensions lead, so that a built graph's loops run over the
+    rollouts innermost; its size does not grow with ``n`` and ``l``.
+    """
+    l, n = T_sym.shape[:2]
+    A_, B_, G_, Q_, R_ = (c[..., None, None] for c in (A, Bm, G, Q, R))  # (., ., 1, 1)
+    T_ = T_sym.permute(1, 2, 0)[..., None, None]              # (n, n, l, 1, 1): [i, j, k]
+
+    def mv(M, v):  # sum_j M[i, j, ...] v[j, ...]
+        return (M * v.unsqueeze(0)).sum(1)
+
+    def split(y):  # (N, B, S) -> x, Sx, the cost, its gradient
+        return [y[:n], y[n:n + n * l].unflatten(0, (n, l)), y[n + n * l], y[n + n * l + 1:]]
+
+    def rate(y, xr, u_s, M, C_T):
+        x, Sx = y[:2]
+        e = x - xr
+        dV = mv(M, e)                                               # (M + M^T) e
+        ue = -mv(G_, dV)
+        # d((M + M^T) e)/dW_k = (T_k + T_k^T) e + (M + M^T) Sx_k
+        dVdW = (T_ * e[None, :, None]).sum(1) + mv(M[:, :, None], Sx)   # (n, l, B, S)
+        duedW = -mv(G_[:, :, None], dVdW)                            # (m, l, B, S)
+        f, Jf = _features(regressor, x)
+        x_dot = mv(A_, x) + mv(C_T, f) + mv(B_, u_s + ue)
+        Jx = A_ + mv(C_T[:, :, None], Jf)                            # d x'/dx = A + C_hat^T df/dx
+        S_dot = mv(Jx[:, :, None], Sx) + mv(B_[:, :, None], duedW)
+        Qe, Rue = mv(Q_, e), mv(R_, ue)
+        running = (Qe * e).sum(0) + (Rue * ue).sum(0)
+        d_running = 2 * ((Qe[:, None] * Sx).sum(0) + (Rue[:, None] * duedW).sum(0))
+        return [x_dot, S_dot, running, d_running]
+
+    return split, rate
 
 
 def reduce_starts(J, grad, finite, decayed):
@@ -170,46 +255,72 @@ def stage_tables(table: torch.Tensor) -> torch.Tensor:
     return torch.stack([table[0:-1:2], table[1::2], table[2::2]], 1)[:K]
 
 
+#: a tile, one call of a package, holds at most this many rollouts (or every run's rollouts
+#: of one start, where the runs are more): its numbers stay in the cache and on the stack.
+#: The paper's written out, SIMD, one thread: 5.0 us a rollout at 128, 6.5 at 1024 (its
+#: temporaries on the heap), 11.5 at 8192
+TILE_ROLLOUTS = 128
+
+
 class Packaged:
     """:func:`cost_and_gradient` built into a package per input shape (:mod:`torchadp.aot`).
 
-    ``tiles``: the starts are split into that many equal parts (or the most
-    at most that which divide them), each run by the package in a thread of
-    its own (its C++ releases the GIL): every run's rollouts from each part
-    of its starts, joined before the runs' figures are made of them
-    (:func:`reduce_starts`), so the numbers do not depend on the split.
-    ``None`` is returned by :meth:`__call__` where packages are off or the
-    graph could not be built: the caller takes its autograd path then.
+    The starts are split into equal parts, tiles of at most :data:`TILE_ROLLOUTS`
+    rollouts (every run's rollouts from one part of its starts), run by the
+    package in ``threads`` threads at once (its C++ releases the GIL), each
+    taking every ``threads``-th tile; they are joined before the runs' figures
+    are made of them (:func:`reduce_starts`), so the numbers do not depend on
+    the split. ``rollouts``: those of one evaluation; from
+    :data:`SIMD_ROLLOUTS` on, the rollouts are written out where the sizes
+    allow (:data:`WRITTEN_OUT_MAX`) and built with SIMD. ``None`` is returned
+    by :meth:`__call__` where packages are off or the graph could not be
+    built: the caller takes its autograd path then.
     """
 
-    def __init__(self, controller, dt: float, decay: float, tiles: int = 1):
-        self.eager = cost_and_gradient(controller, dt, decay, per_rollout=True)
-        self.graph = cost_and_gradient(controller, dt, decay, graph=True, per_rollout=True)
-        self.tiles, self.built, self._paths = tiles, {}, {}  # paths: those prepare() found
-
-    #: a tile of at least this many rollouts is built with SIMD C++ (its loops run over the
-    #: rollouts): 11 against 17 us a rollout on the paper's plant, for 5 to 8 s more to build
-    #: (the paper's run, 128 rollouts a tile, keeps the scalar build: a first run's time)
+    #: an evaluation of at least this many rollouts (8 runs of 256 starts) is built fast
+    #: and slow to build: the paper's, SIMD, one thread, 128 a tile, 5.0 us a rollout
+    #: written out, against 22.5 us as tensors in scalar C++ (9.8 in SIMD), for 36 s to
+    #: export and build against 20 (27). Below, the first run's time decides (the paper's
+    #: run: 256 rollouts an evaluation, 14 evaluations)
     SIMD_ROLLOUTS = 2048
 
+    def __init__(self, controller, dt: float, decay: float, threads: int = 1,
+                 rollouts: int = 0):
+        large = rollouts >= self.SIMD_ROLLOUTS
+        sizes = (controller.identifier.regressor.n_features, controller.critic.basis.n_features,
+                 controller.identifier.B.shape[1])
+        self.written_out = large and max(sizes) <= WRITTEN_OUT_MAX
+        # the key's sample (one step, recorded call by call): as tensors, the same inputs
+        # and constants as written out, read in a tenth of the torch calls
+        self.sample = cost_and_gradient(controller, dt, decay, per_rollout=True,
+                                        written_out=False)
+        self.graph = cost_and_gradient(controller, dt, decay, graph=True, per_rollout=True,
+                                       written_out=self.written_out)
+        self.options = {"cpp.vec_isa_ok": large}
+        self.threads, self.built, self._paths = threads, {}, {}  # paths: those prepare() found
+
     def split(self, C_hat, e0, xd, us) -> list:
-        """The ``W``-free tables (:func:`cost_and_gradient`'s) of each tile: every run, a part of its starts."""
+        """``(runs, tables)`` of each tile: a block of runs (a slice) and the ``W``-free tables
+        (:func:`cost_and_gradient`'s) of a block of their starts, blocks of starts within a
+        block of runs. As many starts as fit (they lie innermost in a tile), then runs.
+        """
         Bn = C_hat.shape[0]
         S = e0.shape[0] // Bn
-        count = next(t for t in range(min(self.tiles, S), 0, -1) if S % t == 0)
-        size = S // count
+        starts = next(d for d in range(min(S, TILE_ROLLOUTS), 0, -1) if S % d == 0)
+        runs = next(d for d in range(max(1, TILE_ROLLOUTS // starts), 0, -1) if Bn % d == 0)
 
-        def part(table, k):  # (..., B S, d): the starts k size .. (k + 1) size of every run
+        def part(table, r, k):  # (..., B S, d): runs r .., starts k .. of the blocks
             lead, d = table.shape[:-2], table.shape[-1]
-            rows = table.reshape(*lead, Bn, S, d)[..., k * size:(k + 1) * size, :]
-            return rows.reshape(*lead, Bn * size, d).contiguous()  # a package reads it so
+            rows = table.reshape(*lead, Bn, S, d)[..., r:r + runs, k:k + starts, :]
+            return rows.reshape(*lead, runs * starts, d).contiguous()  # a package reads it so
 
-        return [(C_hat, *(part(table, k) for table in (e0, xd, us))) for k in range(count)]
+        return [(slice(r, r + runs), (C_hat[r:r + runs], *(part(t, r, k) for t in (e0, xd, us))))
+                for r in range(0, Bn, runs) for k in range(0, S, starts)]
 
     def _package_args(self, args):
         first = (*args[:3], args[3][:1], args[4][:1])  # one step: what the key records
-        options = {"cpp.vec_isa_ok": args[2].shape[0] >= self.SIMD_ROLLOUTS}
-        return self.graph, self.eager, args, first, options
+        return (self.graph, self.sample, args, first, self.options,
+                {"written_out": self.written_out})
 
     @staticmethod
     def _key(args) -> tuple:
@@ -217,20 +328,34 @@ class Packaged:
 
     def prepare(self, W, *tables) -> None:
         """Start building the package for the tiles of these shapes (:func:`torchadp.aot.prepare`)."""
-        args = (W, *self.split(*tables)[0])
+        runs, first = self.split(*tables)[0]
+        args = (W[runs], *first)
         self._paths[self._key(args)] = aot.prepare(*self._package_args(args))
 
     def __call__(self, W, tiles: list):
-        """``(J, stable, dJ/dW)`` of the runs' weights ``W`` on the tables :meth:`split` made."""
-        key = self._key((W, *tiles[0]))
+        """``(J, stable, dJ/dW)`` of the runs' weights ``W`` on the tiles :meth:`split` made."""
+        runs, first = tiles[0]
+        key = self._key((W[runs], *first))
+        threads = min(self.threads, len(tiles))
         if key not in self.built:
-            built = aot.packaged(*self._package_args((W, *tiles[0])), runners=len(tiles),
+            built = aot.packaged(*self._package_args((W[runs], *first)), runners=threads,
                                  path=self._paths.get(key))
             self.built[key] = None if built is None else built[0]
         run = self.built[key]
         if run is None:
             return None
-        parts = _threads.in_parallel([functools.partial(run, W, *tile) for tile in tiles])
-        Bn = W.shape[0]
-        return reduce_starts(*(torch.cat([part[i].reshape(Bn, -1, *part[i].shape[1:])
-                                          for part in parts], 1) for i in range(4)))
+
+        def share(first):  # the tiles first, first + threads, ... one after another
+            return [run(W[runs], *tables) for runs, tables in tiles[first::threads]]
+
+        shares = _threads.in_parallel([functools.partial(share, k) for k in range(threads)])
+        parts = [shares[k % threads][k // threads] for k in range(len(tiles))]
+        size = runs.stop - runs.start
+        blocks = len(tiles) // (W.shape[0] // size)  # blocks of starts in a block of runs
+
+        def joined(i):  # figure i of the rollouts, (B, S, ...)
+            pieces = [part[i].reshape(size, -1, *part[i].shape[1:]) for part in parts]
+            return torch.cat([torch.cat(pieces[b:b + blocks], 1)
+                              for b in range(0, len(pieces), blocks)])
+
+        return reduce_starts(*(joined(i) for i in range(4)))
