@@ -1,17 +1,20 @@
-"""The policy improvement's packaged rollouts built scalar and with SIMD, side by side.
+"""The policy improvement's packaged rollouts, as tensors and written out, scalar and SIMD.
 
     python -m benchmarks.rollout_simd
     python -m benchmarks.rollout_simd --rollouts 128 2048 8192
 
-For each count of rollouts (one tile: what one thread of an evaluation runs),
-the paper's objective with its gradient (``torchadp.improvement.sensitivity``,
-the experiment's defaults, starts of its first improvement repeated over runs
-of 128 starts) is built into two packages in a fresh cache directory, one with
-scalar C++ and one with SIMD, and each is timed over repeated calls (best of
-five). Prints each build's seconds, a call's milliseconds and the nanoseconds a
-rollout, and how far each package's figures are from the eager graph's.
-``Packaged.SIMD_ROLLOUTS`` decides which build a tile gets. A figure, not a
-test: the numbers depend on the machine and its load.
+For each count of rollouts (one tile: one call of a package), the paper's
+objective with its gradient (``torchadp.improvement.sensitivity``, the
+experiment's defaults, starts of its first improvement repeated over runs of
+128 starts) is built into four packages in a fresh cache directory: its rollouts
+as tensors and written out number by number, each in scalar C++ and with SIMD;
+each is timed over repeated calls (best of five). Prints each build's seconds, a
+call's milliseconds and the nanoseconds a rollout, and how far each package's
+figures are from the eager graph's of its layout. ``Packaged.SIMD_ROLLOUTS``
+decides which build an evaluation gets, ``TILE_ROLLOUTS`` the tiles' size. A
+figure, not a test: the numbers depend on the machine and its load (and a
+process's later builds may pick another SIMD width: build one in a process of
+its own to compare two).
 """
 
 from __future__ import annotations
@@ -54,34 +57,35 @@ def main(argv=None) -> int:
     improvement = loop.improvement
     steps = max(1, round(improvement.horizon / improvement.dt))
     dt = improvement.horizon / steps
-    eager = sensitivity.cost_and_gradient(loop.controller, dt, improvement.decay,
-                                          per_rollout=True)
-    graph = sensitivity.cost_and_gradient(loop.controller, dt, improvement.decay, graph=True,
-                                          per_rollout=True)
-    print("rollouts  build    build s  call ms  ns a rollout  |package - eager|")
-    for count in args.rollouts:
+    print("rollouts  layout       build    build s  call ms  ns a rollout  |package - eager|")
+    for count, written_out, simd in ((c, w, s) for c in args.rollouts for w in (False, True)
+                                     for s in (False, True)):
         if count % STARTS:
             p.error(f"--rollouts must be multiples of {STARTS}, got {count}")
+        eager, graph = (sensitivity.cost_and_gradient(loop.controller, dt, improvement.decay,
+                                                      graph=g, per_rollout=True,
+                                                      written_out=written_out)
+                        for g in (False, True))
         inputs = _tables(loop, count // STARTS)
         exact = eager(*inputs)
-        for simd in (False, True):
-            with tempfile.TemporaryDirectory() as cache:
-                aot.set_cache_dir(cache)
+        with tempfile.TemporaryDirectory() as cache:
+            aot.set_cache_dir(cache)
+            started = time.perf_counter()
+            run, _ = aot.packaged(graph, eager, inputs, (*inputs[:3], inputs[3][:1],
+                                                         inputs[4][:1]),
+                                  {"cpp.vec_isa_ok": simd})
+            build = time.perf_counter() - started
+            error = max(float((a.double() - b.double()).abs().max())
+                        for a, b in zip(run(*inputs), exact))
+            repeat, best = max(3, 2000 // (count // STARTS)), float("inf")
+            for _ in range(5):
                 started = time.perf_counter()
-                run, _ = aot.packaged(graph, eager, inputs, (*inputs[:3], inputs[3][:1],
-                                                             inputs[4][:1]),
-                                      {"cpp.vec_isa_ok": simd})
-                build = time.perf_counter() - started
-                error = max(float((a.double() - b.double()).abs().max())
-                            for a, b in zip(run(*inputs), exact))
-                repeat, best = max(3, 2000 // (count // STARTS)), float("inf")
-                for _ in range(5):
-                    started = time.perf_counter()
-                    for _ in range(repeat):
-                        run(*inputs)
-                    best = min(best, (time.perf_counter() - started) / repeat)
-            print(f"{count:8d}  {'SIMD' if simd else 'scalar':6s} {build:8.1f} {best * 1e3:8.3f} "
-                  f"{best / count * 1e9:13.0f}  {error:.1e}")
+                for _ in range(repeat):
+                    run(*inputs)
+                best = min(best, (time.perf_counter() - started) / repeat)
+        print(f"{count:8d}  {'written out' if written_out else 'tensors':11s}  "
+              f"{'SIMD' if simd else 'scalar':6s} {build:8.1f} {best * 1e3:8.3f} "
+              f"{best / count * 1e9:13.0f}  {error:.1e}")
     aot.set_cache_dir(None)
     return 0
 
