@@ -222,7 +222,7 @@ def export(graph, args: tuple):
 
 
 def _lead_joins(module) -> None:
-    """Every ``stack``/``cat`` of ``module``'s graphs (and its loops') built with its dim 0 last in memory.
+    """Each ``stack``/``cat`` of ``module``'s graphs (its loops' too) built with dim 0 last in memory.
 
     ``join(parts, d)`` with ``d > 0`` becomes ``join(parts moved so dim 0 is
     last, d - 1)`` moved back: the same values, in a buffer whose rows are

@@ -70,10 +70,10 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
     ``per_rollout=True``: each rollout's figures instead (:func:`reduce_starts` makes
     the runs' of them), so that the starts can be split among threads. Inside,
     the rollouts lie along the trailing dimensions, so that a built graph's
-    loops run over them innermost: each number of a rollout a ``(B, S)`` tensor
-    where the sizes are small (:data:`WRITTEN_OUT_MAX`; ``written_out`` says
-    which, None: by the sizes), else tensors such as ``x (n, B, S)``; the
-    same numbers to rounding.
+    loops run over them innermost: each number of a rollout an ``(R,)`` tensor
+    (``R = B S``) where the sizes are small (:data:`WRITTEN_OUT_MAX`;
+    ``written_out`` says which, None: by the sizes), else tensors such as
+    ``x (n, R)``; the same numbers to rounding.
     """
     ident, critic = controller.identifier, controller.critic
     T = critic.basis.quadratic_form().to(ident.A)
@@ -85,31 +85,27 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
     split, rate = (_written_out if written_out else _as_tensors)(*constants, ident.regressor)
 
     def run(W, C_hat, e0, xd, us):
-        Bn, m = W.shape[0], us.shape[-1]
-        S = e0.shape[0] // Bn
-        M = torch.einsum("bk,kij->ijb", W, T_sym)[..., None]       # M + M^T: (n, n, B, 1)
-        C_T = C_hat.permute(2, 1, 0)[..., None].contiguous()        # C_hat^T: (n, p, B, 1)
+        Bn, R = W.shape[0], e0.shape[0]  # R rollouts, run by run
+        # each run's M + M^T and C_hat^T repeated for its rollouts: every tensor of a step
+        # has the rollouts as its one last dimension. M as a sum, not a product of
+        # matrices: a package that calls a matrix product (its C shim) keeps all its
+        # temporaries on the heap (a tile of 2 runs: 31 against 5 us a rollout)
+        M = (T_sym[..., None] * W.T[:, None, None]).sum(0)                    # (n, n, B)
+        M = M.repeat_interleave(R // Bn, -1)                                   # (n, n, R)
+        C_T = C_hat.permute(2, 1, 0).repeat_interleave(R // Bn, -1)            # (n, p, R)
 
-        def lead(v, d):  # (..., B S, d) -> (..., d, B, S)
-            return v.unflatten(-2, (Bn, S)).movedim(-1, -3)
-
-        def rows(v):  # (..., B, S) -> (B S, ...)
-            return v.movedim((-2, -1), (0, 1)).flatten(0, 1)
-
-        def step(carry, tables):
-            # the carry (N, B S): the state, its sensitivities, the cost and its gradient;
-            # the runs and starts one dimension there, so that a loop's input and output
-            # have one layout whatever B (a unit dimension's stride may differ)
-            y, (xr, u_s) = split(carry.unflatten(-1, (Bn, S))), tables
+        def step(carry, tables):  # the carry (N, R): the state, its sensitivities, the cost
+            y, (xr, u_s) = split(carry), tables                        # and its gradient
             k1 = rate(y, xr[0], u_s[0], M, C_T)
             k2 = rate([v + (0.5 * dt) * k for v, k in zip(y, k1)], xr[1], u_s[1], M, C_T)
             k3 = rate([v + (0.5 * dt) * k for v, k in zip(y, k2)], xr[1], u_s[1], M, C_T)
             k4 = rate([v + dt * k for v, k in zip(y, k3)], xr[2], u_s[2], M, C_T)
-            return torch.cat([(v + (dt / 6) * (a + 2 * (b + c) + d)).reshape(-1, Bn * S)
+            return torch.cat([(v + (dt / 6) * (a + 2 * (b + c) + d)).reshape(-1, R)
                               for v, a, b, c, d in zip(y, k1, k2, k3, k4)])
 
-        xd, us, e0 = lead(xd, n).contiguous(), lead(us, m).contiguous(), lead(e0, n)
-        carry = torch.cat([xd[0, 0] + e0, e0.new_zeros(n * l + 1 + l, Bn, S)]).flatten(-2)
+        # (..., R, d) -> (..., d, R)
+        xd, us, e0 = xd.mT.contiguous(), us.mT.contiguous(), e0.mT
+        carry = torch.cat([xd[0, 0] + e0, e0.new_zeros(n * l + 1 + l, R)])
         if graph:
             from torch._higher_order_ops.scan import scan
 
@@ -117,14 +113,13 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
         else:
             for i in range(xd.shape[0]):
                 carry = step(carry, (xd[i], us[i]))
-        y = carry.unflatten(-1, (Bn, S))
-        x, cost, dcost = y[:n], y[n + n * l], y[n + n * l + 1:]
+        x, cost, dcost = carry[:n], carry[n + n * l], carry[n + n * l + 1:]
         norm0 = (e0 * e0).sum(0)
         e_end = x - xd[-1, 2]
-        rollouts = (rows(cost / norm0), rows(dcost / norm0),
-                    rows(torch.isfinite(x).all(0) & torch.isfinite(cost)),
-                    rows((e_end * e_end).sum(0) <= decay ** 2 * norm0))
-        return rollouts if per_rollout else reduce_starts(*(v.reshape(Bn, S, *v.shape[1:])
+        rollouts = (cost / norm0, (dcost / norm0).T,
+                    torch.isfinite(x).all(0) & torch.isfinite(cost),
+                    (e_end * e_end).sum(0) <= decay ** 2 * norm0)
+        return rollouts if per_rollout else reduce_starts(*(v.reshape(Bn, R // Bn, *v.shape[1:])
                                                       for v in rollouts))
 
     run.lead_joins = True  # the regressor's joins built rollouts last (torchadp.aot._lead_joins)
@@ -138,20 +133,17 @@ WRITTEN_OUT_MAX = 16
 
 
 def _features(regressor, x: torch.Tensor):
-    """``f (p, B, S)`` and ``df/dx (p, n, B, S)`` at the rollouts' states ``x (n, B, S)``.
+    """``f (p, R)`` and ``df/dx (p, n, R)`` at the rollouts' states ``x (n, R)``.
 
-    The regressor takes ``(R, n)``: here the rows of ``x`` transposed, so its
-    reads of a coordinate are whole rows of rollouts; its joins too, in a
-    built graph (:func:`torchadp.aot._lead_joins`).
+    The regressor takes ``(R, n)``: here ``x`` transposed, so its reads of a
+    coordinate are whole rows of rollouts; its joins too, in a built graph
+    (:func:`torchadp.aot._lead_joins`).
     """
-    flat = x.flatten(1).T
-    shape = x.shape[1:]
-    return (regressor(flat).T.unflatten(-1, shape),
-            regressor.jacobian(flat).permute(1, 2, 0).unflatten(-1, shape))
+    return regressor(x.T).T, regressor.jacobian(x.T).permute(1, 2, 0)
 
 
 def _written_out(A, Bm, G, Q, R, T_sym, regressor):
-    """``(split, rate)`` of the rollouts with each of their numbers a ``(B, S)`` tensor.
+    """``(split, rate)`` of the rollouts with each of their numbers an ``(R,)`` tensor.
 
     Every operation of a step is then elementwise over the rollouts: a built
     graph runs it in a few loops over them, in SIMD, where the tensors' small
@@ -169,7 +161,7 @@ def _written_out(A, Bm, G, Q, R, T_sym, regressor):
                  for c, v in zip(coeffs, values) if not (isinstance(c, float) and c == 0.0)]
         return functools.reduce(operator.add, terms) if terms else 0.0
 
-    def split(y):  # (N, B, S) -> N tensors (B, S)
+    def split(y):  # (N, R) -> N tensors (R,)
         return list(y)
 
     def rate(y, xr, u_s, M, C_T):
@@ -199,19 +191,19 @@ def _written_out(A, Bm, G, Q, R, T_sym, regressor):
 
 
 def _as_tensors(A, Bm, G, Q, R, T_sym, regressor):
-    """``(split, rate)`` of the rollouts as tensors ``x (n, B, S)``, ``Sx (n, l, B, S)``, ...
+    """``(split, rate)`` of the rollouts as tensors ``x (n, R)``, ``Sx (n, l, R)``, ...
 
     The small dimensions lead, so that a built graph's loops run over the
     rollouts innermost; its size does not grow with ``n`` and ``l``.
     """
     l, n = T_sym.shape[:2]
-    A_, B_, G_, Q_, R_ = (c[..., None, None] for c in (A, Bm, G, Q, R))  # (., ., 1, 1)
-    T_ = T_sym.permute(1, 2, 0)[..., None, None]              # (n, n, l, 1, 1): [i, j, k]
+    A_, B_, G_, Q_, R_ = (c[..., None] for c in (A, Bm, G, Q, R))  # (., ., 1)
+    T_ = T_sym.permute(1, 2, 0)[..., None]                    # (n, n, l, 1): [i, j, k]
 
     def mv(M, v):  # sum_j M[i, j, ...] v[j, ...]
         return (M * v.unsqueeze(0)).sum(1)
 
-    def split(y):  # (N, B, S) -> x, Sx, the cost, its gradient
+    def split(y):  # (N, R) -> x, Sx, the cost, its gradient
         return [y[:n], y[n:n + n * l].unflatten(0, (n, l)), y[n + n * l], y[n + n * l + 1:]]
 
     def rate(y, xr, u_s, M, C_T):
@@ -220,8 +212,8 @@ def _as_tensors(A, Bm, G, Q, R, T_sym, regressor):
         dV = mv(M, e)                                               # (M + M^T) e
         ue = -mv(G_, dV)
         # d((M + M^T) e)/dW_k = (T_k + T_k^T) e + (M + M^T) Sx_k
-        dVdW = (T_ * e[None, :, None]).sum(1) + mv(M[:, :, None], Sx)   # (n, l, B, S)
-        duedW = -mv(G_[:, :, None], dVdW)                            # (m, l, B, S)
+        dVdW = (T_ * e[None, :, None]).sum(1) + mv(M[:, :, None], Sx)   # (n, l, R)
+        duedW = -mv(G_[:, :, None], dVdW)                            # (m, l, R)
         f, Jf = _features(regressor, x)
         x_dot = mv(A_, x) + mv(C_T, f) + mv(B_, u_s + ue)
         Jx = A_ + mv(C_T[:, :, None], Jf)                            # d x'/dx = A + C_hat^T df/dx
