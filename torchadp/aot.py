@@ -238,6 +238,13 @@ def _lead_joins(module) -> None:
         if not isinstance(owner, torch.fx.GraphModule):
             continue
         graph = owner.graph
+
+        def add(op, args, like):  # a node, with the value inductor reads its shape from
+            made = graph.call_function(op, args)
+            with like.fake_mode:
+                made.meta["val"] = op(*torch.fx.node.map_arg(args, lambda n: n.meta["val"]))
+            return made
+
         for node in list(graph.nodes):
             if node.op != "call_function" or node.target not in (aten.stack.default,
                                                                   aten.cat.default):
@@ -250,13 +257,6 @@ def _lead_joins(module) -> None:
             dim = (node.args[1] if len(node.args) > 1 else node.kwargs.get("dim", 0)) % out.ndim
             if dim == 0 or len({v.shape[0] for v in vals}) != 1:
                 continue
-
-            def add(op, args, like):
-                made = graph.call_function(op, args)
-                with like.fake_mode:
-                    made.meta["val"] = op(*torch.fx.node.map_arg(args, lambda n: n.meta["val"]))
-                return made
-
             with graph.inserting_before(node):
                 moved = [add(aten.permute.default, (part, [*range(1, v.ndim), 0]), v)
                          for part, v in zip(parts, vals)]

@@ -346,7 +346,7 @@ class ModelPolicyImprovement(PolicyImprovement):
         See :func:`closed_loop_cost`.
     threads : 'auto' or int, default 'auto'
         Threads the packaged rollouts of an evaluation run in: its tiles of
-        at most 128 rollouts, each an equal part of every run's starts, shared
+        at most 128 rollouts (blocks of runs and of their starts), shared
         among them (:class:`.sensitivity.Packaged`; the numbers do not depend
         on it). ``'auto'``: one per core the process may use, at most one per
         tile (the paper's run: 256 rollouts, so two on two cores).

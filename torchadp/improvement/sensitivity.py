@@ -247,8 +247,8 @@ def stage_tables(table: torch.Tensor) -> torch.Tensor:
     return torch.stack([table[0:-1:2], table[1::2], table[2::2]], 1)[:K]
 
 
-#: a tile, one call of a package, holds at most this many rollouts (or every run's rollouts
-#: of one start, where the runs are more): its numbers stay in the cache and on the stack.
+#: a tile, one call of a package, holds at most this many rollouts (a block of runs and a
+#: block of their starts): its numbers stay in the cache and on the stack.
 #: The paper's written out, SIMD, one thread: 5.0 us a rollout at 128, 6.5 at 1024 (its
 #: temporaries on the heap), 11.5 at 8192
 TILE_ROLLOUTS = 128
@@ -257,8 +257,8 @@ TILE_ROLLOUTS = 128
 class Packaged:
     """:func:`cost_and_gradient` built into a package per input shape (:mod:`torchadp.aot`).
 
-    The starts are split into equal parts, tiles of at most :data:`TILE_ROLLOUTS`
-    rollouts (every run's rollouts from one part of its starts), run by the
+    The rollouts are split into tiles of at most :data:`TILE_ROLLOUTS` (a
+    block of runs and a block of their starts, :meth:`split`), run by the
     package in ``threads`` threads at once (its C++ releases the GIL), each
     taking every ``threads``-th tile; they are joined before the runs' figures
     are made of them (:func:`reduce_starts`), so the numbers do not depend on
@@ -269,11 +269,11 @@ class Packaged:
     built: the caller takes its autograd path then.
     """
 
-    #: an evaluation of at least this many rollouts (8 runs of 256 starts) is built fast
-    #: and slow to build: the paper's, SIMD, one thread, 128 a tile, 5.0 us a rollout
-    #: written out, against 22.5 us as tensors in scalar C++ (9.8 in SIMD), for 36 s to
-    #: export and build against 20 (27). Below, the first run's time decides (the paper's
-    #: run: 256 rollouts an evaluation, 14 evaluations)
+    #: an evaluation of at least this many rollouts (8 runs of 256 starts) is written out
+    #: and built with SIMD, quick to run and slow to build: the paper's, one thread, 128 a
+    #: tile, 5.0 us a rollout against 22.5 us as tensors in scalar C++ (9.8 in SIMD), for
+    #: 36 s to export and build against 20 (27). Below, the first run's time decides (the
+    #: paper's run: 256 rollouts an evaluation, 14 evaluations)
     SIMD_ROLLOUTS = 2048
 
     def __init__(self, controller, dt: float, decay: float, threads: int = 1,
