@@ -118,6 +118,29 @@ def test_a_graph_with_lead_joins_builds_its_joins_rows_first_to_the_same_values(
     torch.testing.assert_close(program.module()(x, xs), graph(x, xs), rtol=0, atol=0)
 
 
+def test_batch_last_lays_buffers_of_that_many_rows_out_rows_fastest_while_open():
+    from torch._inductor import ir
+
+    from torchadp._inductor import batch_last
+
+    def buffer(size):
+        return ir.ComputedBuffer(name="buf0", data=None, layout=ir.FlexibleLayout(
+            torch.device("cpu"), torch.float64, size))
+
+    torchs_own = ir.ComputedBuffer.decide_layout
+    rows, fixed = buffer([8, 3, 2]), buffer([8, 3])
+    fixed.layout = ir.FixedLayout(torch.device("cpu"), torch.float64, [8, 3], [3, 1])
+    with batch_last(8):
+        rows.decide_layout()
+        fixed.decide_layout()
+    # (8, 3, 2) lies as (3, 2, 8): the rows contiguous, the rest row-major above them
+    assert list(rows.layout.stride) == [1, 16, 8] and isinstance(rows.layout, ir.FixedLayout)
+    assert list(fixed.layout.stride) == [3, 1]  # a layout already fixed stays as it is
+    assert ir.ComputedBuffer.decide_layout is torchs_own  # torch's own once closed
+    with batch_last(0):
+        assert ir.ComputedBuffer.decide_layout is torchs_own
+
+
 def test_the_cache_directory_is_set_cleared_and_checked(tmp_path, monkeypatch):
     aot.set_cache_dir(tmp_path)
     assert aot.cache_dir() == tmp_path

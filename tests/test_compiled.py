@@ -253,21 +253,28 @@ def test_the_chunk_records_the_booked_samples_only():
         quiet._chunk(quiet._live(), inputs)
 
 
-def test_tiles_of_the_batch_run_in_threads_as_one_batch():
+def test_tiles_of_the_batch_run_in_threads_as_one_batch(monkeypatch, package_cache):
+    from torchadp import aot, step
     from torchadp.step import CompiledChunk
 
-    # four runs with their own noise: two tiles of two, each in its own thread (900 samples:
-    # two whole chunks and a part-filled one, the masked graph)
-    settings = _settings(scenario="noise", noise=0.1, critic_gate=0.05, T=0.9, batch=4)
+    # four runs with their own noise: two tiles of two, each in its own thread (800 samples,
+    # two chunks), through one package built as for many runs: every buffer with its runs
+    # last in memory, in SIMD over them (torchadp._inductor.batch_last)
+    monkeypatch.setattr(step, "BATCH_LAST_RUNS", 2)
+    built, packaged = [], aot.packaged
+    monkeypatch.setattr(aot, "packaged", lambda *a, **k: built.append(a[4]) or packaged(*a, **k))
+    settings = _settings(scenario="noise", noise=0.1, critic_gate=0.05, T=0.8, batch=4)
     eager = experiment.build(settings, compile=False).run()
     loop = experiment.build(settings, compile=True, chunk_steps=CHUNK, threads=2)
     assert (loop.tiles, loop.threads) == (2, 1)
     compiled = loop.run()
+    assert [options.get(aot.BATCH_LAST) for options in built] == [2]
+    assert loop._chunk.packaged is not None
     assert (eager.x[-1, 0] - eager.x[-1, 1]).abs().max() > 1e-3  # the runs differ
     for name in ("x", "u", "C_hat", "W_hat", "excitation_identifier", "excitation_critic"):
         torch.testing.assert_close(getattr(compiled, name), getattr(eager, name),
                                    rtol=0, atol=1e-10, msg=name)
-    assert compiled.extra["chunk_threads"] == 2 and loop._part_chunk.tiles == 2
+    assert compiled.extra["chunk_threads"] == 2 and loop._chunk.tiles == 2
     with pytest.raises(ValueError, match="tiles"):
         CompiledChunk(loop._chunk_step, torch.device("cpu"), tiles=0)
     with pytest.raises(ValueError, match="divide"):

@@ -1,4 +1,4 @@
-"""A compiled chunk's small temporaries on the C++ stack.
+"""A compiled chunk's small temporaries on the C++ stack, and its runs last in memory.
 
 In a chunk compiled by inductor with its C++ wrapper, every intermediate
 tensor of the loop body is a heap tensor made and freed at each sample. At one
@@ -14,10 +14,14 @@ C++ wrapper that takes the array-ref path when that option is set and copies a
 stack-allocated carry to the heap, and returns the option; every other compile
 keeps torch's own wrapper. Where this torch lacks the pieces it returns ``{}``
 and the chunk compiles as before.
+
+:func:`batch_last` lays a build's temporaries out with the runs contiguous
+(for a chunk of many runs), so that its loops run over the runs innermost.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -41,6 +45,49 @@ def fresh_vec_isa() -> None:
     clear = getattr(cpu_vec_isa.valid_vec_isa_list, "cache_clear", None)
     if clear is not None:
         clear()
+
+
+@contextlib.contextmanager
+def batch_last(runs: int):
+    """While open, inductor lays out a buffer of ``runs`` rows with its rows contiguous.
+
+    Inductor gives each temporary it is free to lay out (``FlexibleLayout``)
+    the strides of its reads, else row-major ones: a chunk's ``(B, p, q)``
+    temporaries (the runs first, as the step writes them) so hold a run's
+    ``p q`` numbers side by side, and each kernel loops over the runs
+    outermost, its inner loops 1 to 5 numbers long, in scalar C++. Laid out
+    with the runs fastest (``(p, q, B)`` in memory), every kernel that reads
+    and writes them loops over the runs innermost, and its C++ runs in SIMD
+    over them (the paper's chunk at 1024 runs: 0.56 of the time, see
+    :data:`torchadp.step.BATCH_LAST_RUNS`). Values are the same; only where
+    they lie changes. ``runs == 0``, or a torch without these pieces: nothing
+    changes.
+    """
+    try:
+        from torch._inductor import ir
+    except ImportError:
+        ir = None
+    buffer = getattr(ir, "ComputedBuffer", None)
+    if not runs or not all(hasattr(buffer, name) for name in (
+            "decide_layout", "freeze_layout_with_fill_order", "get_size")) or not hasattr(
+            ir, "FlexibleLayout"):
+        yield
+        return
+    original = buffer.decide_layout
+
+    def decide_layout(self):
+        if isinstance(self.layout, ir.FlexibleLayout):
+            shape = self.get_size()
+            if len(shape) >= 2 and shape[0] == runs:  # fill order: the runs, then the rest
+                self.freeze_layout_with_fill_order([0, *range(len(shape) - 1, 0, -1)])
+                return
+        original(self)
+
+    buffer.decide_layout = decide_layout
+    try:
+        yield
+    finally:
+        buffer.decide_layout = original
 
 
 @functools.cache

@@ -326,22 +326,35 @@ def _literal(graph, value: torch.Tensor, like, before):
         return add(aten.view.default, (add(aten.stack.default, (numbers,)), list(value.shape)))
 
 
+#: an ``options`` entry of :func:`packaged` that is torchadp's, not inductor's: the number
+#: of runs whose buffers are laid out runs last (:func:`torchadp._inductor.batch_last`)
+BATCH_LAST = "torchadp.batch_last"
+
+
 def compile_program(program, options: dict, path: Path) -> None:
     """Write the AOTInductor package of the exported ``program`` to ``path``.
 
     Inductor's temporaries go on the C++ stack where it can
     (:mod:`torchadp._inductor`); built without that where it fails.
+    ``options[BATCH_LAST]`` (when set): the buffers of that many rows laid out
+    rows last, and inductor's own graph cache not used (it keys the graph and
+    the options, not the layout; the package is this build's cache).
     """
     from torch._inductor import aoti_compile_and_package
 
-    from ._inductor import fresh_vec_isa, stack_allocation_options
+    from ._inductor import batch_last, fresh_vec_isa, stack_allocation_options
+
+    options = dict(options)
+    runs = options.pop(BATCH_LAST, 0)
+    if runs:
+        options["fx_graph_cache"] = False
 
     def write(configs):
         fresh_vec_isa()
         path.parent.mkdir(parents=True, exist_ok=True)
         # written beside, then renamed: a process that stops mid-build leaves no half package
         with tempfile.TemporaryDirectory(dir=path.parent) as scratch, \
-                warnings.catch_warnings(), _aoti_interface.shared(path.parent):
+                warnings.catch_warnings(), _aoti_interface.shared(path.parent), batch_last(runs):
             warnings.filterwarnings("ignore", ".*LeafSpec", FutureWarning)  # torch's own
             built = aoti_compile_and_package(program, package_path=str(Path(scratch) / path.name),
                                              inductor_configs=configs)
@@ -449,12 +462,13 @@ def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=
     """``(run, path)``: ``graph`` built into a package (or found built) and loaded; or None.
 
     The key is :func:`fingerprint` of ``sample(*sample_args)`` (a part of the graph's work: one
-    sample, one step) with the inductor ``options``, what else ``key`` (a dict) names, and the
-    shapes of ``args``, the graph's inputs. On CPU inductor's temporaries go on the stack where
-    it can (:mod:`torchadp._inductor`; built without if that fails). None where packages are off
-    (:func:`cache_dir`) or the graph cannot be exported or built (with a warning): the caller
-    compiles or runs it otherwise. ``path``: what :func:`prepare` returned for the same
-    arguments (the key is not taken again: a fingerprint runs the sample once, eagerly).
+    sample, one step) with the inductor ``options`` (:data:`BATCH_LAST` among them, where given),
+    what else ``key`` (a dict) names, and the shapes of ``args``, the graph's inputs. On CPU
+    inductor's temporaries go on the stack where it can (:mod:`torchadp._inductor`; built
+    without if that fails). None where packages are off (:func:`cache_dir`) or the graph cannot
+    be exported or built (with a warning): the caller compiles or runs it otherwise. ``path``:
+    what :func:`prepare` returned for the same arguments (the key is not taken again: a
+    fingerprint runs the sample once, eagerly).
     """
     if path is None:
         path = _package_path(sample, args, sample_args, options, key)

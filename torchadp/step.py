@@ -253,6 +253,12 @@ AOT_OPTIONS = {"cpp.vec_isa_ok": False}
 #: for a chunk of large laws (``OnlineStep(graph=True, unrolled=False)``) the rows are long
 #: (a critic of 528 weights): SIMD C++ ran its 32-state sample 2.9 times as fast as scalar
 LARGE = {"cpp.vec_isa_ok": True}
+#: a packaged chunk of small laws whose tile has at least this many runs is built with
+#: the runs last in every buffer (:func:`torchadp._inductor.batch_last`, the joins' too) and
+#: in SIMD C++ over them. The paper's chunk, one thread, a process's second run of 4 s,
+#: against the runs-first scalar build: 2.0 times the time at 4 runs, 0.96 at 16, 0.91 at 32,
+#: 0.79 at 64, 0.63 at 256; at 1024 runs in two tiles of 512, 0.55
+BATCH_LAST_RUNS = 16
 
 
 class Packing:
@@ -365,7 +371,10 @@ class CompiledChunk:
     or not) and the records each travel as one flat tensor
     (:class:`Packing`), and on CPU the body's small temporaries live on the
     C++ stack (:mod:`torchadp._inductor`): at one run that took a sample of
-    the paper's example from 35 to 3.5 us (1.7 us packaged). Writing records
+    the paper's example from 35 to 3.5 us (1.7 us packaged). A package of at
+    least :data:`BATCH_LAST_RUNS` runs a tile lays every buffer out with the
+    runs last and its C++ loops over them innermost, in SIMD (the paper's chunk
+    at 1024 runs: 0.55 of the time). Writing records
     for only the samples the loop books saves their stores: at 1024 runs a
     record of every sample cost a fifth of the chunk.
 
@@ -467,8 +476,12 @@ class CompiledChunk:
         graph, sample = self._graph(*layouts)
         if self.device.type == "cpu":
             first = tuple(x[0, 0] if self.stride > 1 else x[0] for x in args[1])
-            built = aot.packaged(graph, sample, args, (args[0], first),
-                                 AOT_OPTIONS if self.step.unrolled else {**AOT_OPTIONS, **LARGE},
+            options = AOT_OPTIONS if self.step.unrolled else {**AOT_OPTIONS, **LARGE}
+            runs = args[0].shape[-1]
+            if self.step.unrolled and runs >= BATCH_LAST_RUNS:
+                options = {**options, **LARGE, aot.BATCH_LAST: runs}
+                graph.lead_joins = True
+            built = aot.packaged(graph, sample, args, (args[0], first), options,
                                  key={"stride": self.stride, "masked": self.masked},
                                  runners=self.tiles)
             if built is not None:
