@@ -234,7 +234,8 @@ class OnlineStep:
 #: run and cost 1.8x at 256 runs (values recomputed inside the fused kernels).
 #: Vectorising runs along a tensor's last dimension, here 1 to 5 numbers (a
 #: state's or a matrix's), so SIMD code is mostly masked tails: scalar code
-#: ran 1.2 to 1.5 times faster at 1 to 1024 runs.
+#: ran 1.2 to 1.5 times faster at 1 to 1024 runs (a package of many runs lays the
+#: runs last and takes SIMD over them instead: :data:`BATCH_LAST_RUNS`).
 INDUCTOR_OPTIONS = {"cpp_wrapper": True, "cpp.vec_isa_ok": False,
                     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan":
                                                           "torchadp-5"}}
