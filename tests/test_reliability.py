@@ -108,6 +108,29 @@ def test_loss_of_excitation_is_reported():
         quiet.run()
 
 
+def test_the_excitation_monitor_reports_each_episode_once_at_the_sample_its_window_ends():
+    from torchadp.guard import ExcitationMonitor
+
+    # dt 0.1 s, window 0.3 s; run 0 low from step 1 on, run 1 low over steps 3-6 and 8-9,
+    # run 2 never: run 0 is due at step 4 (0.4 - 0.1 >= 0.3), run 1 at step 6, in the
+    # second call, its episode carried over the calls (and over a checkpoint between them)
+    low = torch.tensor([[0, 1, 1, 1, 1, 1, 1, 1, 1, 1], [0, 0, 0, 1, 1, 1, 1, 0, 1, 1],
+                        [0] * 10], dtype=torch.bool).T
+    lam = torch.where(low, 0.5, 2.0)
+    watch = ta.ExcitationWatch(threshold=1.0, window=0.3, relative=False)
+    monitor = ExcitationMonitor(watch, 3, lam)
+    first = monitor.update(list(range(5)), 0.1, {"P1": (lam[:5], lam[:5]), "P2": None})
+    resumed = ExcitationMonitor(watch, 3, lam)
+    resumed.load_state_dict(monitor.state_dict())
+    assert resumed.state_dict()["low_since"]["P1"] == [0.1, 0.30000000000000004, None]
+    later = resumed.update(list(range(5, 10)), 0.1, {"P1": (lam[5:], lam[5:]), "P2": None})
+    assert [(name, step, runs) for name, step, runs, _ in first + later] == [
+        ("P1", 4, [0]), ("P1", 6, [1])]
+    assert resumed.state_dict()["low_since"]["P1"] == [0.1, 0.8, None]
+    assert resumed.state_dict()["reported"]["P1"] == [True, False, False]
+    assert "at t = 0.600 s, runs [1]" in later[0][3]
+
+
 class warnings_as_errors:
     def __enter__(self):
         import warnings

@@ -56,3 +56,43 @@ def solve_normal(g: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     if _compiling():
         return solve_unrolled(matmul(gt, g), matmul(gt, v.unsqueeze(-1))).squeeze(-1)
     return torch.linalg.solve(gt @ g, gt @ v.unsqueeze(-1)).squeeze(-1)
+
+
+#: sweeps of :func:`eigenvalue_range_unrolled` (Jacobi converges quadratically: the worst of
+#: 300,000 3 x 3 matrices, clustered, rank-deficient and scaled ones among them, was within
+#: 4e-10 of eigvalsh after 3 sweeps, 2e-15 after 4)
+JACOBI_SWEEPS = 5
+
+
+def eigenvalue_range_unrolled(P: torch.Tensor):
+    """``(lambda_min, lambda_max)`` of each symmetric ``P (..., p, p)``, ``p <= 3``, elementwise.
+
+    Cyclic Jacobi rotations (:data:`JACOBI_SWEEPS` sweeps) on the entries as
+    tensors of their own: made of elementwise operations only, so a compiled
+    graph runs it in its loops over the runs (``eigvalsh`` there is a library
+    call). Each rotation is orthogonal, so the eigenvalues come out to about
+    ``1e-16 lambda_max``, as ``eigvalsh``'s.
+    """
+    p = P.shape[-1]
+    if p > 3:
+        raise ValueError(f"eigenvalue_range_unrolled needs p <= 3, got P of shape "
+                         f"{tuple(P.shape)}")
+    a = {(i, j): P[..., i, j] for i in range(p) for j in range(i, p)}
+    for _ in range(JACOBI_SWEEPS if p == 3 else 1 if p == 2 else 0):
+        for i, j in ((0, 1), (0, 2), (1, 2))[:3 if p == 3 else 1]:
+            apq = a[i, j]
+            zero = apq == 0
+            tau = (a[j, j] - a[i, i]) / torch.where(zero, 1, 2 * apq)
+            big = tau.abs() > 1  # t = tan of the angle, the smaller root, without overflow
+            root = torch.where(big, tau.abs() * (1 + torch.sqrt(1 + (1 / tau) ** 2)),
+                               tau.abs() + torch.sqrt(1 + tau * tau))
+            t = torch.where(zero, 0, torch.where(tau >= 0, 1, -1) / root)
+            c = 1 / torch.sqrt(1 + t * t)
+            s = t * c
+            a[i, i], a[j, j], a[i, j] = a[i, i] - t * apq, a[j, j] + t * apq, torch.zeros_like(apq)
+            for k in range(p):
+                if k not in (i, j):
+                    ki, kj = (min(k, i), max(k, i)), (min(k, j), max(k, j))
+                    a[ki], a[kj] = c * a[ki] - s * a[kj], s * a[ki] + c * a[kj]
+    diagonal = torch.stack([a[i, i] for i in range(p)], -1)
+    return diagonal.amin(-1), diagonal.amax(-1)

@@ -115,8 +115,10 @@ class ExcitationMonitor:
 
     def __init__(self, watch: ExcitationWatch, batch_size: int, like: torch.Tensor):
         self.watch = watch
-        self.low_since = {"P1": [None] * batch_size, "P2": [None] * batch_size}
-        self.reported = {"P1": [False] * batch_size, "P2": [False] * batch_size}
+        # per run: when its current low episode began (NaN: not low), whether it was reported
+        self.low_since = {k: like.new_full((batch_size,), math.nan, dtype=torch.float64)
+                          for k in ("P1", "P2")}
+        self.reported = {k: like.new_zeros(batch_size, dtype=torch.bool) for k in ("P1", "P2")}
         self.peak = {"P1": like.new_zeros(batch_size), "P2": like.new_zeros(batch_size)}
 
     def update(self, steps, dt: float, ranges: dict, learning=None) -> list:
@@ -125,6 +127,9 @@ class ExcitationMonitor:
         ``ranges[name]``: ``(lambda_min, lambda_max)`` of ``P1`` or ``P2`` at
         the samples ``steps``, each ``(R, B)``, or None without that law;
         ``learning``: the gate's mask ``(R, B)`` (a gated critic learns nothing).
+        A run is reported at the first sample of an episode whose time since the
+        episode's first low sample reaches the window; all samples at once, as
+        tensors (at 1024 runs a chunk books 100 samples of each).
         """
         reports, watch = [], self.watch
         for name, law_range in ranges.items():
@@ -141,20 +146,24 @@ class ExcitationMonitor:
             low = lam < watch.threshold
             if name == "P2" and learning is not None:
                 low = low & learning
-            if not any(v is not None for v in since) and not bool(low.any()):
+            pending = ~since.isnan()
+            if not bool(pending.any()) and not bool(low.any()):
                 continue  # the common case: nothing low, nothing pending
-            for i, row in zip(steps, low.tolist()):
-                t, newly = i * dt, []
-                for b, is_low in enumerate(row):
-                    if not is_low:
-                        since[b], reported[b] = None, False
-                        continue
-                    since[b] = t if since[b] is None else since[b]
-                    if not reported[b] and t - since[b] >= watch.window:
-                        reported[b] = True
-                        newly.append(b)
-                if newly:
-                    reports.append((name, i, newly, self._text(name, i * dt, newly)))
+            t = torch.tensor([i * dt for i in steps], dtype=since.dtype,
+                             device=since.device)[:, None]
+            before = torch.cat([pending[None], low[:-1]])  # low at the sample before
+            # each episode's first time, carried down its samples (an episode goes on from
+            # the last call where it was pending there)
+            first = torch.where(low & ~before, t, -math.inf)
+            first[0] = torch.where(low[0] & before[0], since, first[0])
+            began = torch.cummax(first, 0)[0]
+            due = low & (t - began >= watch.window)  # stays so to the episode's end
+            newly = due & ~torch.cat([reported[None], due[:-1]])
+            self.low_since[name] = torch.where(low[-1], began[-1], math.nan)
+            self.reported[name] = due[-1]
+            for r in newly.any(1).nonzero().flatten().tolist():
+                runs = newly[r].nonzero().flatten().tolist()
+                reports.append((name, steps[r], runs, self._text(name, steps[r] * dt, runs)))
         return reports
 
     def _text(self, name, t, newly) -> str:
@@ -171,11 +180,19 @@ class ExcitationMonitor:
                 f"richer reference)")
 
     def state_dict(self) -> dict:
-        return {"low_since": self.low_since, "reported": self.reported,
+        """Each run's episode start (None: not low) and reported flag, as lists; the peaks."""
+        return {"low_since": {k: [None if math.isnan(v) else v for v in since.tolist()]
+                              for k, since in self.low_since.items()},
+                "reported": {k: flags.tolist() for k, flags in self.reported.items()},
                 "excitation_peak": self.peak}
 
     def load_state_dict(self, state: dict) -> None:
-        self.low_since, self.reported = state["low_since"], state["reported"]
+        like = next(iter(self.peak.values()))
+        self.low_since = {k: torch.tensor([math.nan if v is None else v for v in since],
+                                          dtype=torch.float64, device=like.device)
+                          for k, since in state["low_since"].items()}
+        self.reported = {k: torch.tensor(flags, dtype=torch.bool, device=like.device)
+                         for k, flags in state["reported"].items()}
         self.peak = dict(state["excitation_peak"])
 
 
