@@ -342,16 +342,19 @@ FLAGS = ("learning", "bad")
 def _record(step: OnlineStep, state: dict) -> dict:
     """What a chunk records of a sample: the state's signals, the laws' excitation, the flags.
 
-    The excitation of a law whose matrix is at most 3 x 3 is recorded as
-    ``<name>_range``, its ``(lambda_min, lambda_max)`` clamped at 0, ``(B, 2)``
+    From :data:`BATCH_LAST_RUNS` runs on, the excitation of a law whose matrix
+    is at most 3 x 3 is recorded as ``<name>_range``, its ``(lambda_min,
+    lambda_max)`` clamped at 0, ``(B, 2)``
     (:func:`torchadp._small.eigenvalue_range_unrolled`, inside the graph: at
     1024 runs the ranges of the booked samples cost the loop 0.4 s of 4.5 s
     found afterwards, eagerly, and their matrices were 18 of the record's 31
-    numbers a run); a larger one as its matrix.
+    numbers a run); otherwise as its matrix (at one run the rotations in the
+    graph cost more than ``eigvalsh`` after it: 2.3 against 1.7 us a sample).
     """
     record = {k: state[k] for k in ("x", "u", "C_hat", "W_hat")}
+    many = state["x"].shape[0] >= BATCH_LAST_RUNS
     for name, P in step.excitation_matrices(state).items():
-        if P.shape[-1] <= 3:
+        if many and P.shape[-1] <= 3:
             record[f"{name}_range"] = torch.stack(small.eigenvalue_range_unrolled(P),
                                                   -1).clamp(min=0)
         else:
