@@ -399,19 +399,3 @@ def test_eigenvalue_range_agrees_with_eigvalsh(p):
     if p > 3:
         with pytest.raises(ValueError, match="p <= 3"):
             closed_form_range(P)
-
-
-@pytest.mark.parametrize("p", [1, 2, 3])
-def test_the_unrolled_eigenvalue_range_agrees_with_eigvalsh(p):
-    """Jacobi's rotations written out (a compiled chunk's record) on the troublesome spectra."""
-    from torchadp._small import eigenvalue_range_unrolled
-
-    P = _spectra(20000, p, seed=1)
-    ev = torch.linalg.eigvalsh(P)
-    low, high = eigenvalue_range_unrolled(P)
-    scale = ev.abs().amax(-1).clamp(min=1e-300)
-    assert ((low - ev[:, 0]).abs() / scale).max() < 1e-14
-    assert ((high - ev[:, -1]).abs() / scale).max() < 1e-14
-    assert torch.equal(low[:10], torch.zeros(10))  # P = 0
-    with pytest.raises(ValueError, match="p <= 3"):
-        eigenvalue_range_unrolled(torch.zeros(1, 4, 4))

@@ -384,9 +384,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         if steps:
             idx = torch.tensor([(i - first + 1) // stride - 1 for i in steps],
                                device=self.x.device)
-            ranges = {name: tuple(ys[f"{name}_range"][idx].unbind(-1))
-                      if f"{name}_range" in ys else eigenvalue_range(ys[name][idx])
-                      if name in ys else None for name in ("P1", "P2")}
+            ranges = {name: eigenvalue_range(ys[name][idx]) if name in ys else None
+                      for name in ("P1", "P2")}
             diagnostics = {k: ys[k][idx] for k in ys
                            if k.endswith("_residual") or k == "identifier_M"}
             self._book(steps, ys["x"][idx], ys["u"][idx], ys["C_hat"][idx], ys["W_hat"][idx],

@@ -340,25 +340,9 @@ FLAGS = ("learning", "bad")
 
 
 def _record(step: OnlineStep, state: dict) -> dict:
-    """What a chunk records of a sample: the state's signals, the laws' excitation, the flags.
-
-    From :data:`BATCH_LAST_RUNS` runs on, the excitation of a law whose matrix
-    is at most 3 x 3 is recorded as ``<name>_range``, its ``(lambda_min,
-    lambda_max)`` clamped at 0, ``(B, 2)``
-    (:func:`torchadp._small.eigenvalue_range_unrolled`, inside the graph: at
-    1024 runs the ranges of the booked samples cost the loop 0.4 s of 4.5 s
-    found afterwards, eagerly, and their matrices were 18 of the record's 31
-    numbers a run); otherwise as its matrix (at one run the rotations in the
-    graph cost more than ``eigvalsh`` after it: 2.3 against 1.7 us a sample).
-    """
+    """What a chunk records of a sample: the state's signals, the laws' excitation, the flags."""
     record = {k: state[k] for k in ("x", "u", "C_hat", "W_hat")}
-    many = state["x"].shape[0] >= BATCH_LAST_RUNS
-    for name, P in step.excitation_matrices(state).items():
-        if many and P.shape[-1] <= 3:
-            record[f"{name}_range"] = torch.stack(small.eigenvalue_range_unrolled(P),
-                                                  -1).clamp(min=0)
-        else:
-            record[name] = P
+    record.update(step.excitation_matrices(state))
     if step.diagnose:  # only where they are logged: at one run they cost 6% of a sample
         record.update(step.diagnostics(state))
     record.update({k: state[k] for k in FLAGS if k in state})
@@ -375,8 +359,7 @@ class CompiledChunk:
     the unmasked graph, used for whole chunks, saves that selection).
     ``records`` holds, for every ``stride``-th sample (the last of each
     ``stride`` samples; ``K`` a multiple of ``stride``), ``x``, ``u``,
-    ``C_hat``, ``W_hat``, the laws' excitation (``P1``/``P2`` or their eigenvalue
-    ranges ``P1_range``/``P2_range``, for the laws there are: :func:`_record`), ``learning``
+    ``C_hat``, ``W_hat``, ``P1``/``P2`` (for the laws there are), ``learning``
     (gated critic: the gate's mask) and ``bad`` (fault flags: whether any
     sample of the chunk up to that one had a fault).
 
