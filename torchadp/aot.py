@@ -229,9 +229,10 @@ def _lead_joins(module) -> None:
     the parts' dim 0. Inductor builds a join into a buffer of its own on CPU,
     laid out as the join's shape: a basis's features stacked along their last
     dimension (``(R, F)``) are written a number at a time, ``F`` apart, and
-    read so. A graph whose rollouts lie last (:mod:`torchadp.improvement.sensitivity`)
-    says so by ``graph.lead_joins = True``; its bases' joins then write and
-    read whole rows of rollouts, in SIMD.
+    read so. A graph whose rollouts lie last (:mod:`torchadp.improvement.sensitivity`),
+    or a chunk built with its runs last (:data:`torchadp.step.BATCH_LAST_RUNS`),
+    says so by ``graph.lead_joins = True``; its joins then write and read whole
+    rows of rollouts or runs, in SIMD.
     """
     aten = torch.ops.aten
     for owner in module.modules():

@@ -258,7 +258,7 @@ LARGE = {"cpp.vec_isa_ok": True}
 #: the runs last in every buffer (:func:`torchadp._inductor.batch_last`, the joins' too) and
 #: in SIMD C++ over them. The paper's chunk, one thread, a process's second run of 4 s,
 #: against the runs-first scalar build: 2.0 times the time at 4 runs, 0.96 at 16, 0.91 at 32,
-#: 0.79 at 64, 0.63 at 256; at 1024 runs in two tiles of 512, 0.55
+#: 0.79 at 64, 0.63 at 256; at 1024 runs in two tiles of 512, 0.48 and 0.53
 BATCH_LAST_RUNS = 16
 
 
@@ -375,7 +375,7 @@ class CompiledChunk:
     the paper's example from 35 to 3.5 us (1.7 us packaged). A package of at
     least :data:`BATCH_LAST_RUNS` runs a tile lays every buffer out with the
     runs last and its C++ loops over them innermost, in SIMD (the paper's chunk
-    at 1024 runs: 0.55 of the time). Writing records
+    at 1024 runs: about half the time). Writing records
     for only the samples the loop books saves their stores: at 1024 runs a
     record of every sample cost a fifth of the chunk.
 
