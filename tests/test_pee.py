@@ -261,6 +261,10 @@ def test_unrolled_solve_and_definiteness_agree_with_linalg(p):
     r = torch.randn(6, p, 2, generator=g)
     torch.testing.assert_close(solve_unrolled(D, r), torch.linalg.solve(D, r), rtol=1e-10,
                                atol=1e-12)
+    # one matrix for all runs (g(x) at a reference shared by the runs), or one right side
+    for shared_D, shared_r in ((D[:1], r), (D, r[:1])):
+        torch.testing.assert_close(solve_unrolled(shared_D, shared_r),
+                                   torch.linalg.solve(shared_D, shared_r), rtol=1e-10, atol=1e-12)
     S = M + M.mT  # symmetric, mostly indefinite
     S[:3] = D[:3]
     expected = torch.linalg.cholesky_ex(S)[1] == 0

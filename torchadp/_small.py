@@ -34,10 +34,12 @@ def solve_unrolled(D, r):
     No pivoting: for the symmetric positive definite ``D`` of :func:`law_step`
     none is needed. Made of elementwise operations only, so a compiled loop
     fuses it (a ``torch.linalg`` call there is a library call per step); the
-    number of operations grows as ``p^2``, so it is for small ``p``.
+    number of operations grows as ``p^2``, so it is for small ``p``. ``D`` and
+    ``r`` broadcast over the runs, as ``torch.linalg.solve``'s arguments do.
     """
-    p = D.shape[-1]
-    rows = list(torch.cat([D, r], dim=-1).unbind(-2))
+    p, B = D.shape[-1], torch.broadcast_shapes(D.shape[:-2], r.shape[:-2])
+    rows = list(torch.cat([D.expand(*B, *D.shape[-2:]), r.expand(*B, *r.shape[-2:])],
+                          dim=-1).unbind(-2))
     for i in range(p):
         rows[i] = rows[i] / rows[i][:, i:i + 1]
         for j in range(p):
