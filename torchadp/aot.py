@@ -256,7 +256,7 @@ def _lead_joins(module) -> None:
             if out is None or any(v is None or v.ndim == 0 for v in vals):
                 continue
             dim = (node.args[1] if len(node.args) > 1 else node.kwargs.get("dim", 0)) % out.ndim
-            if dim == 0 or len({v.shape[0] for v in vals}) != 1:
+            if dim == 0:  # (along a later dimension the parts share their first size)
                 continue
             with graph.inserting_before(node):
                 moved = [add(aten.permute.default, (part, [*range(1, v.ndim), 0]), v)

@@ -81,7 +81,7 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
     l, n = T_sym.shape[:2]
     constants = (ident.A, ident.B, critic.G, critic.Q, critic.R, T_sym)
     if written_out is None:
-        written_out = max(ident.regressor.n_features, l, ident.B.shape[1]) <= WRITTEN_OUT_MAX
+        written_out = fits_written_out(controller)
     split, rate = (_written_out if written_out else _as_tensors)(*constants, ident.regressor)
 
     def run(W, C_hat, e0, xd, us):
@@ -130,6 +130,13 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
 #: features, the critic's weights and the inputs are at most this many (as the loop's solves,
 #: :data:`torchadp.step.COMPILE_MAX_FEATURES`); above, as tensors of them (:func:`_as_tensors`)
 WRITTEN_OUT_MAX = 16
+
+
+def fits_written_out(controller) -> bool:
+    """Whether ``controller``'s rollouts are small enough to write out (:data:`WRITTEN_OUT_MAX`)."""
+    ident = controller.identifier
+    return max(ident.regressor.n_features, controller.critic.basis.n_features,
+               ident.B.shape[1]) <= WRITTEN_OUT_MAX
 
 
 def _features(regressor, x: torch.Tensor):
@@ -279,9 +286,7 @@ class Packaged:
     def __init__(self, controller, dt: float, decay: float, threads: int = 1,
                  rollouts: int = 0):
         large = rollouts >= self.SIMD_ROLLOUTS
-        sizes = (controller.identifier.regressor.n_features, controller.critic.basis.n_features,
-                 controller.identifier.B.shape[1])
-        self.written_out = large and max(sizes) <= WRITTEN_OUT_MAX
+        self.written_out = large and fits_written_out(controller)
         # the key's sample (one step, recorded call by call): as tensors, the same inputs
         # and constants as written out, read in a tenth of the torch calls
         self.sample = cost_and_gradient(controller, dt, decay, per_rollout=True,
