@@ -37,9 +37,9 @@ def solve_unrolled(D, r):
     number of operations grows as ``p^2``, so it is for small ``p``. ``D`` and
     ``r`` broadcast over the runs, as ``torch.linalg.solve``'s arguments do.
     """
-    p, B = D.shape[-1], torch.broadcast_shapes(D.shape[:-2], r.shape[:-2])
-    rows = list(torch.cat([D.expand(*B, *D.shape[-2:]), r.expand(*B, *r.shape[-2:])],
-                          dim=-1).unbind(-2))
+    # (not torch.broadcast_shapes: its first call imports sympy, 0.6 s of a process)
+    p, B = D.shape[-1], max(D.shape[0], r.shape[0])
+    rows = list(torch.cat([D.expand(B, -1, -1), r.expand(B, -1, -1)], dim=-1).unbind(-2))
     for i in range(p):
         rows[i] = rows[i] / rows[i][:, i:i + 1]
         for j in range(p):
