@@ -103,6 +103,10 @@ def test_a_trial_config_takes_the_commands_flags_by_name():
 
 
 # -- a real cluster ----------------------------------------------------------------------------
+#: the tests of the cluster run on one xdist worker, so that they start one cluster, not one each
+on_the_cluster = pytest.mark.xdist_group("ray_cluster")
+
+
 @pytest.fixture(scope="module")
 def cluster():
     from ray.cluster_utils import Cluster
@@ -141,6 +145,7 @@ def _space(tmp_path, text):
     return spaces.load(_write(tmp_path, text), "na2014", na2014)
 
 
+@on_the_cluster
 def test_a_grid_on_two_nodes_gives_the_direct_runs_figures(cluster, tmp_path):
     space = _space(tmp_path, GRID + "gamma2 = { grid = [0.5, 1.0] }\n")
     rows = run("na2014", space, tmp_path / "out", metric="e_rms_last_5s", mode="min",
@@ -166,6 +171,7 @@ class KillFirstWorker(tune.Callback):
             os.kill(result["pid"], signal.SIGKILL)
 
 
+@on_the_cluster
 def test_a_worker_killed_mid_trial_has_its_trial_retried(cluster, tmp_path):
     killer = KillFirstWorker()
     rows = run("na2014", _space(tmp_path, GRID), tmp_path / "out", metric="e_rms_last_5s",
@@ -189,6 +195,7 @@ class InterruptAtFirstEnd(tune.Callback):
             os.kill(os.getpid(), signal.SIGINT)
 
 
+@on_the_cluster
 def test_an_interrupted_sweep_resumes_where_it_stopped(cluster, tmp_path, capsys):
     path, out = _write(tmp_path, GRID + "gamma2 = { grid = [0.5, 1.0] }\n"), tmp_path / "out"
     argv = ["na2014", "--space", str(path), "--out", str(out), "--address", cluster.address,
