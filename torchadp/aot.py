@@ -619,7 +619,8 @@ class _CModel:
         return tuple(sizes[i] for i in range(dim.value)), shim.dtypes[dtype.value]
 
     def __call__(self, *inputs):
-        handles = self.handles(_flat(inputs))
+        # the model reads its inputs at the strides it was built for: contiguous ones
+        handles = self.handles([a.contiguous() for a in _flat(inputs)])
         outputs = self._array(self.outputs)()
         # the run takes the input handles and gives the caller the output handles
         code = self._run(self.handle, self._array(len(handles))(*handles), len(handles),

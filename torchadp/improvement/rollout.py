@@ -70,10 +70,7 @@ def rollout_tables(controller, C_hat, e0, t0, reference, horizon: float, dt: flo
             # one reference for every run: what it alone sets (the regressor at xd, xd' - A xd)
             # once per start, not once per run and start
             xd, xd_dot = (r.reshape(K, 1, S, n) for r in refs)
-            f_xd = ident.regressor(refs[0]).reshape(K, S, -1)
-            unknown = torch.einsum("ksp,bpn->kbsn", f_xd, C_hat)
-            known = xd_dot - small.linear(xd, ident.A)
-            xd = xd.expand(K, Bn, S, n).reshape(K, Bn * S, n)
+            f_xd = ident.regressor(refs[0]).reshape(K, 1, S, -1)
         else:
             grid = []
             for r in refs:
@@ -85,13 +82,40 @@ def rollout_tables(controller, C_hat, e0, t0, reference, horizon: float, dt: flo
                 else:
                     grid.append(_per_run(r if r.ndim == 2 or runs is None else r[:, runs],
                                          K, S, Bn, n))
-            xd, xd_dot = grid
+            xd, xd_dot = (r.view(K, Bn, S, n) for r in grid)
             f_xd = ident.regressor(xd.reshape(-1, n)).reshape(K, Bn, S, -1)
-            unknown = torch.einsum("kbsp,bpn->kbsn", f_xd, C_hat)
-            known = (xd_dot - small.linear(xd, ident.A)).reshape(K, Bn, S, n)
-        us = controller.input_inverse((known - unknown).reshape(-1, n),
-                                      xd.reshape(-1, n)).reshape(K, Bn * S, -1)
-    return e0, xd, us, steps, dt
+        us = _feedforward(controller, xd_dot - small.linear(xd, ident.A), f_xd, xd, C_hat)
+        # (copies where the runs share xd: contiguous() copies an expanded tensor 8x faster
+        # than reshape does)
+        xd = xd.expand(K, Bn, S, n).contiguous().view(K, Bn * S, n)
+    return e0, xd, us.reshape(K, Bn * S, -1), steps, dt
+
+
+def _feedforward(controller, known, f_xd, xd, C_hat):
+    """The steady-state control (18) ``us = B^+ (known - C_hat^T f(xd))``, ``(K, B, S, m)``.
+
+    ``known = xd' - A xd``, ``f_xd``, ``xd`` are ``(K, B, S, .)`` or, shared by
+    the runs, ``(K, 1, S, .)``; ``C_hat (B, p, n)``. With a constant ``B``,
+    ``B^+`` goes into each run's ``C_hat`` first (``(p, m)``, not ``(K, S, n)``
+    a run), and ``C_hat^T f`` is one product over all the runs: its tables
+    are then those of ``m`` inputs, not ``n`` states, each made once (at 64 runs
+    of 256 starts, 26 MB tables; fresh memory costs its page faults here).
+    """
+    K, Bf, S, p = f_xd.shape
+    Bn, n = C_hat.shape[0], C_hat.shape[2]
+    B_pinv = controller.B_pinv
+    if B_pinv is None:  # g(xd)^+, per run and start
+        v = known - torch.einsum("kbsp,bpn->kbsn", f_xd.expand(K, Bn, S, p), C_hat)
+        return controller.input_inverse(v.reshape(-1, n), xd.expand(K, Bn, S, n).reshape(-1, n)
+                                        ).reshape(K, Bn, S, -1)
+    m = B_pinv.shape[0]
+    CB = small.linear(C_hat, B_pinv)                                   # (B, p, m)
+    if Bf == 1:  # f(xd) shared: (K S, p) @ (p, B m), then the runs before the starts
+        unknown = (f_xd.reshape(K * S, p) @ CB.permute(1, 0, 2).reshape(p, Bn * m)).view(
+            K, S, Bn, m).transpose(1, 2)
+    else:
+        unknown = torch.einsum("kbsp,bpm->kbsm", f_xd, CB)
+    return (small.linear(known, B_pinv) - unknown).contiguous()
 
 
 def closed_loop_cost(dynamics, controller, W, C_hat, e0, t0, reference, horizon: float,

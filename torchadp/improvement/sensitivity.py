@@ -249,9 +249,14 @@ def reduce_starts(J, grad, finite, decayed):
 
 
 def stage_tables(table: torch.Tensor) -> torch.Tensor:
-    """``(2 K + 1, ...)`` values at every half step -> ``(K, 3, ...)``, each step's stage times."""
+    """``(2 K + 1, ...)`` values at every half step -> ``(K, 3, ...)``, each step's stage times.
+
+    A view (step ``k``'s last stage is step ``k + 1``'s first): the tiles
+    (:meth:`Packaged.split`) copy it once, into their own layout.
+    """
     K = (table.shape[0] - 1) // 2
-    return torch.stack([table[0:-1:2], table[1::2], table[2::2]], 1)[:K]
+    return table.as_strided((K, 3, *table.shape[1:]), (2 * table.stride(0), *table.stride()),
+                            table.storage_offset())
 
 
 #: a tile, one call of a package, holds at most this many rollouts (a block of runs and a
@@ -300,19 +305,23 @@ class Packaged:
         """``(runs, tables)`` of each tile: a block of runs (a slice) and the ``W``-free tables
         (:func:`cost_and_gradient`'s) of a block of their starts, blocks of starts within a
         block of runs. As many starts as fit (they lie innermost in a tile), then runs.
+        Each table is copied once, into the tiles' order (a tile is a view of it).
         """
         Bn = C_hat.shape[0]
         S = e0.shape[0] // Bn
         starts = next(d for d in range(min(S, TILE_ROLLOUTS), 0, -1) if S % d == 0)
         runs = next(d for d in range(max(1, TILE_ROLLOUTS // starts), 0, -1) if Bn % d == 0)
+        blocks = S // starts  # of starts, in a block of runs
 
-        def part(table, r, k):  # (..., B S, d): runs r .., starts k .. of the blocks
+        def tiles(table):  # (..., B S, d) -> (tiles, ..., runs starts, d), tile r blocks + k
             lead, d = table.shape[:-2], table.shape[-1]
-            rows = table.reshape(*lead, Bn, S, d)[..., r:r + runs, k:k + starts, :]
-            return rows.reshape(*lead, runs * starts, d).contiguous()  # a package reads it so
+            parts = table.reshape(*lead, Bn // runs, runs, blocks, starts, d)
+            parts = parts.movedim((len(lead), len(lead) + 2), (0, 1))
+            return parts.reshape(Bn // runs * blocks, *lead, runs * starts, d).contiguous()
 
-        return [(slice(r, r + runs), (C_hat[r:r + runs], *(part(t, r, k) for t in (e0, xd, us))))
-                for r in range(0, Bn, runs) for k in range(0, S, starts)]
+        e0, xd, us = (tiles(t) for t in (e0, xd, us))
+        return [(slice(r, r + runs), (C_hat[r:r + runs], e0[i], xd[i], us[i]))
+                for i, r in enumerate(r for r in range(0, Bn, runs) for _ in range(blocks))]
 
     def _package_args(self, args):
         first = (*args[:3], args[3][:1], args[4][:1])  # one step: what the key records
@@ -350,9 +359,10 @@ class Packaged:
         size = runs.stop - runs.start
         blocks = len(tiles) // (W.shape[0] // size)  # blocks of starts in a block of runs
 
-        def joined(i):  # figure i of the rollouts, (B, S, ...)
-            pieces = [part[i].reshape(size, -1, *part[i].shape[1:]) for part in parts]
-            return torch.cat([torch.cat(pieces[b:b + blocks], 1)
-                              for b in range(0, len(pieces), blocks)])
+        def joined(i):  # figure i of the rollouts, (B, S, ...): the tiles back in run order
+            pieces = torch.stack([part[i] for part in parts])
+            rest = pieces.shape[2:]
+            pieces = pieces.reshape(-1, blocks, size, pieces.shape[1] // size, *rest)
+            return pieces.transpose(1, 2).reshape(W.shape[0], -1, *rest)
 
         return reduce_starts(*(joined(i) for i in range(4)))
