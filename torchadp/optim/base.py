@@ -298,20 +298,21 @@ def closed_form_range(P):
         return low, high, ~(radius > 0) | (low >= _CLOSED_FORM_RATIO_MIN * high)
     if p != 3:
         raise ValueError(f"closed_form_range needs p <= 3, got P of shape {tuple(P.shape)}")
-    a = [[P[..., i, j] for j in range(3)] for i in range(3)]
-    q = (a[0][0] + a[1][1] + a[2][2]) / 3
-    d = [a[i][i] - q for i in range(3)]
-    s = torch.sqrt((d[0] ** 2 + d[1] ** 2 + d[2] ** 2
-                    + 2 * (a[0][1] ** 2 + a[0][2] ** 2 + a[1][2] ** 2)) / 6)
+    # the six entries of a symmetric P, and few operations on them: each is a pass over all
+    # the matrices (at 100 x 1024 of them, 5.6 against 7.7 ms written as the general 3 x 3)
+    a00, a11, a22, a01, a02, a12 = (P[..., i, j] for i, j in
+                                    ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)))
+    q = (a00 + a11 + a22) / 3
+    d0, d1, d2 = a00 - q, a11 - q, a22 - q
+    o01, o02, o12 = a01 * a01, a02 * a02, a12 * a12
+    s2 = (d0 * d0 + d1 * d1 + d2 * d2 + 2 * (o01 + o02 + o12)) / 6
+    s = torch.sqrt(s2)
     scattered = s > 0  # else P = q I
-    inv = 1 / torch.where(scattered, s, 1)
-    b = [[(d[i] if i == j else a[i][j]) * inv for j in range(3)] for i in range(3)]
-    r = 0.5 * (b[0][0] * (b[1][1] * b[2][2] - b[1][2] * b[2][1])
-               - b[0][1] * (b[1][0] * b[2][2] - b[1][2] * b[2][0])
-               + b[0][2] * (b[1][0] * b[2][1] - b[1][1] * b[2][0]))
+    det = d0 * (d1 * d2 - o12) - d1 * o02 - d2 * o01 + 2 * a01 * a02 * a12  # det(P - q I)
+    r = det / (2 * torch.where(scattered, s2 * s, 1))
     phi = torch.acos(r.clamp(-1, 1)) / 3
-    low = torch.where(scattered, q + 2 * s * torch.cos(phi + 2 * math.pi / 3), q)
-    high = torch.where(scattered, q + 2 * s * torch.cos(phi), q)
+    low = q + 2 * s * torch.cos(phi + 2 * math.pi / 3)
+    high = q + 2 * s * torch.cos(phi)
     return low, high, ~scattered | ((r.abs() <= _CUBIC_R_MAX)
                                     & (low >= _CLOSED_FORM_RATIO_MIN * high))
 
