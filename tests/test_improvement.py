@@ -99,7 +99,6 @@ def test_an_evaluation_split_among_threads_gives_what_one_thread_gives(monkeypat
 
     from torchadp.improvement import sensitivity
 
-    controller, improvement, runs, scale, tables, dt = _sensitivity_inputs(batch=2, count=8)
     W = torch.tensor([[0.7, 0.3, 1.4], [1.0, 0.9, 0.8]])
     ran = set()
 
@@ -110,10 +109,14 @@ def test_an_evaluation_split_among_threads_gives_what_one_thread_gives(monkeypat
         return run, None
 
     monkeypatch.setattr(ta.aot, "packaged", packaged)
-    whole = sensitivity.cost_and_gradient(controller, dt, improvement.decay)(W, *tables)
     # 2 runs of 8 starts: tiles of at most 16, 4, 6 and 1 rollouts are 1, 4 (4 starts of a
-    # run), 4 and 16 parts of them
-    for threads, most, parts in ((2, 16, 1), (2, 4, 4), (3, 6, 4), (1, 1, 16)):
+    # run), 4 and 16 parts of them; of 22 starts and at most 8 rollouts, 11 tiles of both runs'
+    # starts 2 by 2 (blocks of runs and of starts at once)
+    for count, threads, most, parts in ((8, 2, 16, 1), (8, 2, 4, 4), (8, 3, 6, 4),
+                                        (8, 1, 1, 16), (22, 2, 8, 11)):
+        controller, improvement, runs, scale, tables, dt = _sensitivity_inputs(batch=2,
+                                                                               count=count)
+        whole = sensitivity.cost_and_gradient(controller, dt, improvement.decay)(W, *tables)
         monkeypatch.setattr(sensitivity, "TILE_ROLLOUTS", most)
         split = sensitivity.Packaged(controller, dt, improvement.decay, threads)
         ran.clear()
@@ -173,6 +176,11 @@ def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cach
     _, _, _, _, tables, _ = _sensitivity_inputs(batch=2, count=8)
     run = next(iter(improvement._fast[1].built.values()))
     first = run(W, *tables)
+    # the stage tables are strided views (each step's end is the next one's start): the
+    # package reads them as the eager rollouts do, not at the strides it was built for
+    assert not tables[2].is_contiguous()
+    for got, expected in zip(first, improvement._fast[1].sample(W, *tables)):
+        torch.testing.assert_close(got, expected, rtol=1e-10, atol=1e-13)
     kept = [t.clone() for t in first]
     run(W + 0.3, *tables)
     assert all(torch.equal(a, b) for a, b in zip(first, kept))

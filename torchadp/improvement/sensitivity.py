@@ -243,7 +243,9 @@ def reduce_starts(J, grad, finite, decayed):
     every start decayed and all are finite.
     """
     finite = finite.all(-1)
-    J, grad = J.mean(-1), grad.mean(1)
+    # a contiguous grad: torch's sum over a strided one adds in another order, so the runs'
+    # figures would depend on how the rollouts were laid out (whole, or joined from tiles)
+    J, grad = J.mean(-1), grad.contiguous().mean(1)
     return (torch.where(finite, J, torch.full_like(J, math.inf)), decayed.all(-1) & finite,
             torch.where(finite[:, None], grad, torch.zeros_like(grad)))
 
