@@ -82,7 +82,7 @@ def rollout_tables(controller, C_hat, e0, t0, reference, horizon: float, dt: flo
                 else:
                     grid.append(_per_run(r if r.ndim == 2 or runs is None else r[:, runs],
                                          K, S, Bn, n))
-            xd, xd_dot = (r.view(K, Bn, S, n) for r in grid)
+            xd, xd_dot = (r.reshape(K, Bn, S, n) for r in grid)
             f_xd = ident.regressor(xd.reshape(-1, n)).reshape(K, Bn, S, -1)
         us = _feedforward(controller, xd_dot - small.linear(xd, ident.A), f_xd, xd, C_hat)
         # (copies where the runs share xd: contiguous() copies an expanded tensor 8x faster
