@@ -42,3 +42,9 @@ def refused(tmp_path, capsys):
         assert info.value.code == 2 and flag in capsys.readouterr().err
         assert not out.exists()
     return check
+
+
+def pytest_collection_modifyitems(items):
+    """The tests of an ``xdist_group`` first (the Ray cluster's: about 110 s on one worker, one
+    after another): collected last, they were the suite's tail while the other worker idled."""
+    items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)
