@@ -103,19 +103,19 @@ def _feedforward(controller, known, f_xd, xd, C_hat):
     """
     K, Bf, S, p = f_xd.shape
     Bn, n = C_hat.shape[0], C_hat.shape[2]
-    B_pinv = controller.B_pinv
-    if B_pinv is None:  # g(xd)^+, per run and start
+    if controller.B_pinv is None:  # g(xd)^+, per run and start
         v = known - torch.einsum("kbsp,bpn->kbsn", f_xd.expand(K, Bn, S, p), C_hat)
         return controller.input_inverse(v.reshape(-1, n), xd.expand(K, Bn, S, n).reshape(-1, n)
                                         ).reshape(K, Bn, S, -1)
-    m = B_pinv.shape[0]
-    CB = small.linear(C_hat, B_pinv)                                   # (B, p, m)
+    # B^+ v of rows v, whatever the state (x unused for a constant B)
+    CB = controller.input_inverse(C_hat, None)                         # (B, p, m)
+    m = CB.shape[-1]
     if Bf == 1:  # f(xd) shared: (K S, p) @ (p, B m), then the runs before the starts
         unknown = (f_xd.reshape(K * S, p) @ CB.permute(1, 0, 2).reshape(p, Bn * m)).view(
             K, S, Bn, m).transpose(1, 2)
     else:
         unknown = torch.einsum("kbsp,bpm->kbsm", f_xd, CB)
-    return (small.linear(known, B_pinv) - unknown).contiguous()
+    return (controller.input_inverse(known, xd) - unknown).contiguous()
 
 
 def closed_loop_cost(dynamics, controller, W, C_hat, e0, t0, reference, horizon: float,
