@@ -324,6 +324,64 @@ def test_krylov_law_step_leaves_the_least_squares_estimate_where_it_is(krylov_di
     torch.testing.assert_close(new, truth, rtol=0, atol=1e-12)
 
 
+def _low_rank_change(P, Q, theta, seed):
+    """The change the corrector's new sample makes, ``(P + E, Q + dQ, P_change, dQ,
+    directions)``: ``E = w (a a^T - b b^T)``, ``dQ = w (a y_a^T - b y_b^T)``, the predictor's
+    sample ``b`` moved by a hundredth to ``a``, at the weight of one sample in ``P``'s memory of
+    about a thousand (as at ``dt = 1e-3``, ``ell = 1``)."""
+    g = torch.Generator().manual_seed(seed)
+    b = torch.randn(*theta.shape[:2], 1, generator=g)
+    a = b + 0.01 * torch.randn(*theta.shape[:2], 1, generator=g)
+    yb = torch.randn(theta.shape[0], 1, Q.shape[-1], generator=g)
+    ya = yb + 0.01 * torch.randn(theta.shape[0], 1, Q.shape[-1], generator=g)
+    w = 1e-3 * torch.linalg.matrix_norm(P, 2)[:, None, None] / (b.mT @ b)
+    a, b, ya, yb = a * w.sqrt(), b * w.sqrt(), ya * w.sqrt(), yb * w.sqrt()
+    dQ = a @ ya - b @ yb
+
+    def P_change(V):
+        return a @ (a.mT @ V) - b @ (b.mT @ V)
+    return P + P_change(torch.eye(P.shape[-1])), Q + dQ, P_change, dQ, torch.cat([a, b], -1)
+
+
+@pytest.mark.parametrize("gain", [1000.0, "matrix"])
+def test_a_corrector_from_the_predictors_space_is_the_dense_step_of_the_changed_law(gain):
+    """``krylov_correction`` widened to the whole space is the dense step of ``P + E`` to
+    rounding; from a predictor's space of 10 of 40 widened twice by the change, as close to it
+    as a space of 10 of its own (2.4e-6 of the step's move here, both), with one product with
+    ``P`` where that makes 11."""
+    from torchadp.optim.pee import _krylov_law_correction, _krylov_law_step
+
+    P, Q, theta = _large_problem()
+    if gain == "matrix":
+        gain = torch.linalg.cholesky(1000.0 * torch.eye(40) + 100.0)  # stiff, as the scalar
+    P1, Q1, P_change, dQ, directions = _low_rank_change(P, Q, theta, seed=7)
+    dense = law_step(theta, P1, Q1, gain, 1e-3)
+    move = (dense - theta).norm()
+    own = (law_step(theta, P1, Q1, gain, 1e-3, krylov_dim=10) - dense).norm()
+    assert move > 0.1 and own > 1e-8 * move  # a space of 10 of 40 is not exact
+    for dim, depth, tol in ((30, 5, 1e-10 * move), (10, 2, 1.2 * own)):
+        _, memo = _krylov_law_step(theta, Q, gain, 1e-3, dim, lambda V: P @ V, memo=True)
+        assert memo["basis"].shape == memo["images"].shape == (3 * 2, dim, 40)
+        got = _krylov_law_correction(theta, gain, 1e-3, memo, lambda V: P1 @ V, P_change, dQ,
+                                     directions, depth=depth)
+        assert (got - dense).norm() < tol
+
+
+def test_a_corrector_from_the_predictors_space_leaves_the_least_squares_estimate():
+    """Where ``(P + E) theta = Q + dQ`` the corrected step is zero to rounding, as the law's:
+    its residual, carried over from the predictor's, is."""
+    from torchadp.optim.pee import _krylov_law_correction, _krylov_law_step
+
+    P, _, _ = _large_problem(q=1)
+    truth = torch.randn(3, 40, 1, generator=torch.Generator().manual_seed(5))
+    _, _, P_change, _, directions = _low_rank_change(P, P @ truth, truth, seed=3)
+    _, memo = _krylov_law_step(truth, P @ truth, 1000.0, 1e-3, 8, lambda V: P @ V, memo=True)
+    got = _krylov_law_correction(truth, 1000.0, 1e-3, memo,
+                                 lambda V: P @ V + P_change(V), P_change, P_change(truth),
+                                 directions)
+    torch.testing.assert_close(got, truth, rtol=0, atol=1e-12)
+
+
 def test_krylov_dim_is_chosen_by_size_and_checked():
     from torchadp.optim.pee import KRYLOV_ABOVE, KRYLOV_DIM
 

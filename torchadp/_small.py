@@ -28,6 +28,27 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a @ b
 
 
+#: up to this many columns a large matrix is multiplied column by column eagerly (below)
+THIN_COLUMNS = 8
+
+
+def thin_product(P: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """``P @ X`` for a large ``P (B, p, p)`` and ``X (B, p, c)`` of a few columns.
+
+    One pass over ``P``'s memory costs what a matrix-vector product does. With
+    2 to 8 columns MKL's matrix product packs ``P`` first: at ``p = 528`` two
+    columns took 400 us where one took 65 (this project's CPU), so eagerly the
+    columns go one by one; a compiled graph's reduction reads ``P`` once for
+    all of them.
+    """
+    c = X.shape[-1]
+    if c == 1 or c > THIN_COLUMNS:
+        return torch.bmm(P, X)
+    if _compiling():
+        return (P.unsqueeze(-1) * X.unsqueeze(-3)).sum(-2)
+    return torch.cat([torch.bmm(P, x) for x in X.split(1, -1)], -1)
+
+
 def solve_unrolled(D, r):
     """``D^-1 r`` by Gaussian elimination written out row by row, ``D (B, p, p)``, ``r (B, p, q)``.
 

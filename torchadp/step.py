@@ -93,11 +93,10 @@ class OnlineStep:
         self.identifier_law, self.critic_law = identifier_law, critic_law
         self.dt, self.critic_gate, self.bounds, self.unrolled = dt, critic_gate, bounds, unrolled
         self.graph = graph or unrolled
-        self._laws = {name: None if law is None else law.interval_function(dt, unrolled)
-                      for name, law in (("identifier_law", identifier_law),
-                                        ("critic_law", critic_law))}
-        self._predict = None if critic_law is None else critic_law.prediction_function(dt,
-                                                                                      unrolled)
+        self._identify = (None if identifier_law is None
+                          else identifier_law.interval_function(dt, unrolled))
+        self._predict, self._correct = ((None, None) if critic_law is None
+                                        else critic_law.predictor_corrector(dt, unrolled))
 
     def __call__(self, state: dict, ref, feedforward, noise=None, probe=None):
         """``(state, out)`` one sample later: the plant moves, then the controller samples it.
@@ -132,7 +131,7 @@ class OnlineStep:
         if self.identifier_law is not None:
             law = self.identifier_law
             phi, y = law.identifier_sample(ident, filters, state["u"])
-            law_state, C_hat = self._laws["identifier_law"](
+            law_state, C_hat = self._identify(
                 self.law_state(state, "identifier_law"), regression_sample(phi, y), C_hat)
             new.update({f"identifier_law.{k}": v for k, v in law_state.items()})
         W_hat = state["W_hat"]
@@ -158,14 +157,15 @@ class OnlineStep:
             # Xi, Theta depend on W_hat through ue: a sample taken with the previous weights
             # lags the law by a step, an O(dt Gamma2) error. Predict W at t_i, then take the
             # sample at t_i with it and step again (the corrector).
-            W_next = self._predict(law_state, regression_sample(cs.xi, cs.target.unsqueeze(-1)),
-                                   W_hat, update, **extra)
+            W_next, prediction = self._predict(
+                law_state, regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update,
+                **extra)
             cs = ctrl.with_weights(cs, W_next, hold=dt)
             if off is not None:
                 extra["extra"] = off.samples(ctrl, points, ref[0], ref[2], C_hat, W_next)
-            law_state, W_hat = self._laws["critic_law"](
+            law_state, W_hat = self._correct(
                 law_state, regression_sample(cs.xi, cs.target.unsqueeze(-1)), W_hat, update,
-                **extra)
+                prediction, **extra)
             if off is not None:
                 law_state = {**law_state, "scale": scale, "draws": law_state["draws"] + 1}
             if learning is not None:  # data seen through a wrong model must not stay in the law

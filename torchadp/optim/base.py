@@ -134,6 +134,23 @@ class AdaptiveLaw(Optimizer):
         f = self.interval_function(dt, unrolled)
         return lambda state, sample, theta, update=True: f(state, sample, theta, update)[1]
 
+    def predictor_corrector(self, dt: float, unrolled: bool = False):
+        """``(predict, correct)``: the online loop's predictor and its step proper.
+
+        ``predict(state, sample, theta, update=True, **extra) -> (theta,
+        prediction)`` and ``correct(state, sample, theta, update=True,
+        prediction=None, **extra) -> (state, theta)``, the corrector given
+        what the predictor left on the same interval, which a law may reuse.
+        By default :meth:`prediction_function`, leaving None, and
+        :meth:`interval_function`.
+        """
+        predict, f = self.prediction_function(dt, unrolled), self.interval_function(dt, unrolled)
+
+        def correct(state, sample, theta, update=True, prediction=None, **extra):
+            return f(state, sample, theta, update, **extra)
+        return (lambda state, sample, theta, update=True, **extra:
+                (predict(state, sample, theta, update, **extra), None)), correct
+
     def _state(self):
         return self.state[self.estimate]
 

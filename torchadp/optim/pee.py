@@ -67,7 +67,7 @@ def positive_definite_unrolled(S):
     return ok
 
 
-def krylov_step(matvec, r, h, dim):
+def krylov_step(matvec, r, h, dim, memo=False):
     """``h (I + 2hS/3 + (hS)^2/6)^-1 (I + hS/6) r`` in a Krylov space of ``S`` of size ``dim``.
 
     The rational function of :func:`law_step` applied to each column of
@@ -79,6 +79,10 @@ def krylov_step(matvec, r, h, dim):
     and the Lanczos tridiagonal's eigenvalues lie inside it, so the step stays
     L-stable at any ``dim``; with ``dim >= p`` (or once the Krylov space is
     exhausted) it is the dense step up to rounding.
+
+    ``memo=True``: also the space, ``{'basis', 'images'}``, each ``(B q, dim,
+    p)``: its orthonormal basis and the products ``S v`` of its vectors, as
+    rows (for :func:`krylov_correction`).
     """
     tiny = torch.finfo(r.dtype).tiny
     B, p, q = r.shape
@@ -89,10 +93,12 @@ def krylov_step(matvec, r, h, dim):
     beta0 = r.norm(dim=1, keepdim=True)  # (B, 1, q)
     v = r / beta0.clamp_min(tiny)
     basis = columns(v).mT  # the basis as rows, (B q, j + 1, p)
-    alphas, betas = [], []
+    alphas, betas, images = [], [], []
     scale = None
     for j in range(dim):
         w = matvec(v)
+        if memo:
+            images.append(columns(w).mT)
         if j == dim - 1:
             alphas.append((w * v).sum(1, keepdim=True))
             break
@@ -121,7 +127,58 @@ def krylov_step(matvec, r, h, dim):
     e1 = eye[:, :1]
     y = torch.linalg.solve_ex(D, e1 + hT[..., :1] * (1 / 6))[0]  # (B, q, k, 1)
     y = (y * beta0.mT.unsqueeze(-1)).reshape(B * q, k, 1)
-    return h * torch.bmm(basis[:, :k].mT, y).reshape(B, q, p).mT  # (B, p, q)
+    step = h * torch.bmm(basis[:, :k].mT, y).reshape(B, q, p).mT  # (B, p, q)
+    return (step, {"basis": basis[:, :k], "images": torch.cat(images, 1)}) if memo else step
+
+
+def krylov_correction(memo, S_times, S_change, r, directions, h, depth=1):
+    """:func:`krylov_step` for ``S' = S + E``, ``E`` of low rank, from the space ``memo`` built for ``S``.
+
+    The online loop's corrector (:class:`~torchadp.step.OnlineStep`) steps
+    with the operator of its predictor changed by the new sample alone: the
+    space the predictor built (``memo`` of :func:`krylov_step`) is widened by
+    ``directions (B, p, g)``, which span the ranges of ``E`` and of the change
+    of ``b``, so they hold the new residual ``r (B, p, q)`` with it. The
+    step is the Galerkin one, ``h Z f(hT) Z^T r`` with ``T = Z^T S' Z`` over
+    the widened orthonormal ``Z``: bounded by 1 on the spectrum of ``S'`` (the
+    eigenvalues of ``T`` lie inside it), so L-stable, and zero where ``r`` is.
+    ``S_times(V) = S' V`` makes one product, with the ``g`` new vectors of
+    each column of ``r``; ``S_change(V) = E V`` is cheap. Rather than the
+    ``dim + 1`` products of a space of its own.
+    """
+    B, p, q = r.shape
+    Z0, images = memo["basis"], memo["images"]
+    k, g = Z0.shape[1], directions.shape[-1]
+
+    def rows(X, c):  # (B, p, q c) -> (B q, c, p)
+        return X.mT.reshape(B * q, c, p)
+
+    def cols(R, c):  # the inverse of rows
+        return R.reshape(B, q * c, p).mT
+
+    Z = Z0
+    SZ = [images + rows(S_change(cols(Z0, k)), k)]
+    G = directions.mT.unsqueeze(1).expand(B, q, g, p).reshape(B * q, g, p)
+    for _ in range(depth):
+        for i in range(g):  # Gram-Schmidt against the space and the new vectors before, twice
+            x = G[:, i:i + 1]
+            size = x.norm(dim=-1, keepdim=True)
+            for _ in range(2):
+                x = x - torch.bmm(torch.bmm(x, Z.mT), Z)
+            n = x.norm(dim=-1, keepdim=True)
+            ok = (n > 1e-8 * size).to(n.dtype)  # 0: already in the space
+            Z = torch.cat([Z, x * (ok / n.clamp_min(torch.finfo(n.dtype).tiny))], 1)
+        G = rows(S_times(cols(Z[:, -g:], g)), g)
+        SZ.append(G)
+    SZ = torch.cat(SZ, 1)
+    k = Z.shape[1]
+    T = torch.bmm(Z, SZ.mT)
+    hT = (T + T.mT) * (0.5 * h)  # S' is symmetric: T is, up to rounding
+    c = torch.bmm(Z, rows(r, 1).mT)  # (B q, k, 1)
+    eye = torch.eye(k, dtype=r.dtype, device=r.device)
+    D = eye + hT * (2 / 3) + hT @ hT * (1 / 6)
+    y = torch.linalg.solve_ex(D, c + hT @ c * (1 / 6))[0]
+    return h * cols(torch.bmm(Z.mT, y).mT, 1)
 
 
 def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None):
@@ -168,18 +225,8 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
     """
     factor = isinstance(gain, torch.Tensor) and gain.ndim == 2
     if krylov_dim is not None and krylov_dim < Q.shape[-2] and not unrolled:
-        P_times = matvec or (lambda V: torch.bmm(P, V))
-        if factor:  # S = L^T P L, never formed
-            def S_times(V):
-                return gain.mT @ P_times(gain @ V)
-            z = torch.linalg.solve_triangular(gain, theta, upper=False)
-            b = gain.mT @ Q
-        else:
-            def S_times(V):
-                return P_times(V) * gain
-            z, b = theta, gain * Q
-        z = z + krylov_step(S_times, b - S_times(z), dt, krylov_dim)
-        return gain @ z if factor else z
+        return _krylov_law_step(theta, Q, gain, dt, krylov_dim,
+                                matvec or (lambda V: small.thin_product(P, V)))
     if factor:
         S = gain.mT @ P @ gain
         z = (torch.linalg.solve_triangular(gain, theta, upper=False) if not unrolled
@@ -199,6 +246,48 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
         step = torch.linalg.solve_ex(D, torch.baddbmm(r, hS, r, alpha=1 / 6))[0]
     z = torch.add(z, step, alpha=dt)
     return gain @ z if factor else z
+
+
+def _in_gain_coordinates(gain):
+    """``(to_z, to_b, S_of, back)`` of the law in the coordinates ``theta = L z`` of :func:`law_step`.
+
+    ``S_of(P_times)``: ``V -> S V`` from ``V -> P V``, ``S = L^T P L`` never formed.
+    """
+    if isinstance(gain, torch.Tensor) and gain.ndim == 2:
+        return (lambda theta: torch.linalg.solve_triangular(gain, theta, upper=False),
+                lambda Q: gain.mT @ Q, lambda P_times: lambda V: gain.mT @ P_times(gain @ V),
+                lambda z: gain @ z)
+    return (lambda theta: theta, lambda Q: gain * Q,
+            lambda P_times: lambda V: P_times(V) * gain, lambda z: z)
+
+
+def _krylov_law_step(theta, Q, gain, dt, dim, P_times, memo=False):
+    """:func:`law_step` in a Krylov space (:func:`krylov_step`); ``memo``: also the space and
+    the residual ``b - S z`` (for :func:`_krylov_law_correction`)."""
+    to_z, to_b, S_of, back = _in_gain_coordinates(gain)
+    S_times, z, b = S_of(P_times), to_z(theta), to_b(Q)
+    r = b - S_times(z)
+    if not memo:
+        return back(z + krylov_step(S_times, r, dt, dim))
+    step, space = krylov_step(S_times, r, dt, dim, memo=True)
+    return back(z + step), {**space, "r": r}
+
+
+def _krylov_law_correction(theta, gain, dt, memo, P_times, P_change, Q_change, directions,
+                           depth=None):
+    """:func:`law_step` with ``P``, ``Q`` from the space of its step with ``P - P_change``, ``Q - Q_change``.
+
+    ``memo``: of :func:`_krylov_law_step` with those; ``P_change(V)``: the
+    change of ``P V``, of low rank; ``directions (B, p, g)`` span its range and
+    ``Q_change``'s (:func:`krylov_correction`, of ``depth``; None:
+    :data:`CORRECTOR_DEPTH`).
+    """
+    to_z, to_b, S_of, back = _in_gain_coordinates(gain)
+    z, S_change = to_z(theta), S_of(P_change)
+    # the new residual from the old one: b - S z changes by the change of b less E z
+    r = memo["r"] + to_b(Q_change) - S_change(z)
+    return back(z + krylov_correction(memo, S_of(P_times), S_change, r, to_b(directions), dt,
+                                      CORRECTOR_DEPTH if depth is None else depth))
 
 
 class ParameterEstimationError(AdaptiveLaw):
@@ -375,6 +464,24 @@ class ParameterEstimationError(AdaptiveLaw):
         f = self._interval(float(dt), unrolled)
         return functools.partial(f.func, *f.args, **{**f.keywords, "predict": True})
 
+    def predictor_corrector(self, dt, unrolled=False):
+        """The predictor and the corrector of the online loop, the corrector reusing the
+        predictor's Krylov space.
+
+        With the Krylov step the corrector changes the predictor's interval by
+        its new sample alone, so it widens the predictor's space by that
+        sample (:func:`krylov_correction`): one product with ``P`` where a
+        space of its own took ``krylov_dim + 1``. Dense, the two are
+        :meth:`prediction_function` and :meth:`interval_function`.
+        """
+        f = self._interval(float(dt), unrolled)
+        predict = functools.partial(f.func, *f.args, **{**f.keywords, "predict": True,
+                                                          "memo": True})
+
+        def correct(state, sample, theta, update=True, prediction=None, **extra):
+            return f(state, sample, theta, update, prediction=prediction, **extra)
+        return predict, correct
+
     def restart_state(self, state, runs):
         """``P``, ``Q`` of the runs in ``runs`` back to zero: (5)/(34) start afresh."""
         # a new tensor: a reference to the old state stays valid
@@ -440,15 +547,25 @@ KRYLOV_ABOVE = 160
 #: and its Krylov space has this size (at 528 rows, 10 and 16 both agree with the
 #: dense law to 4e-10 over 1.5 s of learning)
 KRYLOV_DIM = 10
-#: the Krylov space of the critic's predictor (at most): 8 agreed as 16 did, 4 to 4e-5
-PREDICTOR_KRYLOV_DIM = 8
+#: the Krylov space of the critic's predictor (at most); the corrector widens it by
+#: :data:`CORRECTOR_DEPTH` products of the new sample's vectors (:func:`krylov_correction`).
+#: On the 32-state critic of ``experiments.scaling`` over 1.5 s of learning from t = 0, the
+#: final ``W_hat`` against the dense law's: 9.0e-10 (10 and 2: 13 products with ``P`` a
+#: sample), 2.2e-9 (8 and 3), 1.0e-8 (8 and 2), 5.5e-9 (10 and 1), 7.5e-10 (14 and 1), 1.4e-5
+#: (6 and 3); a corrector with a space of its own of 10 after a predictor of 8: 3.9e-10
+#: (20 products)
+PREDICTOR_KRYLOV_DIM = 10
+CORRECTOR_DEPTH = 2
 
 
 def _interval(state, sample, theta, update=True, extra=None, *, coefficients, gain, dt, lower,
-              upper, unrolled, krylov_dim=None, predict=False):
+              upper, unrolled, krylov_dim=None, predict=False, memo=False, prediction=None):
     """See :meth:`ParameterEstimationError.interval_function`; ``predict``: the estimate alone
     (:meth:`ParameterEstimationError.prediction_function`); ``extra``: samples held over the
-    interval (off the trajectory, :func:`_rank_two`)."""
+    interval (off the trajectory, :func:`_rank_two`). With the Krylov step, ``memo``: the
+    prediction also returns what its step leaves (or None), and ``prediction``: that, from a
+    prediction at another ``sample`` and ``extra`` on the same interval
+    (:meth:`ParameterEstimationError.predictor_corrector`)."""
     decay, c0, c1 = coefficients
     start, sample_before = state["PQ"], state["sample"]
     p = start.shape[1]
@@ -459,7 +576,8 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
                                      extra))
     kept = {k: v for k, v in state.items() if k not in ("PQ", "sample")}  # scale, draws
     if not isinstance(update, torch.Tensor) and not update:
-        return theta if predict else ({**kept, "PQ": PQ, "sample": sample}, theta)
+        return (theta, None) if predict and memo else theta if predict else (
+            {**kept, "PQ": PQ, "sample": sample}, theta)
     # P, Q at the middle of the interval (their trapezoidal mean): the law's step is then
     # second order in dt for P, Q that change over it (the end values would give first)
     if krylov:
@@ -471,11 +589,27 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
         P0, h = start[..., :p], 0.5 * (1 + decay)
 
         def mean_P_times(X):
-            return torch.baddbmm(torch.bmm(P0, X), U, torch.bmm(V[..., :p], X), beta=h,
-                                 alpha=0.5)
+            return torch.baddbmm(small.thin_product(P0, X), U, torch.bmm(V[..., :p], X),
+                                 beta=h, alpha=0.5)
         Q_mid = torch.baddbmm(start[..., p:], U, V[..., p:], beta=h, alpha=0.5)
-        new = law_step(_matrix(theta), None, Q_mid, gain, dt, krylov_dim=krylov_dim,
-                       matvec=mean_P_times)
+        if prediction is not None:  # the predictor's U, V changed in the new sample's columns
+            U0, V0 = prediction["U"][..., 1:], prediction["V"][:, 1:]
+            U1, V1 = U[..., 1:], V[:, 1:]
+
+            def P_change(X):
+                return 0.5 * (torch.bmm(U1, torch.bmm(V1[..., :p], X))
+                              - torch.bmm(U0, torch.bmm(V0[..., :p], X)))
+            Q_change = 0.5 * (torch.bmm(U1, V1[..., p:]) - torch.bmm(U0, V0[..., p:]))
+            new = _krylov_law_correction(_matrix(theta), gain, dt, prediction,
+                                         mean_P_times, P_change, Q_change,
+                                         torch.cat([U1, U0], -1))
+        elif predict and memo:
+            new, space = _krylov_law_step(_matrix(theta), Q_mid, gain, dt, krylov_dim,
+                                          mean_P_times, memo=True)
+            space.update(U=U, V=V)
+        else:
+            new = law_step(_matrix(theta), None, Q_mid, gain, dt, krylov_dim=krylov_dim,
+                           matvec=mean_P_times)
     else:
         mid = (start + PQ) * 0.5
         new = law_step(_matrix(theta), mid[..., :p], mid[..., p:], gain, dt, unrolled,
@@ -484,7 +618,9 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
     if lower is not None or upper is not None:
         new = new.clamp(min=lower, max=upper)
     new = where_update(update, new, theta)
-    return new if predict else ({**kept, "PQ": PQ, "sample": sample}, new)
+    if predict:
+        return (new, space if krylov else None) if memo else new
+    return {**kept, "PQ": PQ, "sample": sample}, new
 
 
 def _as(bound, like):
