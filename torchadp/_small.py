@@ -32,21 +32,24 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 THIN_COLUMNS = 8
 
 
-def thin_product(P: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
-    """``P @ X`` for a large ``P (B, p, p)`` and ``X (B, p, c)`` of a few columns.
+def symmetric_product(P: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+    """``P @ X`` for a large symmetric ``P (B, p, p)`` and ``X (B, p, c)`` of a few columns.
 
-    One pass over ``P``'s memory costs what a matrix-vector product does. With
-    2 to 8 columns MKL's matrix product packs ``P`` first: at ``p = 528`` two
-    columns took 400 us where one took 65 (this project's CPU), so eagerly the
+    Computed as ``(X^T P)^T``, which a symmetric ``P`` makes the same: a
+    compiled graph's reduction then runs down ``P``'s columns with its rows
+    in SIMD (at ``p = 528`` here, 59 us a column against 115 us for ``P X``
+    reduced along the rows), and eagerly MKL's product takes 64 us against 78.
+    One pass over ``P``'s memory is the cost: with 2 to 8 columns MKL's
+    matrix product packs ``P`` first (two columns: 173 us), so eagerly the
     columns go one by one; a compiled graph's reduction reads ``P`` once for
     all of them.
     """
     c = X.shape[-1]
     if c == 1 or c > THIN_COLUMNS:
-        return torch.bmm(P, X)
+        return (X.mT @ P).mT
     if _compiling():
-        return (P.unsqueeze(-1) * X.unsqueeze(-3)).sum(-2)
-    return torch.cat([torch.bmm(P, x) for x in X.split(1, -1)], -1)
+        return (X.unsqueeze(-1) * P.unsqueeze(-2)).sum(-3).mT
+    return torch.cat([(x.mT @ P).mT for x in X.split(1, -1)], -1)
 
 
 def solve_unrolled(D, r):

@@ -226,7 +226,7 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
     factor = isinstance(gain, torch.Tensor) and gain.ndim == 2
     if krylov_dim is not None and krylov_dim < Q.shape[-2] and not unrolled:
         return _krylov_law_step(theta, Q, gain, dt, krylov_dim,
-                                matvec or (lambda V: small.thin_product(P, V)))
+                                matvec or (lambda V: small.symmetric_product(P, V)))
     if factor:
         S = gain.mT @ P @ gain
         z = (torch.linalg.solve_triangular(gain, theta, upper=False) if not unrolled
@@ -353,6 +353,8 @@ class ParameterEstimationError(AdaptiveLaw):
         dense solve's ``O(p^3)``, for large ``p`` (a critic of a 32-state plant
         has ``p = 528``). ``'auto'``: :data:`KRYLOV_DIM` from
         ``p >`` :data:`KRYLOV_ABOVE` on, dense below; None: always dense.
+        In the online loop the critic's corrector steps in its predictor's
+        space widened by the new sample instead (:meth:`predictor_corrector`).
 
     Examples
     --------
@@ -589,7 +591,7 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
         P0, h = start[..., :p], 0.5 * (1 + decay)
 
         def mean_P_times(X):
-            return torch.baddbmm(small.thin_product(P0, X), U, torch.bmm(V[..., :p], X),
+            return torch.baddbmm(small.symmetric_product(P0, X), U, torch.bmm(V[..., :p], X),
                                  beta=h, alpha=0.5)
         Q_mid = torch.baddbmm(start[..., p:], U, V[..., p:], beta=h, alpha=0.5)
         if prediction is not None:  # the predictor's U, V changed in the new sample's columns
