@@ -34,17 +34,21 @@ from torchadp.optim import pee
 
 
 def schemes(law: ta.ParameterEstimationError, dt: float) -> dict:
-    """``{name: f(state, sample_p, sample_c, W) -> W}`` for a predictor and a corrector."""
+    """``{name: f(state, sample, move, W) -> W}``: a predictor at ``sample``, then a corrector
+    at the sample the predicted weights give, here ``sample + move [W, 0]``."""
     predict, correct = law.predictor_corrector(dt)
     predict_alone, step = law.prediction_function(dt), law.interval_function(dt)
 
-    def widened(state, sample_p, sample_c, W):
-        _, prediction = predict(state, sample_p, W)
-        return correct(state, sample_c, W, True, prediction)[1]
+    def corrected_sample(sample, move, W_next):
+        return sample + move * torch.nn.functional.pad(W_next, (0, 1))
 
-    def own(state, sample_p, sample_c, W):
-        predict_alone(state, sample_p, W)
-        return step(state, sample_c, W)[1]
+    def widened(state, sample, move, W):
+        W_next, prediction = predict(state, sample, W)
+        return correct(state, corrected_sample(sample, move, W_next), W, True, prediction)[1]
+
+    def own(state, sample, move, W):
+        W_next = predict_alone(state, sample, W)
+        return step(state, corrected_sample(sample, move, W_next), W)[1]
     return {"widened": widened, "own": own}
 
 
@@ -56,7 +60,7 @@ def products(law: ta.ParameterEstimationError) -> dict:
 
 
 def problem(n: int, seed: int = 0) -> tuple:
-    """``(law, state, sample_p, sample_c, W)`` of an ``n``-state critic, float64."""
+    """``(law, state, sample, move, W)`` of an ``n``-state critic, float64."""
     g = torch.Generator().manual_seed(seed)
     f64 = {"dtype": torch.float64}
     p = n * (n + 1) // 2
@@ -68,9 +72,8 @@ def problem(n: int, seed: int = 0) -> tuple:
     phi = torch.randn(1, p, 3 * p, generator=g, **f64) * torch.logspace(0, -3, 3 * p, **f64)
     state = {"PQ": torch.cat([phi @ phi.mT, torch.randn(1, p, 1, generator=g, **f64)], -1),
              "sample": torch.randn(1, p + 1, generator=g, **f64)}
-    sample_p = torch.randn(1, p + 1, generator=g, **f64)
-    sample_c = sample_p + 1e-3 * torch.randn(1, p + 1, generator=g, **f64)
-    return law, state, sample_p, sample_c, W
+    sample = torch.randn(1, p + 1, generator=g, **f64)
+    return law, state, sample, torch.tensor(1e-3, **f64), W
 
 
 def main(argv=None) -> int:

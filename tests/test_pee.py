@@ -272,6 +272,22 @@ def test_unrolled_solve_and_definiteness_agree_with_linalg(p):
     assert torch.equal(positive_definite_unrolled(S), expected)
 
 
+@pytest.mark.parametrize("columns", [1, 2, 9])
+def test_symmetric_product_is_the_matrix_product(columns):
+    """``(X^T P)^T`` column by column up to ``THIN_COLUMNS``, one product above: ``P X`` for a
+    symmetric ``P``, and on a view of the packed ``[P | Q]`` as the law passes it."""
+    from torchadp._small import THIN_COLUMNS, symmetric_product
+
+    assert 2 <= THIN_COLUMNS < 9
+    g = torch.Generator().manual_seed(columns)
+    M = torch.randn(2, 30, 31, generator=g)
+    PQ = torch.cat([M[..., :30] + M[..., :30].mT, M[..., 30:]], -1)
+    X = torch.randn(2, 30, columns, generator=g)
+    got = symmetric_product(PQ[..., :30], X)
+    assert got.shape == (2, 30, columns)
+    torch.testing.assert_close(got, PQ[..., :30] @ X, rtol=1e-13, atol=1e-13)
+
+
 @pytest.mark.parametrize("gain", [50.0, [[2.0, 0.5], [0.5, 1.0]]])
 def test_unrolled_law_step_agrees_with_the_library_solve(gain):
     g = torch.Generator().manual_seed(0)

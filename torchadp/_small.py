@@ -28,7 +28,7 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a @ b
 
 
-#: up to this many columns a large matrix is multiplied column by column eagerly (below)
+#: up to this many columns a large matrix is multiplied column by column (below)
 THIN_COLUMNS = 8
 
 
@@ -39,16 +39,13 @@ def symmetric_product(P: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
     compiled graph's reduction then runs down ``P``'s columns with its rows
     in SIMD (at ``p = 528`` here, 59 us a column against 115 us for ``P X``
     reduced along the rows), and eagerly MKL's product takes 64 us against 78.
-    One pass over ``P``'s memory is the cost: with 2 to 8 columns MKL's
-    matrix product packs ``P`` first (two columns: 173 us), so eagerly the
-    columns go one by one; a compiled graph's reduction reads ``P`` once for
-    all of them.
+    A product costs a pass over ``P``'s memory. With 2 to
+    :data:`THIN_COLUMNS` columns the columns go one by one: MKL's matrix
+    product packs ``P`` first (two columns: 173 us), and a compiled graph's
+    reduction over two columns at once took longer than two of one column.
     """
-    c = X.shape[-1]
-    if c == 1 or c > THIN_COLUMNS:
+    if X.shape[-1] == 1 or X.shape[-1] > THIN_COLUMNS:
         return (X.mT @ P).mT
-    if _compiling():
-        return (X.unsqueeze(-1) * P.unsqueeze(-2)).sum(-3).mT
     return torch.cat([(x.mT @ P).mT for x in X.split(1, -1)], -1)
 
 

@@ -555,7 +555,7 @@ KRYLOV_DIM = 10
 #: final ``W_hat`` against the dense law's: 9.0e-10 (10 and 2: 13 products with ``P`` a
 #: sample), 2.2e-9 (8 and 3), 1.0e-8 (8 and 2), 5.5e-9 (10 and 1), 7.5e-10 (14 and 1), 1.4e-5
 #: (6 and 3); a corrector with a space of its own of 10 after a predictor of 8: 3.9e-10
-#: (20 products)
+#: (20 products). Over 2 s: 3.6e-9 (10 and 2) against 1.4e-7 (its own space)
 PREDICTOR_KRYLOV_DIM = 10
 CORRECTOR_DEPTH = 2
 
