@@ -142,9 +142,10 @@ def krylov_correction(memo, S_times, S_change, r, directions, h, depth=1):
     step is the Galerkin one, ``h Z f(hT) Z^T r`` with ``T = Z^T S' Z`` over
     the widened orthonormal ``Z``: bounded by 1 on the spectrum of ``S'`` (the
     eigenvalues of ``T`` lie inside it), so L-stable, and zero where ``r`` is.
-    ``S_times(V) = S' V`` makes one product, with the ``g`` new vectors of
-    each column of ``r``; ``S_change(V) = E V`` is cheap. Rather than the
-    ``dim + 1`` products of a space of its own.
+    ``depth``: the widening's Krylov degrees on ``directions``, one product
+    ``S_times(V) = S' V`` each (of the ``g`` new vectors of each column of
+    ``r``), rather than the ``dim + 1`` of a space of its own;
+    ``S_change(V) = E V`` is cheap.
     """
     B, p, q = r.shape
     Z0, images = memo["basis"], memo["images"]
@@ -472,9 +473,9 @@ class ParameterEstimationError(AdaptiveLaw):
 
         With the Krylov step the corrector changes the predictor's interval by
         its new sample alone, so it widens the predictor's space by that
-        sample (:func:`krylov_correction`): one product with ``P`` where a
-        space of its own took ``krylov_dim + 1``. Dense, the two are
-        :meth:`prediction_function` and :meth:`interval_function`.
+        sample (:func:`krylov_correction`): :data:`CORRECTOR_DEPTH` products
+        with ``P`` where a space of its own took ``krylov_dim + 1``. Dense,
+        the two are :meth:`prediction_function` and :meth:`interval_function`.
         """
         f = self._interval(float(dt), unrolled)
         predict = functools.partial(f.func, *f.args, **{**f.keywords, "predict": True,
@@ -546,8 +547,9 @@ class ParameterEstimationError(AdaptiveLaw):
 #: (measured on this project's CPU, one run: the dense step was faster at 136 rows,
 #: 660 against 520 samples a second, the Krylov step at 210, 480 against 380)
 KRYLOV_ABOVE = 160
-#: and its Krylov space has this size (at 528 rows, 10 and 16 both agree with the
-#: dense law to 4e-10 over 1.5 s of learning)
+#: and its Krylov space has this size (at 528 rows, 10 and 16 both agreed with the
+#: dense law to 4e-10 over 1.5 s of learning, after a predictor of 8; the online loop's
+#: critic now takes its predictor and corrector below)
 KRYLOV_DIM = 10
 #: the Krylov space of the critic's predictor (at most); the corrector widens it by
 #: :data:`CORRECTOR_DEPTH` products of the new sample's vectors (:func:`krylov_correction`).
