@@ -363,7 +363,7 @@ def _low_rank_change(P, Q, theta, seed):
 def test_a_corrector_from_the_predictors_space_is_the_dense_step_of_the_changed_law(gain):
     """``krylov_correction`` widened to the whole space is the dense step of ``P + E`` to
     rounding; from a predictor's space of 10 of 40 widened twice by the change, as close to it
-    as a space of 10 of its own (2.4e-6 of the step's move here, both), with one product with
+    as a space of 10 of its own (2.4e-6 of the step's move here, both), with two products with
     ``P`` where that makes 11."""
     from torchadp.optim.pee import _krylov_law_correction, _krylov_law_step
 
