@@ -579,8 +579,9 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
           else regressor_filter_step(start, sample_before, sample, decay, c0, c1, unrolled,
                                      extra))
     kept = {k: v for k, v in state.items() if k not in ("PQ", "sample")}  # scale, draws
+    space = None  # what a Krylov prediction leaves its corrector
     if not isinstance(update, torch.Tensor) and not update:
-        return (theta, None) if predict and memo else theta if predict else (
+        return (theta, space) if predict and memo else theta if predict else (
             {**kept, "PQ": PQ, "sample": sample}, theta)
     # P, Q at the middle of the interval (their trapezoidal mean): the law's step is then
     # second order in dt for P, Q that change over it (the end values would give first)
@@ -595,7 +596,6 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
         def mean_P_times(X):
             return torch.baddbmm(small.symmetric_product(P0, X), U, torch.bmm(V[..., :p], X),
                                  beta=h, alpha=0.5)
-        Q_mid = torch.baddbmm(start[..., p:], U, V[..., p:], beta=h, alpha=0.5)
         if prediction is not None:  # the predictor's U, V changed in the new sample's columns
             U0, V0 = prediction["U"][..., 1:], prediction["V"][:, 1:]
             U1, V1 = U[..., 1:], V[:, 1:]
@@ -607,13 +607,13 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
             new = _krylov_law_correction(_matrix(theta), gain, dt, prediction,
                                          mean_P_times, P_change, Q_change,
                                          torch.cat([U1, U0], -1))
-        elif predict and memo:
-            new, space = _krylov_law_step(_matrix(theta), Q_mid, gain, dt, krylov_dim,
-                                          mean_P_times, memo=True)
-            space.update(U=U, V=V)
         else:
-            new = law_step(_matrix(theta), None, Q_mid, gain, dt, krylov_dim=krylov_dim,
-                           matvec=mean_P_times)
+            Q_mid = torch.baddbmm(start[..., p:], U, V[..., p:], beta=h, alpha=0.5)
+            keep = predict and memo
+            new = _krylov_law_step(_matrix(theta), Q_mid, gain, dt, krylov_dim, mean_P_times,
+                                   memo=keep)
+            if keep:
+                new, space = new[0], {**new[1], "U": U, "V": V}
     else:
         mid = (start + PQ) * 0.5
         new = law_step(_matrix(theta), mid[..., :p], mid[..., p:], gain, dt, unrolled,
@@ -623,7 +623,7 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
         new = new.clamp(min=lower, max=upper)
     new = where_update(update, new, theta)
     if predict:
-        return (new, space if krylov else None) if memo else new
+        return (new, space) if memo else new
     return {**kept, "PQ": PQ, "sample": sample}, new
 
 
