@@ -11,19 +11,20 @@ from __future__ import annotations
 import torch
 from torch.nn import functional as F
 
-_compiling = torch.compiler.is_compiling
+#: whether a graph is being built (dynamo or export): the library calls then give way
+compiling = torch.compiler.is_compiling
 
 
 def linear(x: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
     """``x M^T`` for ``x (..., k)`` and ``M (j, k)``: ``(..., j)``."""
-    if _compiling():
+    if compiling():
         return (x.unsqueeze(-2) * M).sum(-1)
     return F.linear(x, M)  # no transposed view (a compiled graph's inputs may not alias)
 
 
 def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a @ b`` for batched small matrices ``a (..., i, k)``, ``b (..., k, j)``."""
-    if _compiling():
+    if compiling():
         return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
     return a @ b
 
@@ -76,6 +77,6 @@ def solve_normal(g: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     is positive definite): elementwise, so the graph fuses it.
     """
     gt = g.mT
-    if _compiling():
+    if compiling():
         return solve_unrolled(matmul(gt, g), matmul(gt, v.unsqueeze(-1))).squeeze(-1)
     return torch.linalg.solve(gt @ g, gt @ v.unsqueeze(-1)).squeeze(-1)

@@ -262,6 +262,28 @@ LARGE = {"cpp.vec_isa_ok": True}
 BATCH_LAST_RUNS = 16
 
 
+#: a graph lays a carried tensor of at least this many numbers a run out in its own shape
+#: before it joins the flat state (:func:`_laid_out`)
+LAID_OUT_MIN = 4096
+
+
+def _laid_out(t: torch.Tensor, lead: int) -> torch.Tensor:
+    """``t``, inside a graph being built held in a buffer of its own shape where it is large.
+
+    Flattened into the join unbuffered, the producer of a large matrix (the
+    critic's ``[P | Q]``, 528 x 529 a run at n = 32) runs as one loop over its
+    numbers that finds its rows and columns by division, in scalar C++; in its
+    own shape its loops are rows and columns, in SIMD, and the join copies it.
+    """
+    if not small.compiling() or t.dim() - lead < 2 or math.prod(t.shape[lead:]) < LAID_OUT_MIN:
+        return t
+    import torch._inductor.inductor_prims  # noqa: F401  (registers the op; a build imports it)
+    strides = [1]
+    for size in reversed(t.shape[1:]):
+        strides.insert(0, strides[0] * size)
+    return torch.ops.prims.inductor_force_stride_order(t, strides)
+
+
 class Packing:
     """Where each tensor of a dict lies in one flat ``(..., width, B)`` tensor.
 
@@ -287,7 +309,8 @@ class Packing:
 
     def pack(self, tensors: dict, dtype: torch.dtype) -> torch.Tensor:
         """``(*lead[:-1], width, B)``: the tensors flattened, one above the other."""
-        return torch.cat([tensors[k].reshape(*tensors[k].shape[:self.lead], -1).movedim(-1, -2)
+        return torch.cat([_laid_out(tensors[k], self.lead)
+                          .reshape(*tensors[k].shape[:self.lead], -1).movedim(-1, -2)
                           .to(dtype) for k in self.slices], dim=-2)
 
     def unpack(self, flat: torch.Tensor) -> dict:
