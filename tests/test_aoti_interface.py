@@ -57,17 +57,21 @@ def test_the_interfaces_lock_is_held_by_one_process_and_taken_from_an_ended_one(
 
 
 def test_each_build_picks_its_simd_by_its_own_options():
+    # inductor keeps the instruction sets it finds for the process, the AVX-512 ones whatever
+    # cpp.vec_isa_ok was when first asked: each build finds them afresh by its own options
     import torch
     from torch._inductor import config, cpu_vec_isa
 
     from torchadp._inductor import fresh_vec_isa
 
-    fresh_vec_isa()
-    with config.patch({"cpp.vec_isa_ok": False}):
-        assert cpu_vec_isa.valid_vec_isa_list() == []  # a scalar build: none, kept by inductor
-    with config.patch({"cpp.vec_isa_ok": True}):
-        fresh_vec_isa()
-        found = cpu_vec_isa.valid_vec_isa_list()
+    def found(ok):
+        with config.patch({"cpp.vec_isa_ok": ok}):
+            fresh_vec_isa()
+            return [str(isa) for isa in cpu_vec_isa.valid_vec_isa_list()]
+
+    simd = found(True)
+    assert found(False) == []  # a scalar build after a SIMD one: scalar
+    assert found(True) == simd  # a SIMD build after a scalar one: the same SIMD as before
     if torch.backends.cpu.get_cpu_capability() != "DEFAULT":  # a CPU with SIMD
-        assert found
+        assert simd
     fresh_vec_isa()

@@ -37,14 +37,22 @@ def fresh_vec_isa() -> None:
     ``cpp.vec_isa_ok`` is False: after one scalar build every later build of
     the process was scalar too (the policy improvement's SIMD package built
     after a scalar one ran 2.63 ms a call, as the scalar one, against 1.47 ms).
+    The AVX-512 sets also keep their own answer (their ``__bool__`` is cached
+    without ``vec_isa_ok``, torch 2.13): the first False stayed, and a later
+    SIMD build took AVX2 (the paper's chunk at 1024 runs built after its
+    one-run chunk in one process: 6.45 against 5.60 to 6.07 s).
     """
     try:
         from torch._inductor import cpu_vec_isa
     except ImportError:
         return
-    clear = getattr(cpu_vec_isa.valid_vec_isa_list, "cache_clear", None)
-    if clear is not None:
-        clear()
+    cached = [cpu_vec_isa.valid_vec_isa_list] + [
+        klass.__dict__["__bool__"] for klass in vars(cpu_vec_isa).values()
+        if isinstance(klass, type) and "__bool__" in klass.__dict__]
+    for function in cached:
+        clear = getattr(function, "cache_clear", None)
+        if clear is not None:
+            clear()
 
 
 @contextlib.contextmanager

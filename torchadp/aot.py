@@ -17,7 +17,9 @@ sample, one step) run eagerly under a recording
 non-tensor arguments by value, the shapes and dtypes of its tensors, and the
 values of tensors it did not make: the plant's, the modules' and the laws'
 constants), with the inputs' shapes and dtypes, the inductor options, the
-versions of torch and Python, and a hash of torchadp's own sources. A user's
+versions of torch and Python, the CPU's SIMD (a cache shared by machines
+whose CPUs differ keeps a package per instruction set), and a hash of
+torchadp's own sources. A user's
 plant or basis that changes (its code or its constants) changes the key.
 Python that the recorded part does not reach (a branch taken only on other
 values) is not seen; the eager code stays the reference, and the tests hold
@@ -175,7 +177,8 @@ def fingerprint(body, args: tuple, options: dict) -> str:
     """
     digest = hashlib.sha256()
     flat = _flat(args)
-    for value in (torch.__version__, sys.version, platform.machine(), _sources_hash(),
+    for value in (torch.__version__, sys.version, platform.machine(),
+                  torch.backends.cpu.get_cpu_capability(), _sources_hash(),
                   sorted(options.items()), [(tuple(a.shape), a.dtype, a.device.type)
                                              for a in flat]):
         digest.update(repr(value).encode())
