@@ -123,11 +123,7 @@ def krylov_step(matvec, r, h, dim, memo=False):
     if k > 1:
         off = torch.cat(betas, 1).mT
         T = T + torch.diag_embed(off, 1) + torch.diag_embed(off, -1)
-    hT = h * T
-    eye = torch.eye(k, dtype=r.dtype, device=r.device)
-    D = eye + hT * (2 / 3) + hT @ hT * (1 / 6)
-    e1 = eye[:, :1]
-    y = torch.linalg.solve_ex(D, e1 + hT[..., :1] * (1 / 6))[0]  # (B, q, k, 1)
+    y = _rational_solve(h * T, torch.eye(k, 1, dtype=r.dtype, device=r.device))  # (B, q, k, 1)
     y = (y * beta0.mT.unsqueeze(-1)).reshape(B * q, k, 1)
     step = h * torch.bmm(basis[:, :k].mT, y).reshape(B, q, p).mT  # (B, p, q)
     return (step, {"basis": basis[:, :k], "images": torch.cat(images, 1)}) if memo else step
@@ -174,14 +170,18 @@ def krylov_correction(memo, S_times, S_change, r, directions, h, depth=1):
         G = rows(S_times(cols(Z[:, -g:], g)), g)
         SZ.append(G)
     SZ = torch.cat(SZ, 1)
-    k = Z.shape[1]
     T = torch.bmm(Z, SZ.mT)
     hT = (T + T.mT) * (0.5 * h)  # S' is symmetric: T is, up to rounding
-    c = torch.bmm(Z, rows(r, 1).mT)  # (B q, k, 1)
-    eye = torch.eye(k, dtype=r.dtype, device=r.device)
-    D = eye + hT * (2 / 3) + hT @ hT * (1 / 6)
-    y = torch.linalg.solve_ex(D, c + hT @ c * (1 / 6))[0]
+    y = _rational_solve(hT, torch.bmm(Z, rows(r, 1).mT))  # of r's coordinates, (B q, k, 1)
     return h * cols(torch.bmm(Z.mT, y).mT, 1)
+
+
+def _rational_solve(hT, c):
+    """``(I + 2hT/3 + (hT)^2/6)^-1 (I + hT/6) c``: :func:`law_step`'s rational function of a
+    Krylov space's small symmetric ``hT (..., k, k)``, applied to ``c (..., k, 1)``."""
+    eye = torch.eye(hT.shape[-1], dtype=hT.dtype, device=hT.device)
+    D = eye + hT * (2 / 3) + hT @ hT * (1 / 6)
+    return torch.linalg.solve_ex(D, c + hT @ c * (1 / 6))[0]
 
 
 def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None):
