@@ -5,7 +5,7 @@
 
 The critic law of an ``n``-state quadratic critic (``l = n(n+1)/2`` weights,
 ``Gamma2 = 1e3``, ``dt = 1e-3``, the Krylov step) takes one sample the way the
-online loop does (:class:`torchadp.step.OnlineStep`): a predictor, then a
+online loop does (:class:`torchadp.runtime.step.OnlineStep`): a predictor, then a
 corrector at a new sample a little away from the predictor's. Two schemes, each
 timed on the same ``P`` (a fixed random one, its spectrum over six decades):
 

@@ -13,7 +13,7 @@ call's milliseconds and the nanoseconds a rollout, and how far each package's
 figures are from the eager graph's of its layout. ``Packaged.SIMD_ROLLOUTS``
 decides which build an evaluation gets, ``TILE_ROLLOUTS`` the tiles' size. A
 figure, not a test: the numbers depend on the machine and its load. (Each
-build finds its SIMD afresh, ``torchadp._inductor.fresh_vec_isa``: before
+build finds its SIMD afresh, ``torchadp.compile.inductor.fresh_vec_isa``: before
 2026-12-21 a process's later builds could take another width than its first.)
 """
 

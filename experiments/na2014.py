@@ -74,7 +74,7 @@ import torch
 import torchadp as ta
 from models import na2014 as model
 from torchadp import metrics
-from torchadp.charts import LOG10_FLOOR
+from torchadp.monitor.charts import LOG10_FLOOR
 from torchadp.improvement import ModelPolicyImprovement
 
 from . import _trial

@@ -1,15 +1,24 @@
+import os
+
 import pytest
 import torch
 
 from torchadp import aot
 
+# the plain path for every process the tests start too (an experiment run as a command)
+os.environ["TORCHADP_CACHE_DIR"] = ""
+
 
 @pytest.fixture(autouse=True)
 def _no_packages():
-    """Compiled chunks are traced by ``torch.compile`` here, not packaged (:mod:`torchadp.aot`).
+    """The plain path: compiled chunks traced by ``torch.compile``, no package (:mod:`torchadp.aot`).
 
-    A package costs about 15 s a graph to build; inductor's disk cache serves
-    a trace in a few seconds. The tests of packages ask for ``package_cache``.
+    So the suite shows that torchadp works without its packages, the part of
+    :mod:`torchadp.compile` that leans most on torch's internals; and a
+    package costs about 15 s a graph to build, where inductor's disk cache
+    serves a trace in a few seconds. The tests of packages ask for
+    ``package_cache`` and are marked ``packages`` (``pytest -m "not packages"``
+    leaves them out).
     """
     aot.set_cache_dir(None)
     yield
@@ -44,7 +53,16 @@ def refused(tmp_path, capsys):
     return check
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "packages: a test of torchadp's compiled packages "
+                                       "(it asks for the package_cache fixture)")
+
+
 def pytest_collection_modifyitems(items):
-    """The tests of an ``xdist_group`` first (the Ray cluster's: about 110 s on one worker, one
-    after another): collected last, they were the suite's tail while the other worker idled."""
+    """Marks the tests of packages; the tests of an ``xdist_group`` first (the Ray cluster's:
+    about 110 s on one worker, one after another): collected last, they were the suite's tail
+    while the other worker idled."""
+    for item in items:
+        if "package_cache" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.packages)
     items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)

@@ -15,7 +15,7 @@ import torch
 
 from experiments import na2014 as experiment
 from torchadp import aot
-from torchadp.step import CompiledChunk
+from torchadp.runtime.step import CompiledChunk
 
 CHUNK = 400
 ROOT = Path(__file__).resolve().parents[1]
@@ -121,7 +121,7 @@ def test_a_graph_with_lead_joins_builds_its_joins_rows_first_to_the_same_values(
 def test_batch_last_lays_buffers_of_that_many_rows_out_rows_fastest_while_open():
     from torch._inductor import ir
 
-    from torchadp._inductor import batch_last
+    from torchadp.compile.inductor import batch_last
 
     def buffer(size):
         return ir.ComputedBuffer(name="buf0", data=None, layout=ir.FlexibleLayout(
@@ -166,7 +166,7 @@ _FRESH = """
 import json, sys
 import torch
 from experiments import na2014 as experiment
-from torchadp import _threads
+from torchadp.utils import threads as _threads
 settings = json.loads(sys.argv[1])
 loop = experiment.build(settings, compile=True, chunk_steps={chunk})
 run = loop.run()
@@ -244,7 +244,7 @@ def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cach
                                                                      monkeypatch):
     from torch import _inductor
 
-    from torchadp._inductor import OPTION
+    from torchadp.compile.inductor import OPTION
 
     calls = []
 

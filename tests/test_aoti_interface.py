@@ -7,7 +7,7 @@ package it builds matches eager and torch's own loader there).
 import subprocess
 import sys
 
-from torchadp import _aoti_interface as interface
+from torchadp.compile import aoti_interface as interface
 
 WRAPPER = """#include <a.h>
 // Definition of AOTI runtime interface functions
@@ -62,7 +62,7 @@ def test_each_build_picks_its_simd_by_its_own_options():
     import torch
     from torch._inductor import config, cpu_vec_isa
 
-    from torchadp._inductor import fresh_vec_isa
+    from torchadp.compile.inductor import fresh_vec_isa
 
     def found(ok):
         with config.patch({"cpp.vec_isa_ok": ok}):

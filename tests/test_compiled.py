@@ -11,6 +11,7 @@ import torch
 
 import torchadp as ta
 from experiments import na2014 as experiment
+from torchadp.runtime import loop as loop_module
 
 CHUNK = 400
 
@@ -133,7 +134,7 @@ def test_auto_falls_back_to_eager_when_the_plant_cannot_be_compiled(monkeypatch)
     def branchy(x, u):  # a Python branch on a tensor's value: no whole graph to be had
         return na2014.dynamics(x, u) * (1.0 if float(x.abs().sum()) >= 0 else -1.0)
 
-    monkeypatch.setattr(ta.loop, "COMPILE_MIN_STEPS", 10)
+    monkeypatch.setattr(loop_module, "COMPILE_MIN_STEPS", 10)
     settings = _settings(T=0.05)
     auto = experiment.build(settings, compile="auto")
     auto.plant = branchy
@@ -170,7 +171,7 @@ def test_compiled_probing_matches_eager():
 
 
 def test_packing_round_trips_every_tensor_exactly():
-    from torchadp.step import Packing
+    from torchadp.runtime.step import Packing
 
     g = torch.Generator().manual_seed(0)
     B = 3
@@ -194,7 +195,7 @@ def test_packing_round_trips_every_tensor_exactly():
 
 
 def test_whole_chunks_are_chosen_where_they_fit_the_run():
-    from torchadp.loop import _chunk_steps
+    from torchadp.runtime.chunked import chunk_steps as _chunk_steps
 
     loop = experiment.build(_settings(T=20.0, batch=256), compile=True)
     # records every 10th sample (the ones booked): 4880 samples of 256 runs fit; the largest
@@ -210,8 +211,8 @@ def test_whole_chunks_are_chosen_where_they_fit_the_run():
 
 
 def test_a_chunk_whose_stack_allocation_fails_compiles_without_it(monkeypatch):
-    from torchadp._inductor import OPTION, stack_allocation_options
-    from torchadp.step import CompiledChunk
+    from torchadp.compile.inductor import OPTION, stack_allocation_options
+    from torchadp.runtime.step import CompiledChunk
 
     assert OPTION in stack_allocation_options()  # this torch has what the stack needs
     jit = CompiledChunk._jit
@@ -234,7 +235,7 @@ def test_a_chunk_whose_stack_allocation_fails_compiles_without_it(monkeypatch):
 
 
 def test_the_chunk_records_the_booked_samples_only():
-    from torchadp.step import CompiledChunk
+    from torchadp.runtime.step import CompiledChunk
 
     quiet = experiment.build(_settings(T=2.0), compile=True, chunk_steps=CHUNK)
     assert quiet._chunk.stride == 10  # the records' samples
@@ -254,12 +255,13 @@ def test_the_chunk_records_the_booked_samples_only():
 
 
 def test_tiles_of_the_batch_run_in_threads_as_one_batch(monkeypatch, package_cache):
-    from torchadp import aot, step
-    from torchadp.step import CompiledChunk
+    from torchadp import aot
+    from torchadp.runtime import step
+    from torchadp.runtime.step import CompiledChunk
 
     # four runs with their own noise: two tiles of two, each in its own thread (800 samples,
     # two chunks), through one package built as for many runs: every buffer with its runs
-    # last in memory, in SIMD over them (torchadp._inductor.batch_last)
+    # last in memory, in SIMD over them (torchadp.compile.inductor.batch_last)
     monkeypatch.setattr(step, "BATCH_LAST_RUNS", 2)
     built, packaged = [], aot.packaged
     monkeypatch.setattr(aot, "packaged", lambda *a, **k: built.append(a[4]) or packaged(*a, **k))
@@ -325,7 +327,7 @@ def test_a_chunk_of_large_laws_takes_the_library_solves_and_matches_eager(monkey
     # takes about 90 s to build here (the speed: the README's "Large laws compiled"). The
     # filters' [P | Q] join the carried state laid out in their own shapes, as at n = 32
     from experiments import scaling
-    from torchadp import step
+    from torchadp.runtime import step
 
     monkeypatch.setattr(step, "LAID_OUT_MIN", 64)
     compile = torch.compile

@@ -9,7 +9,7 @@ import torchadp as ta
 from experiments import generic_bases as gb
 from models import na2014
 from torchadp.bases import Polynomial
-from torchadp.step import rk4_step
+from torchadp.runtime.step import rk4_step
 
 
 def test_a_polynomial_basis_recovers_a_polynomial_plant():

@@ -6,7 +6,7 @@ import torch
 import torchadp as ta
 from models import na2014
 from problems import C_TRUE, paper_setup
-from torchadp.step import rk4_step
+from torchadp.runtime.step import rk4_step
 
 
 def regression_residual(dt, T=1.0, x0=(0.3, -0.2)):

@@ -433,7 +433,7 @@ def test_off_trajectory_settings_are_checked():
 
 
 def test_filter_step_adds_the_held_samples():
-    from torchadp.discretize import foh_coefficients
+    from torchadp.optim.discretize import foh_coefficients
     from torchadp.optim.pee import regressor_filter_step
 
     g = torch.Generator().manual_seed(0)

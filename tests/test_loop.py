@@ -11,7 +11,7 @@ import torch
 import torchadp as ta
 from models import na2014
 from problems import C_TRUE, paper_setup
-from torchadp.step import rk4_step
+from torchadp.runtime.step import rk4_step
 
 
 def test_rk4_is_fourth_order():
@@ -125,7 +125,7 @@ def test_the_event_records_checksums_are_crc32c():
 
     from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
 
-    from torchadp import _events
+    from torchadp.monitor import events as _events
 
     def masked(crc):  # TFRecord's mask of a CRC
         return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
@@ -144,7 +144,7 @@ def test_the_loggers_summaries_are_those_torchs_writer_makes():
     pytest.importorskip("tensorboard")
     from torch.utils.tensorboard import summary
 
-    from torchadp import _events
+    from torchadp.monitor import events as _events
 
     assert _events.scalars({"a/b": 1.5}) == summary.scalar("a/b", 1.5)
     assert _events.text("events/fault", "at 1.2 s") == summary.text("events/fault", "at 1.2 s")
@@ -391,7 +391,7 @@ def test_the_callback_sees_the_run_so_far_every_period_and_can_stop_it():
 
 
 def test_booked_samples_index_as_slices_where_evenly_spaced():
-    from torchadp.recorder import index_of
+    from torchadp.runtime.recorder import index_of
 
     x = torch.arange(40.0).reshape(20, 2)
     for values in ([3], [0, 5, 10, 15], [2, 3, 4], [1, 2, 7], [4, 2]):

@@ -8,7 +8,7 @@ import scipy.integrate
 import scipy.linalg
 import torch
 
-from torchadp.discretize import foh_coefficients
+from torchadp.optim.discretize import foh_coefficients
 from torchadp.optim import ParameterEstimationError, RecursiveLeastSquares, law_step
 
 THETA = torch.tensor([[[2.0, -1.0], [0.5, 3.0], [-1.5, 0.25]]], dtype=torch.float64)  # (1, 3, 2)
@@ -252,7 +252,7 @@ def test_error_bound_below_agrees_with_the_error_bound():
 
 @pytest.mark.parametrize("p", [1, 3, 6])
 def test_unrolled_solve_and_definiteness_agree_with_linalg(p):
-    from torchadp._small import solve_unrolled
+    from torchadp.compile.small import solve_unrolled
     from torchadp.optim.pee import positive_definite_unrolled
 
     g = torch.Generator().manual_seed(p)
@@ -276,7 +276,7 @@ def test_unrolled_solve_and_definiteness_agree_with_linalg(p):
 def test_symmetric_product_is_the_matrix_product(columns):
     """``(X^T P)^T`` column by column up to ``THIN_COLUMNS``, one product above: ``P X`` for a
     symmetric ``P``, and on a view of the packed ``[P | Q]`` as the law passes it."""
-    from torchadp._small import THIN_COLUMNS, symmetric_product
+    from torchadp.compile.small import THIN_COLUMNS, symmetric_product
 
     assert 2 <= THIN_COLUMNS < 9
     g = torch.Generator().manual_seed(columns)

@@ -109,7 +109,7 @@ def test_loss_of_excitation_is_reported():
 
 
 def test_the_excitation_monitor_reports_each_episode_once_at_the_sample_its_window_ends():
-    from torchadp.guard import ExcitationMonitor
+    from torchadp.monitor.guard import ExcitationMonitor
 
     # dt 0.1 s, window 0.3 s; run 0 low from step 1 on, run 1 low over steps 3-6 and 8-9,
     # run 2 never: run 0 is due at step 4 (0.4 - 0.1 >= 0.3), run 1 at step 6, in the

@@ -57,7 +57,7 @@ def test_thread_count_is_restored_after_a_divergence(two_threads):
     (3, 1024, 2, 2), (4, 2, 2, 2), (None, 1024, 2, 1), (1, 1024, 2, 1)])
 def test_compiled_chunk_tiles_are_chosen_by_batch_and_cores(monkeypatch, threads, batch, cores,
                                                             tiles):
-    from torchadp import _threads
+    from torchadp.utils import threads as _threads
 
     monkeypatch.setattr(_threads.os, "sched_getaffinity", lambda pid: set(range(cores)),
                         raising=False)
@@ -69,7 +69,7 @@ def test_calls_in_parallel_give_their_results_in_order_and_raise_after_all_ended
     import threading
     import time
 
-    from torchadp import _threads
+    from torchadp.utils import threads as _threads
 
     assert _threads.in_parallel([lambda: 1, lambda: 2, lambda: 3]) == [1, 2, 3]
     # each call in a thread of its own (a compiled graph's small outputs are its thread's),

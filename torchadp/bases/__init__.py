@@ -1,7 +1,6 @@
 """Pluggable feature maps for the identifier regressor ``f(x)`` and the critic ``Phi(e)``."""
 
-from .base import Basis
-from .concat import Concatenated
+from .base import Basis, Concatenated
 from .custom import Custom
 from .fourier import RandomFourier
 from .polynomial import Polynomial

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from .._validation import positive_tensor
+from ..utils.validation import positive_tensor
 from .base import Basis
 
 

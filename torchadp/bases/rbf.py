@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from .._validation import positive_tensor
+from ..utils.validation import positive_tensor
 from .base import Basis
 
 

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from .. import _validation as check
+from ..utils import validation as check
 
 
 class PolicyImprovement:

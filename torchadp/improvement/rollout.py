@@ -6,13 +6,12 @@ import math
 
 import torch
 
-from .. import _small as small
-from .. import _threads
-from .. import _validation as check
-from .. import aot
+from ..compile import packages as aot
+from ..compile import small
+from ..utils import threads as _threads
+from ..utils import validation as check
 from . import sensitivity
 from .base import PolicyImprovement
-
 
 #: rollouts in one evaluation of the improvement's objective at most (runs beyond go in
 #: groups): each holds about 40 kB of autograd graph (1024 runs of 256 starts in one: 11 GB)

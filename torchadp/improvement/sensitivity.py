@@ -29,9 +29,10 @@ import operator
 
 import torch
 
-from .. import _threads
-from .. import aot
 from ..bases import Basis, Concatenated, Custom
+from ..compile import internals
+from ..compile import packages as aot
+from ..utils import threads as _threads
 
 
 def applies(controller) -> bool:
@@ -107,9 +108,8 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
         xd, us, e0 = xd.mT.contiguous(), us.mT.contiguous(), e0.mT
         carry = torch.cat([xd[0, 0] + e0, e0.new_zeros(n * l + 1 + l, R)])
         if graph:
-            from torch._higher_order_ops.scan import scan
-
-            carry, _ = scan(lambda c, xs: (step(c, xs), xs[0].new_zeros(0)), carry, (xd, us))
+            carry, _ = internals.scan(lambda c, xs: (step(c, xs), xs[0].new_zeros(0)), carry,
+                                      (xd, us))
         else:
             for i in range(xd.shape[0]):
                 carry = step(carry, (xd[i], us[i]))
@@ -128,7 +128,7 @@ def cost_and_gradient(controller, dt: float, decay: float, graph: bool = False,
 
 #: the rollouts are written out number by number (:func:`_written_out`) where the regressor's
 #: features, the critic's weights and the inputs are at most this many (as the loop's solves,
-#: :data:`torchadp.step.COMPILE_MAX_FEATURES`); above, as tensors of them (:func:`_as_tensors`)
+#: :data:`torchadp.runtime.step.COMPILE_MAX_FEATURES`); above, as tensors of them (:func:`_as_tensors`)
 WRITTEN_OUT_MAX = 16
 
 

@@ -8,8 +8,10 @@ baselines it is compared with (``experiments/compare_laws.py``).
 from .base import AdaptiveLaw, regression_sample
 from .gradient import NormalisedGradient
 from .observer import ObserverGradient
+from .off_trajectory import OffTrajectorySamples
 from .pee import ParameterEstimationError, law_step, regressor_filter_step
 from .rls import RecursiveLeastSquares
 
-__all__ = ["AdaptiveLaw", "NormalisedGradient", "ObserverGradient", "ParameterEstimationError",
-           "RecursiveLeastSquares", "law_step", "regression_sample", "regressor_filter_step"]
+__all__ = ["AdaptiveLaw", "NormalisedGradient", "ObserverGradient", "OffTrajectorySamples",
+           "ParameterEstimationError", "RecursiveLeastSquares", "law_step", "regression_sample",
+           "regressor_filter_step"]

@@ -127,7 +127,7 @@ class AdaptiveLaw(Optimizer):
 
         The online loop's predictor: the critic's sample at the new time is
         taken with the weights there, predicted by ``g``, before the step
-        proper (:class:`~torchadp.step.OnlineStep`). By default the estimate of
+        proper (:class:`~torchadp.runtime.step.OnlineStep`). By default the estimate of
         :meth:`interval_function`; a law may predict more cheaply, leaving out
         state the prediction does not need.
         """

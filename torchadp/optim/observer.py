@@ -6,8 +6,8 @@ import functools
 
 import torch
 
-from .. import _small as small
-from .._validation import positive_float
+from ..compile import small
+from ..utils.validation import positive_float
 from .base import AdaptiveLaw, positive_gain, where_update
 
 

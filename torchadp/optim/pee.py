@@ -7,11 +7,11 @@ import math
 
 import torch
 
-from .. import _small as small
-from ..discretize import foh_coefficients
-from ..off_trajectory import OffTrajectorySamples
-from .base import (AdaptiveLaw, eigenvalue_range, matrix as _matrix, positive_gain,
-                   regression_sample, where_update)
+from ..compile import small
+from .base import AdaptiveLaw, eigenvalue_range, positive_gain, regression_sample, where_update
+from .base import matrix as _matrix
+from .discretize import foh_coefficients
+from .off_trajectory import OffTrajectorySamples
 
 __all__ = ["ParameterEstimationError", "law_step", "regression_sample", "regressor_filter_step",
            "eigenvalue_range"]
@@ -39,7 +39,7 @@ def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False, e
     ``PQ = [P | Q]`` of shape ``(B, p, p + n)``, with the products linear
     between two samples (``sample0``, ``sample1``: :func:`regression_sample`
     at each end). The coefficients come from
-    :func:`torchadp.discretize.foh_coefficients` with rate ``ell``.
+    :func:`torchadp.optim.discretize.foh_coefficients` with rate ``ell``.
     ``unrolled``: the rank-two update as a broadcast sum, as it always is inside a
     graph being built: one pass over ``PQ``, where MKL's ``baddbmm`` there copies,
     scales and updates it in three (at ``p = 528``: 105 against 230 us compiled).
@@ -132,7 +132,7 @@ def krylov_step(matvec, r, h, dim, memo=False):
 def krylov_correction(memo, S_times, S_change, r, directions, h, depth=1):
     """:func:`krylov_step` for ``S' = S + E``, ``E`` of low rank, from the space ``memo`` built for ``S``.
 
-    The online loop's corrector (:class:`~torchadp.step.OnlineStep`) steps
+    The online loop's corrector (:class:`~torchadp.runtime.step.OnlineStep`) steps
     with the operator of its predictor changed by the new sample alone: the
     space the predictor built (``memo`` of :func:`krylov_step`) is widened by
     ``directions (B, p, g)``, which span the ranges of ``E`` and of the change
@@ -212,7 +212,7 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
         ``L`` of a symmetric positive definite matrix.
     dt : float
     unrolled : bool, default False
-        Solve with :func:`torchadp._small.solve_unrolled` (for a compiled loop, small ``p``)
+        Solve with :func:`torchadp.compile.small.solve_unrolled` (for a compiled loop, small ``p``)
         instead of ``torch.linalg.solve_ex``.
     krylov_dim : int, optional
         Apply the step's rational function in a Krylov space of this size
@@ -319,7 +319,7 @@ class ParameterEstimationError(AdaptiveLaw):
 
     **Discretisation.** Between samples the products ``phi phi^T`` and
     ``phi y^T`` are linear (first-order hold) and ``P``, ``Q`` are integrated
-    exactly (see :mod:`torchadp.discretize`). Both use the same weights, so
+    exactly (see :mod:`torchadp.optim.discretize`). Both use the same weights, so
     when ``y = theta^T phi`` holds at the samples, ``Q = P theta`` holds exactly
     and (12) carries over to the discrete filters. The law is then integrated
     with ``P``, ``Q`` held at their mean over the interval (the mean of their

@@ -6,7 +6,7 @@ import functools
 
 import torch
 
-from .. import _small as small
+from ..compile import small
 from .base import AdaptiveLaw, matrix, positive_gain, where_update
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from . import _small as small
+from ..compile import small
 from .critic import Critic
 from .identifier import Identifier
 

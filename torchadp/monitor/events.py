@@ -173,8 +173,11 @@ def hparams(params: dict, metrics: dict) -> list:
     """
     from tensorboard.compat.proto.summary_pb2 import Summary
     from tensorboard.plugins.hparams import api_pb2
-    from tensorboard.plugins.hparams.plugin_data_pb2 import (HParamsPluginData,
-                                                             SessionEndInfo, SessionStartInfo)
+    from tensorboard.plugins.hparams.plugin_data_pb2 import (
+        HParamsPluginData,
+        SessionEndInfo,
+        SessionStartInfo,
+    )
 
     start, infos = SessionStartInfo(), []
     for name, value in params.items():

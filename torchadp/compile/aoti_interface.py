@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from .checkpoint import _pid_alive
+from ..utils.checkpoint import _pid_alive
 
 #: the line that ends the interface's definitions in the wrapper
 END = '} // extern "C"'

@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from . import _small as small
-from . import _validation as check
-from .bases import Basis
+from ..bases import Basis
+from ..compile import small
+from ..utils import validation as check
 
 
 class Critic(nn.Module):

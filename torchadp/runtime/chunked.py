@@ -39,7 +39,7 @@ def chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps, N
 
 
 class ChunkRunner:
-    """Runs a simulated loop's samples in compiled chunks of ``K`` (:class:`~torchadp.step.CompiledChunk`).
+    """Runs a simulated loop's samples in compiled chunks of ``K`` (:class:`~torchadp.runtime.step.CompiledChunk`).
 
     Chunks are aligned to the run (resuming mid-chunk gives the same
     arithmetic) and end at every multiple of the ``periods`` (checkpoints,
@@ -55,7 +55,7 @@ class ChunkRunner:
     periods : list of int
         Sample periods at which chunks end.
     tiles, stride : int
-        As for :class:`~torchadp.step.CompiledChunk`.
+        As for :class:`~torchadp.runtime.step.CompiledChunk`.
     fall_back : bool
         On an error building or running a graph, warn and go eager
         (``compile='auto'``) instead of raising.
@@ -94,7 +94,7 @@ class ChunkRunner:
     def run(self, first: int, last: int, state: dict, inputs: dict):
         """``(state, records)`` after samples ``first .. last``; None on a fault or a failure.
 
-        ``inputs``: :meth:`~torchadp.simulator.SimulatedPlant.chunk_inputs`, padded to ``K``.
+        ``inputs``: :meth:`~torchadp.runtime.simulator.SimulatedPlant.chunk_inputs`, padded to ``K``.
         On a failure with ``fall_back`` the runner goes (:attr:`chunk` None).
         """
         count = last - first + 1

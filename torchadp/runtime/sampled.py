@@ -7,13 +7,12 @@ from typing import Callable, NamedTuple
 
 import torch
 
+from ..monitor.guard import ExcitationMonitor, ExcitationWatch, FaultGuard
+from ..monitor.loggers import Logger, NullLogger
 from .controller_state import ControllerState
-from .guard import ExcitationMonitor, ExcitationWatch, FaultGuard
-from .loggers import Logger, NullLogger
 from .reference import ReferenceBlocks, check_signal
 from .sample_graph import compiled_run, sample_function
-from .step import (COMPILE_MAX_FEATURES, OnlineStep, Packing, out_of_bounds,
-                   solves_written_out)
+from .step import COMPILE_MAX_FEATURES, OnlineStep, Packing, out_of_bounds, solves_written_out
 
 
 class Report(NamedTuple):
@@ -89,7 +88,7 @@ class SampledController(ControllerState):
         The longest interval (in samples) a late sample closes.
     compile : bool, default False
         The sample as one graph; for ``p``, ``l``, ``m`` up to
-        :data:`~torchadp.step.COMPILE_MAX_FEATURES` (its solves are written out).
+        :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES` (its solves are written out).
     excitation_watch : ExcitationWatch or None, default ExcitationWatch()
         Checked every ``watch_every`` samples (eigenvalues: kept off most samples).
     logger : Logger, optional

@@ -6,7 +6,7 @@ import warnings
 
 import torch
 
-from .guard import SIGNALS, Divergence, find_faults
+from ..monitor.guard import SIGNALS, Divergence, find_faults
 
 
 class FaultHandling:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-from . import _validation as check
+from ..utils import validation as check
 
 #: the signals the guard checks, in the order of their bounds
 SIGNALS = ("state", "measurement", "control", "C_hat", "W_hat")

@@ -6,7 +6,7 @@ from typing import Callable
 
 import torch
 
-from . import _validation as check
+from ..utils import validation as check
 from .reference import check_signal, on_grid, on_times
 from .step import rk4_step
 

@@ -7,14 +7,15 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import save_atomic
+from ..compile import internals
+from ..utils.checkpoint import save_atomic
 
 
 class CheckpointState:
     """The checkpoint role of :class:`~torchadp.OnlineLoop` (a mixin on its roles' state).
 
-    The plant's state (:class:`~torchadp.simulator.SimulatedPlant`) and the
-    controller's (:class:`~torchadp.controller_state.ControllerState`) as one
+    The plant's state (:class:`~torchadp.runtime.simulator.SimulatedPlant`) and the
+    controller's (:class:`~torchadp.runtime.controller_state.ControllerState`) as one
     flat dict; the copy of the last good one the fault guard puts back;
     :meth:`state_dict` and :meth:`load_state_dict` over every role.
     """
@@ -35,8 +36,8 @@ class CheckpointState:
         each step, so references keep them; the estimates and the identifier's
         filters change in place and are copied, in one batched copy.
         """
-        torch._foreach_copy_(list(self._good_copies.values()),
-                             list(self.sampled.inplace.values()))
+        internals.copy_all_(list(self._good_copies.values()),
+                            list(self.sampled.inplace.values()))
         good = self._live()
         good.update(self._good_copies)
         self._good, self._good_step = good, self.step

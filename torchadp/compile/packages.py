@@ -3,7 +3,7 @@
 ``torch.compile`` traces a graph's Python in every process (the paper's
 chunk: 3.4 s of dynamo tracing, after 2.5 s of importing dynamo and
 inductor), even when inductor's disk cache then serves the C++. Here a graph
-(the loop's chunk, :class:`torchadp.step.CompiledChunk`; the policy
+(the loop's chunk, :class:`torchadp.runtime.step.CompiledChunk`; the policy
 improvement's rollouts, :mod:`torchadp.improvement.sensitivity`) is exported
 once (``torch.export``), built by AOTInductor into a package
 (``torch._inductor.aoti_compile_and_package``) and stored under a key; a later
@@ -33,7 +33,7 @@ each process, the path GPUs take too, and the improvement differentiates by
 autograd) and :func:`clear_cache` deletes the packages. Building one costs
 10 to 30 s (the paper's chunk about 15 s, cold); loading it 2 ms. The builds
 share one compiled object of AOTInductor's runtime interface, kept beside the
-packages (:mod:`torchadp._aoti_interface`: 5 s of ``g++`` a build, after the
+packages (:mod:`torchadp.compile.aoti_interface`: 5 s of ``g++`` a build, after the
 first). Where a process will need two, :func:`prepare` starts the second's
 build in another process, so the two are built side by side.
 """
@@ -54,7 +54,7 @@ from pathlib import Path
 import torch
 from torch.overrides import TorchFunctionMode
 
-from . import _aoti_interface
+from . import aoti_interface as _aoti_interface
 
 __all__ = ["cache_dir", "set_cache_dir", "clear_cache"]
 
@@ -103,8 +103,8 @@ def clear_cache() -> int:
 def _sources_hash() -> str:
     """A hash of torchadp's own source files: a package built by other code is another key."""
     digest = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.rglob("*.py")):
-        digest.update(path.relative_to(Path(__file__).parent).as_posix().encode())
+    for path in sorted(Path(__file__).parents[1].rglob("*.py")):
+        digest.update(path.relative_to(Path(__file__).parents[1]).as_posix().encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()
 
@@ -233,7 +233,7 @@ def _lead_joins(module) -> None:
     laid out as the join's shape: a basis's features stacked along their last
     dimension (``(R, F)``) are written a number at a time, ``F`` apart, and
     read so. A graph whose rollouts lie last (:mod:`torchadp.improvement.sensitivity`),
-    or a chunk built with its runs last (:data:`torchadp.step.BATCH_LAST_RUNS`),
+    or a chunk built with its runs last (:data:`torchadp.runtime.step.BATCH_LAST_RUNS`),
     says so by ``graph.lead_joins = True``; its joins then write and read whole
     rows of rollouts or runs, in SIMD.
     """
@@ -331,7 +331,7 @@ def _literal(graph, value: torch.Tensor, like, before):
 
 
 #: an ``options`` entry of :func:`packaged` that is torchadp's, not inductor's: the number
-#: of runs whose buffers are laid out runs last (:func:`torchadp._inductor.batch_last`)
+#: of runs whose buffers are laid out runs last (:func:`torchadp.compile.inductor.batch_last`)
 BATCH_LAST = "torchadp.batch_last"
 
 
@@ -339,14 +339,14 @@ def compile_program(program, options: dict, path: Path) -> None:
     """Write the AOTInductor package of the exported ``program`` to ``path``.
 
     Inductor's temporaries go on the C++ stack where it can
-    (:mod:`torchadp._inductor`); built without that where it fails.
+    (:mod:`torchadp.compile.inductor`); built without that where it fails.
     ``options[BATCH_LAST]`` (when set): the buffers of that many rows laid out
     rows last, and inductor's own graph cache not used (it keys the graph and
     the options, not the layout; the package is this build's cache).
     """
     from torch._inductor import aoti_compile_and_package
 
-    from ._inductor import batch_last, fresh_vec_isa, stack_allocation_options
+    from .inductor import batch_last, fresh_vec_isa, stack_allocation_options
 
     options = dict(options)
     runs = options.pop(BATCH_LAST, 0)
@@ -416,7 +416,7 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict,
     import subprocess
 
     process = subprocess.Popen(
-        [sys.executable, "-c", "import torchadp.aot as a; a._builder()"],
+        [sys.executable, "-c", "import torchadp.compile.packages as a; a._builder()"],
         # one thread; this process's import path (torchadp may be found by a path set here)
         env={**os.environ, "OMP_NUM_THREADS": "1",
              "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)},
@@ -468,7 +468,7 @@ def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=
     The key is :func:`fingerprint` of ``sample(*sample_args)`` (a part of the graph's work: one
     sample, one step) with the inductor ``options`` (:data:`BATCH_LAST` among them, where given),
     what else ``key`` (a dict) names, and the shapes of ``args``, the graph's inputs. On CPU
-    inductor's temporaries go on the stack where it can (:mod:`torchadp._inductor`; built
+    inductor's temporaries go on the stack where it can (:mod:`torchadp.compile.inductor`; built
     without if that fails). None where packages are off (:func:`cache_dir`) or the graph cannot
     be exported or built (with a warning): the caller compiles or runs it otherwise. ``path``:
     what :func:`prepare` returned for the same arguments (the key is not taken again: a
@@ -698,7 +698,8 @@ def _builder() -> None:
     import ast
 
     from torch._inductor import aoti_compile_and_package  # noqa: F401  (imported while the
-    from ._inductor import stack_allocation_options  # other process exports the program)
+
+    from .inductor import stack_allocation_options  # other process exports the program)
 
     stack_allocation_options()
     saved, target, options = (sys.stdin.readline().rstrip("\n") for _ in range(3))

@@ -7,9 +7,9 @@ import math
 import torch
 from torch import nn
 
-from . import _small as small
-from . import _validation as check
-from .bases import Basis
+from ..bases import Basis
+from ..compile import internals, small
+from ..utils import validation as check
 
 
 class Identifier(nn.Module):
@@ -148,8 +148,8 @@ class Identifier(nn.Module):
     @torch.no_grad()
     def update(self, x: torch.Tensor, u_held: torch.Tensor, dt: float) -> None:
         """Advance the filters (4) to the new sample ``x``; ``u_held`` was applied since the last."""
-        torch._foreach_copy_(list(self.filters()),
-                             list(self.filter_step(self.filters(), x, u_held, dt)))
+        internals.copy_all_(list(self.filters()),
+                            list(self.filter_step(self.filters(), x, u_held, dt)))
 
     def regression(self, filters: tuple | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The sample ``(phi, y) = (f_f, x_f' - A x_f - B u_f)`` of eq. (11).

@@ -7,8 +7,8 @@ import math
 
 import torch
 
-from . import _small as small
-from . import _validation as check
+from ..compile import small
+from ..utils import validation as check
 
 
 @functools.lru_cache(maxsize=None)

@@ -7,7 +7,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from . import _events
+from . import events as _events
 
 
 class Logger:
@@ -144,7 +144,7 @@ class TensorBoardLogger(Logger):
         (whose writer checksums each record in pure Python on a thread of its
         own, holding the GIL beside the loop), the paper's run's scalars made
         its 0.25 s loop 0.36 s on this project's 2-core machine. ``0`` writes
-        each call at once. The events are written by :mod:`torchadp._events`
+        each call at once. The events are written by :mod:`torchadp.monitor.events`
         (tensorboard's protocol buffers, not its writer).
     """
 

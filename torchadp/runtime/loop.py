@@ -9,25 +9,24 @@ from typing import Callable
 
 import torch
 
-from . import _threads
-from . import _validation as check
+from ..improvement import PolicyImprovement
+from ..model.tracking import TrackingController
+from ..monitor.charts import RunLog
+from ..monitor.guard import SIGNALS, ExcitationMonitor, ExcitationWatch, FaultGuard
+from ..monitor.loggers import Logger, NullLogger
+from ..optim import AdaptiveLaw
+from ..optim.base import eigenvalue_range
+from ..utils import threads as _threads
+from ..utils import validation as check
 from .bookkeeping import Bookkeeping
-from .charts import RunLog
 from .chunked import ChunkRunner
-from .chunked import chunk_steps as _chunk_steps  # noqa: F401  (tests reach it here)
 from .controller_state import ControllerState
 from .fault_handling import FaultHandling
-from .guard import SIGNALS, ExcitationMonitor, ExcitationWatch, FaultGuard
-from .improvement import PolicyImprovement
-from .loggers import Logger, NullLogger
-from .optim import AdaptiveLaw
-from .optim.base import eigenvalue_range
+from .loop_options import check_loop_options
 from .loop_state import CheckpointState
 from .recorder import Recorder, Trajectory
 from .simulator import SimulatedPlant
-from .step import COMPILE_MAX_FEATURES  # noqa: F401  (where it was defined before, documented)
 from .step import OnlineStep, out_of_bounds, solves_written_out
-from .tracking import TrackingController
 
 __all__ = ["OnlineLoop", "Trajectory", "simulate"]
 
@@ -65,15 +64,15 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
     ``dt/2``). All ``B`` runs go together along the batch dimension.
 
     The loop composes its roles: the plant's integration and the signals on
-    the grid (:class:`~torchadp.simulator.SimulatedPlant`), the controller's
-    state and samples (:class:`~torchadp.controller_state.ControllerState`,
+    the grid (:class:`~torchadp.runtime.simulator.SimulatedPlant`), the controller's
+    state and samples (:class:`~torchadp.runtime.controller_state.ControllerState`,
     which :class:`~torchadp.SampledController`, the object a real plant uses,
     is built on: the simulated and the real loop take samples through the
     same code), the
-    compiled chunks (:class:`~torchadp.chunked.ChunkRunner`), the recorder
-    (:class:`~torchadp.recorder.Recorder`), the fault guard and the
-    excitation watch (:mod:`torchadp.guard`) and the logging
-    (:class:`~torchadp.charts.RunLog`).
+    compiled chunks (:class:`~torchadp.runtime.chunked.ChunkRunner`), the recorder
+    (:class:`~torchadp.runtime.recorder.Recorder`), the fault guard and the
+    excitation watch (:mod:`torchadp.monitor.guard`) and the logging
+    (:class:`~torchadp.monitor.charts.RunLog`).
 
     The whole online state (step, plant state, control, filters, ``P``/``Q``,
     estimates, law states, recorded signals; a noise source's own
@@ -123,7 +122,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         second run drawn in its own colour in the estimates' charts).
     compile : bool or 'auto', default False
         ``True``: run the steps in compiled chunks of ``chunk_steps`` samples,
-        each one graph (:class:`torchadp.step.CompiledChunk`), with the
+        each one graph (:class:`torchadp.runtime.step.CompiledChunk`), with the
         recording, logging, excitation watch and checkpoints between chunks.
         The fault guard's flags are computed inside the chunk; on a fault the
         chunk is replayed eagerly from its start, so the fault is reported at
@@ -132,17 +131,17 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         package stored for later processes (:mod:`torchadp.aot`; about 15 s
         for the paper's example), which load it in milliseconds; elsewhere,
         or with packages off, it is compiled by ``torch.compile`` in each
-        process. With ``p``, ``l``, ``m`` at most :data:`COMPILE_MAX_FEATURES`
+        process. With ``p``, ``l``, ``m`` at most :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES`
         the chunk's solves are written out (an input gain ``g(x)``'s too);
         above, the chunk calls ``torch.linalg``'s solves and takes the laws'
         Krylov steps as the eager loop does, in SIMD C++ (a 32-state linear
         plant, ``l = 528``: about 3 times the eager loop's samples a second
         where the critic learns; its package takes a minute or two to build).
         ``'auto'``: compiled for runs of at least :data:`COMPILE_MIN_STEPS`
-        steps and sizes up to :data:`COMPILE_MAX_FEATURES`, else eager.
+        steps and sizes up to :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES`, else eager.
     chunk_steps : int, optional
         Samples per compiled chunk; default: up to 5000
-        (:data:`torchadp.chunked.CHUNK_MAX_STEPS`), fewer for large
+        (:data:`torchadp.runtime.chunked.CHUNK_MAX_STEPS`), fewer for large
         batches, so a chunk's records stay under about 32 MB, and where it can
         (not below half that) a length that divides the checkpoint period or
         the run, so that no chunk ends early (that takes a second graph).
@@ -206,7 +205,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         ident, critic = controller.identifier, controller.critic
         self.T = check.positive_float("T", T)
         self.dt = dt = self.sampled.dt
-        check.loop_options(ident, identifier_law, dt, log_every=log_every,
+        check_loop_options(ident, identifier_law, dt, log_every=log_every,
                            record_every=record_every, policy_improvement=policy_improvement,
                            checkpoint_every=checkpoint_every, checkpoint_path=checkpoint_path,
                            guard=guard, excitation_watch=excitation_watch, progress=progress,

@@ -3,7 +3,7 @@
 The buffers (:class:`~torchadp.SampledController`): the packed state
 ``(width, B)``; the inputs ``(B, n + 1)``, the measurement and the row of the
 reference's table; the table ``(lookahead, rows, B)``
-(:class:`~torchadp.reference.ReferenceBlocks`). The sample writes one
+(:class:`~torchadp.runtime.reference.ReferenceBlocks`). The sample writes one
 ``(width + m + flags, B)`` tensor: the new state, the control and the flags
 (a bad measurement, a bad step, the gate's mask).
 """
@@ -52,7 +52,7 @@ def compiled_run(function, args: tuple, buffer: torch.Tensor):
     (:class:`~torchadp.aot.Bound`: no torch call from Python), ``package`` its
     path; elsewhere, or with packages off, ``torch.compile``'s graph (``package`` None).
     """
-    from . import aot
+    from ..compile import packages as aot
 
     if buffer.device.type == "cpu":
         sample = tuple(a.clone() for a in args)

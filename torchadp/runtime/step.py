@@ -11,8 +11,8 @@ controller, laws) supply the pure functions and the constants, so the eager
 loop and the compiled chunk run the same code.
 
 :class:`CompiledChunk` runs ``K`` samples inside one graph
-(``torch._higher_order_ops.scan``; inductor's C++ wrapper turns it into a C++
-loop), returning the state after them and, for every sample, what the loop
+(torch's ``scan``, :func:`torchadp.compile.internals.scan`; inductor's C++
+wrapper turns it into a C++ loop), returning the state after them and, for every sample, what the loop
 records and the fault flags; the state, inputs and records cross the graph's
 boundary packed into one flat tensor each (:class:`Packing`). ``scan`` is a
 prototype feature of torch: the eager step stays the reference, and the tests
@@ -27,11 +27,11 @@ import types
 
 import torch
 
-from . import _small as small
-from . import _threads
-from . import aot
-from ._inductor import OPTION, stack_allocation_options
-from .optim.base import regression_sample
+from ..compile import internals, small
+from ..compile import packages as aot
+from ..compile.inductor import OPTION, stack_allocation_options
+from ..optim.base import regression_sample
+from ..utils import threads as _threads
 
 
 def rk4_step(dynamics, x, u, dt):
@@ -255,7 +255,7 @@ AOT_OPTIONS = {"cpp.vec_isa_ok": False}
 #: (a critic of 528 weights): SIMD C++ ran its 32-state sample 2.9 times as fast as scalar
 LARGE = {"cpp.vec_isa_ok": True}
 #: a packaged chunk of small laws whose tile has at least this many runs is built with
-#: the runs last in every buffer (:func:`torchadp._inductor.batch_last`, the joins' too) and
+#: the runs last in every buffer (:func:`torchadp.compile.inductor.batch_last`, the joins' too) and
 #: in SIMD C++ over them. The paper's chunk, one thread, a process's second run of 4 s,
 #: against the runs-first scalar build: 2.0 times the time at 4 runs, 0.96 at 16, 0.91 at 32,
 #: 0.79 at 64, 0.63 at 256; at 1024 runs in two tiles of 512, 0.48 and 0.53
@@ -277,11 +277,10 @@ def _laid_out(t: torch.Tensor, lead: int) -> torch.Tensor:
     """
     if not small.compiling() or t.dim() - lead < 2 or math.prod(t.shape[lead:]) < LAID_OUT_MIN:
         return t
-    import torch._inductor.inductor_prims  # noqa: F401  (registers the op; a build imports it)
     strides = [1]
     for size in reversed(t.shape[1:]):
         strides.insert(0, strides[0] * size)
-    return torch.ops.prims.inductor_force_stride_order(t, strides)
+    return internals.force_stride_order(t, strides)
 
 
 class Packing:
@@ -386,7 +385,7 @@ class CompiledChunk:
     (gated critic: the gate's mask) and ``bad`` (fault flags: whether any
     sample of the chunk up to that one had a fault).
 
-    The ``K`` samples run inside one graph (``torch._higher_order_ops.scan``;
+    The ``K`` samples run inside one graph (torch's ``scan``;
     with ``stride > 1`` a scan over groups of ``stride`` samples, each a scan),
     built at the first call: on CPU into a package stored for later
     processes (:mod:`torchadp.aot`; :attr:`packaged` is its path), else (or
@@ -394,7 +393,7 @@ class CompiledChunk:
     state, the inputs (per width of the batch dimension: shared by all runs
     or not) and the records each travel as one flat tensor
     (:class:`Packing`), and on CPU the body's small temporaries live on the
-    C++ stack (:mod:`torchadp._inductor`): at one run that took a sample of
+    C++ stack (:mod:`torchadp.compile.inductor`): at one run that took a sample of
     the paper's example from 35 to 3.5 us (1.7 us packaged). A package of at
     least :data:`BATCH_LAST_RUNS` runs a tile lays every buffer out with the
     runs last and its C++ loops over them innermost, in SIMD (the paper's chunk
@@ -561,7 +560,7 @@ class CompiledChunk:
             return record_packing.pack(_record(step, state_packing.unpack(flat)), flat.dtype)
 
         def chunk(flat_state, flat_inputs):
-            from torch._higher_order_ops.scan import scan
+            scan = internals.scan
 
             if stride == 1:
                 def body(carry, xs):

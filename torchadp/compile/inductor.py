@@ -67,7 +67,7 @@ def batch_last(runs: int):
     with the runs fastest (``(p, q, B)`` in memory), every kernel that reads
     and writes them loops over the runs innermost, and its C++ runs in SIMD
     over them (the paper's chunk at 1024 runs: about half the time, see
-    :data:`torchadp.step.BATCH_LAST_RUNS`). Values are the same; only where
+    :data:`torchadp.runtime.step.BATCH_LAST_RUNS`). Values are the same; only where
     they lie changes. ``runs == 0``, or a torch without these pieces: nothing
     changes.
     """

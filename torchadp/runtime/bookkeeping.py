@@ -6,7 +6,7 @@ import warnings
 
 import torch
 
-from .guard import ExcitationWarning
+from ..monitor.guard import ExcitationWarning
 
 
 class Bookkeeping:

@@ -13,11 +13,12 @@ import warnings
 
 import torch
 
-from . import _validation as check
-from .optim import AdaptiveLaw, ParameterEstimationError
-from .optim.base import EIGENVALUE_KEYS
+from ..compile import internals
+from ..model.tracking import TrackingController
+from ..optim import AdaptiveLaw, ParameterEstimationError
+from ..optim.base import EIGENVALUE_KEYS
+from ..utils import validation as check
 from .step import OnlineStep
-from .tracking import TrackingController
 
 
 def _warn_on_carry_over(ident, critic, identifier_law, critic_law, improvement=None):
@@ -125,7 +126,7 @@ class ControllerState:
                 for cached in EIGENVALUE_KEYS:
                     law.state[law.estimate].pop(cached, None)
         if targets:
-            torch._foreach_copy_(targets, sources)
+            internals.copy_all_(targets, sources)
 
     def start(self, xm, ref, feedforward, probe=None) -> None:
         """The first sample: the filters start at ``xm``, the laws take their first samples."""

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..utils.indexing import index_of
+
 
 @dataclass
 class Trajectory:
@@ -40,15 +42,6 @@ class Trajectory:
         cut = {name: value[:samples].clone() for name, value in vars(self).items()
                if isinstance(value, torch.Tensor)}
         return Trajectory(**cut, steps=self.steps, wall_s=self.wall_s, extra=dict(self.extra))
-
-
-def index_of(values: list, device):
-    """``values`` (ascending) as an index: a slice where they are evenly spaced (a chunk's
-    samples: views and copies, cheaper than gathers and scatters), else a tensor."""
-    step = values[1] - values[0] if len(values) > 1 else 1
-    if values and step > 0 and all(b - a == step for a, b in zip(values, values[1:])):
-        return slice(values[0], values[-1] + 1, step)
-    return torch.tensor(values, device=device)
 
 
 class Recorder:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import collections
 import math
 
-from .recorder import index_of
+from ..utils.indexing import index_of
 
 #: the critic's HJB residual is also drawn as its mean over this many seconds
 WINDOW_S = 1.0
