@@ -119,25 +119,28 @@ def test_the_loggers_events_import_neither_tensorboards_writer_nor_boto3(tmp_pat
         False, True]
 
 
-def test_the_event_records_checksums_are_crc32c():
+def test_the_event_records_are_tensorboards_records():
     pytest.importorskip("tensorboard")
+    import io
     import random
 
     from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
+    from tensorboard.summary.writer.record_writer import RecordWriter
 
     from torchadp.monitor import events as _events
 
     def masked(crc):  # TFRecord's mask of a CRC
         return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
 
-    assert _events.masked_crc32c([b"123456789"]) == [masked(0xE3069283)]  # CRC-32C's check
+    assert _events.masked_crc32c(b"123456789") == masked(0xE3069283)  # CRC-32C's check
     rng = random.Random(0)
-    # many records of each length up to 120 (taken across the records), a few long ones
-    # (their ends byte by byte) and an empty one
-    records = [bytes(rng.randrange(256) for _ in range(rng.randrange(121))) for _ in range(300)]
-    records += [bytes(rng.randrange(256) for _ in range(n)) for n in (3000, 700, 0)]
-    assert _events.masked_crc32c(records) == [masked_crc32c(r) for r in records]
-    assert _events.masked_crc32c([]) == []
+    records = [bytes(rng.randrange(256) for _ in range(rng.randrange(300))) for _ in range(50)]
+    assert [_events.masked_crc32c(r) for r in records] == [masked_crc32c(r) for r in records]
+    theirs = io.BytesIO()
+    writer = RecordWriter(theirs)
+    for r in records + [b""]:
+        writer.write(r)
+    assert b"".join(_events.record(r) for r in records + [b""]) == theirs.getvalue()
 
 
 def test_the_loggers_summaries_are_those_torchs_writer_makes():

@@ -1,18 +1,16 @@
-"""TensorBoard event files, written here from tensorboard's protocol buffers alone.
-
-torch's ``SummaryWriter`` imports most of tensorboard (0.15 to 0.2 s on this
-project's 2-core machine, its remote file systems hidden; the protocol
-buffers alone take 0.03 s), and its writer checksums each record in pure
-Python on a thread of its own (150 ns a byte), which the writing thread waits
-for through a queue of ten. Here a write's records are checksummed together
-(:func:`masked_crc32c`, across the records with numpy) and written by one
-call: the paper's run's 400 events took 0.07 to 0.15 s through torch's writer.
+"""TensorBoard event files, written from tensorboard's protocol buffers and google-crc32c.
 
 The file is TensorBoard's record format (TFRecord): per record its length
 (``uint64``), the masked CRC-32C of the length, the serialised ``Event``, and
-the masked CRC-32C of that, little-endian. The summaries are built as
-``torch.utils.tensorboard.summary`` builds them (scalars, text, custom scalar
-layouts, hparams), so TensorBoard reads them in the same tabs.
+the masked CRC-32C of that, little-endian. The checksums come from
+``google-crc32c`` (C). tensorboard's own record writer frames the records
+the same way, but importing it imports its whole ``tensorboard.summary``
+package: 215 ms against 28 ms for the protocol buffers and google-crc32c, in
+a main command whose warm run takes 2.4 s; and its checksum is pure Python,
+28 ms for the paper's run's 452 events (210 KB) against 0.4 ms
+(``python -m benchmarks.event_files``, 2026-12-24). The summaries are
+built as ``torch.utils.tensorboard.summary`` builds them (scalars, text,
+custom scalar layouts, hparams), so TensorBoard reads them in the same tabs.
 """
 
 from __future__ import annotations
@@ -24,50 +22,20 @@ import struct
 import time
 from pathlib import Path
 
-import numpy as np
-
-#: CRC-32C (Castagnoli), bit-reflected, one byte at a time
-_TABLE = np.arange(256, dtype=np.uint32)
-for _ in range(8):
-    _TABLE = np.where(_TABLE & 1, (_TABLE >> 1) ^ np.uint32(0x82F63B78), _TABLE >> 1)
-#: below this many records of a length, a Python loop over their bytes is the cheaper (a
-#: numpy pass over one byte position of every record costs about 7 us, a byte in Python 0.15)
-_ACROSS = 48
+import google_crc32c
 
 
-def masked_crc32c(records: list[bytes]) -> list[int]:
-    """The masked CRC-32C (TFRecord's checksum) of each of ``records``.
+def masked_crc32c(data: bytes) -> int:
+    """TFRecord's checksum of ``data``: its CRC-32C, rotated and offset (the "mask")."""
+    crc = google_crc32c.value(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
 
-    The records are taken longest first, one byte position of all those that
-    long at a time (numpy); where fewer than a few dozen reach a position,
-    the rest of each is taken byte by byte.
-    """
-    order = sorted(range(len(records)), key=lambda i: len(records[i]), reverse=True)
-    lengths = [len(records[i]) for i in order]
-    crc = np.full(len(records), 0xFFFFFFFF, dtype=np.uint32)
-    flat = np.frombuffer(b"".join(records[i] for i in order), dtype=np.uint8)
-    at = np.cumsum([0] + lengths[:-1], dtype=np.int64)  # each record's next byte in flat
-    long, j = len(records), 0  # the first `long` records have a byte at position j
-    while True:
-        while long and lengths[long - 1] <= j:
-            long -= 1
-        if long < _ACROSS:
-            break
-        c = crc[:long]
-        crc[:long] = _TABLE[(c ^ flat[at[:long]]) & 0xFF] ^ (c >> 8)
-        at[:long] += 1
-        j += 1
-    table, out = _TABLE.tolist(), crc.tolist()
-    for row in range(long):
-        c = out[row]
-        for byte in records[order[row]][j:]:
-            c = table[(c ^ byte) & 0xFF] ^ (c >> 8)
-        out[row] = c
-    masked = [0] * len(records)
-    for row, i in enumerate(order):
-        c = out[row] ^ 0xFFFFFFFF
-        masked[i] = (((c >> 15) | (c << 17)) + 0xA282EAD8) & 0xFFFFFFFF
-    return masked
+
+def record(data: bytes) -> bytes:
+    """``data`` framed as one TFRecord."""
+    length = struct.pack("<Q", len(data))
+    return (length + struct.pack("<I", masked_crc32c(length)) + data
+            + struct.pack("<I", masked_crc32c(data)))
 
 
 _counter = itertools.count()  # this process's files made in one second: distinct names
@@ -98,12 +66,7 @@ class EventFile:
 
     def write(self, events) -> None:
         """Append ``events`` (``Event`` protocol buffers) and flush the file."""
-        data = [event.SerializeToString() for event in events]
-        lengths = [struct.pack("<Q", len(d)) for d in data]
-        checks = masked_crc32c(lengths + data)
-        self._file.write(b"".join(
-            length + struct.pack("<I", check) + d + struct.pack("<I", data_check)
-            for length, check, d, data_check in zip(lengths, checks, data, checks[len(data):])))
+        self._file.write(b"".join(record(event.SerializeToString()) for event in events))
         self._file.flush()
 
     def close(self) -> None:
