@@ -20,7 +20,8 @@ defaulting to the space file's, then to the experiment's
 
 With no ``--address``, Ray starts on this machine with every core; with one,
 the command joins that cluster (``ray start --head`` on one machine, ``ray
-start --address=HEAD:6379`` on the others, each with this project installed).
+start --address=HEAD:6379`` on the others, each with this project installed
+and the cluster's token named by ``RAY_AUTH_TOKEN_PATH``: ``docs/sweeps.md``).
 ``OUT`` must then be a path every node sees (a shared file system): the trials
 write their TensorBoard events there.
 
