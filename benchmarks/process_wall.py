@@ -12,7 +12,8 @@ numpy, solved by LSODA: the script a researcher writes instead). Before the
 rounds, one run of each experiment command fills the caches (compiled packages, inductor's);
 ``--cold`` times that run on cache directories that start empty (``TORCHADP_CACHE_DIR``,
 ``TORCHINDUCTOR_CACHE_DIR``), as a fresh clone meets them: the first command of each critic
-builds its packages, its ``--no-figures`` twin then finds them. Prints per command the
+runs eagerly and leaves its packages building in the background; each cache-filling run's
+builds end before the next command starts. Prints per command the
 median process wall, its ratio to the LSODA script's, and the median ``wall_s`` (the loop's
 own wall, from the run's ``summary.json``). A figure, not a test: the numbers depend on the
 machine and its load; the ratios are measured in the same rounds.
@@ -73,6 +74,9 @@ def main(argv=None) -> int:
             wall, loop = timed(command, cold_env if args.cold else env, out)
             if args.cold and out is not None:
                 print(f"cold: {name}: process {wall:.2f} s, wall_s {loop:.2f} s", flush=True)
+            # a first run leaves its packages building in the background: built before the next
+            subprocess.run([sys.executable, "-c", "import torchadp.aot as a; a.wait_for_builds()"],
+                           cwd=ROOT, env=cold_env if args.cold else env, check=True)
         for _ in range(args.rounds):
             for name, (command, out) in commands.items():
                 wall, loop = timed(command, cold_env if args.cold else env, out)

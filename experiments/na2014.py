@@ -216,9 +216,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "from there) or a number; compiled: the threads the chunks run the batch "
                         "in, 'auto' (one per core, at most one per 512 runs) or a number")
     p.add_argument("--compile", choices=sorted(COMPILE), default=d["compile"],
-                   help="run the loop in compiled chunks: 'auto' for runs of 10,000 steps or "
-                        "more (the first run of a shape builds a package, about 15 s; later "
-                        "processes load it in milliseconds: torchadp.aot), 'on', 'off'")
+                   help="run the loop in compiled chunks and the policy improvement's rollouts "
+                        "packaged: 'auto' for runs of 10,000 steps or more, the first run of a "
+                        "shape eager while its packages build in the background, later "
+                        "processes loading them in milliseconds (torchadp.aot); 'on': build "
+                        "and wait (about 15 s a package); 'off': eager, autograd")
     p.add_argument("--resume", metavar="PATH", default=None,
                    help="continue from a checkpoint; its settings are used, other flags ignored")
     p.add_argument("--out", default=None, help="output folder (default runs/na2014, or the "
@@ -311,7 +313,8 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
             off_trajectory=ta.OffTrajectorySamples(s["off_trajectory"])
             if s.get("off_trajectory") else None)
     elif s["critic"] == "improvement":
-        improvement = ModelPolicyImprovement(every=s["improve_every"], gate=s["improve_gate"])
+        improvement = ModelPolicyImprovement(every=s["improve_every"], gate=s["improve_gate"],
+                                             compile=COMPILE[s.get("compile", "off")])
     noise = None
     if s["noise"] > 0:
         noise = ta.HeldUniformNoise(s["noise"], s["noise_hold"], s["noise_until"], (Bn, 2),
@@ -603,7 +606,17 @@ def _findings(caught) -> list[str]:
 
 
 def main(argv=None, painter: FigureProcess | None = None) -> int:
-    """The command; ``painter``: a figures' process started already (:mod:`experiments._command`)."""
+    """The command; ``painter``: a figures' process started already (:mod:`experiments._command`).
+
+    The packages a first run builds in the background start building when
+    the command ends, not when its loop does (:func:`torchadp.aot.deferred`):
+    beside the summary and the figures they would slow them.
+    """
+    with ta.aot.deferred():
+        return _main(argv, painter)
+
+
+def _main(argv, painter) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
 

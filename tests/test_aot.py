@@ -263,19 +263,39 @@ def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cach
     assert [OPTION in c for c in calls] == [True, False]
 
 
-def test_a_prepared_build_nobody_waits_for_is_stopped_at_exit(package_cache):
+def test_a_package_built_in_the_background_after_its_block_is_found_by_the_next_call(
+        package_cache):
+    import time
+
     def graph(x):
         return (x * 2.0,)
 
     x = torch.ones(3)
-    aot.prepare(graph, graph, (x,), (x,), {})
-    ((process, saved),) = aot._building.values()
-    assert Path(saved).exists() and process.poll() is None
-    aot.prepare(graph, graph, (x,), (x,), {})  # on its way already: not a second one
-    assert len(aot._building) == 1
-    aot._stop_building()  # what the exit does
-    assert process.poll() is not None and not Path(saved).exists() and not aot._building
-    assert not list(package_cache.glob("*.pt2"))
+    path = aot.package_path(graph, (x,), (x,), {})
+    with aot.deferred():
+        assert aot.packaged(graph, graph, (x,), (x,), {}, wait=False) is aot.PENDING
+        # one build under way, its process waiting for the block's end
+        assert aot.packaged(graph, graph, (x,), (x,), {}, wait=False) is aot.PENDING
+        time.sleep(1.0)
+        assert path.with_suffix(".lock").exists() and not path.exists()
+    assert aot.wait_for_builds() == 1
+    assert path.exists() and not list(package_cache.glob("*.lock"))
+    run, found = aot.packaged(graph, graph, (x,), (x,), {}, wait=False)
+    assert found == path and torch.equal(run(x)[0], x * 2.0)
     aot.set_cache_dir(None)
-    aot.prepare(graph, graph, (x,), (x,), {})  # packages off: nothing
-    assert not aot._building
+    assert aot.packaged(graph, graph, (x,), (x,), {}, wait=False) is None  # packages off
+
+
+def test_a_background_build_that_fails_says_why_and_is_not_tried_again(package_cache):
+    def graph(x):
+        raise RuntimeError("this graph cannot be exported")
+
+    x = torch.ones(3)
+    assert aot.packaged(graph, torch.neg, (x,), (x,), {}, wait=False) is aot.PENDING
+    aot.wait_for_builds()
+    path = aot.package_path(torch.neg, (x,), (x,), {})
+    assert "cannot be exported" in path.with_suffix(".failed").read_text()
+    assert aot.packaged(graph, torch.neg, (x,), (x,), {}, wait=False) is None
+    with pytest.warns(RuntimeWarning, match="could not package"):  # asked to wait: tried here
+        assert aot.packaged(graph, torch.neg, (x,), (x,), {}) is None
+    assert aot.clear_cache() == 0 and not path.with_suffix(".failed").exists()

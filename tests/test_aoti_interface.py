@@ -42,18 +42,26 @@ def test_only_a_wrappers_compile_is_split(tmp_path):
     assert not list(tmp_path.glob("*.o"))
 
 
-def test_the_interfaces_lock_is_held_by_one_process_and_taken_from_an_ended_one(tmp_path):
+def test_a_lock_is_held_by_one_process_and_taken_from_an_ended_one(tmp_path):
+    import time
+
+    from torchadp.utils import locks
+
     lock = tmp_path / "i.lock"
-    assert interface._claim(lock) and lock.read_text().isdigit()
-    assert not interface._claim(lock)  # held by this process, which runs
+    assert locks.claim(lock) and lock.read_text().isdigit()
+    assert not locks.claim(lock)  # held by this process, which runs
     ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                            capture_output=True, text=True, check=True)
     lock.write_text(ended.stdout.strip())
-    assert not interface._alive(lock)
-    interface._wait(tmp_path / "i.o", lock, timeout=5.0)  # at once: its holder has ended
-    assert interface._claim(lock)
+    assert not locks.held(lock)
+    start = time.monotonic()
+    locks.wait(lock, timeout=5.0)  # at once: its holder has ended
+    assert time.monotonic() - start < 1.0
+    assert locks.claim(lock)
     lock.write_text("")  # being written by its holder: held
-    assert interface._alive(lock)
+    assert locks.held(lock)
+    lock.unlink()
+    assert not locks.held(lock)
 
 
 def test_each_build_picks_its_simd_by_its_own_options():

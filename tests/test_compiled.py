@@ -145,6 +145,22 @@ def test_auto_falls_back_to_eager_when_the_plant_cannot_be_compiled(monkeypatch)
     assert torch.equal(tr.x, eager.run().x)
 
 
+def test_auto_runs_a_first_run_eagerly_and_leaves_its_package_built_for_the_next(
+        package_cache, monkeypatch):
+    monkeypatch.setattr(loop_module, "COMPILE_MIN_STEPS", 10)
+    settings = _settings(T=0.8)  # two whole chunks of 400
+    eager = experiment.build(settings, compile=False).run()
+    first = experiment.build(settings, compile="auto", chunk_steps=CHUNK).run()
+    # eager throughout, its package building after the run: the eager run's numbers
+    assert first.extra["compiled_from_s"] is None and torch.equal(first.C_hat, eager.C_hat)
+    assert ta.aot.wait_for_builds() == 1 and len(list(package_cache.glob("*.pt2"))) == 1
+    second = experiment.build(settings, compile="auto", chunk_steps=CHUNK)
+    tr = second.run()
+    assert tr.extra["compiled_from_s"] == pytest.approx(0.001)  # from its first chunk
+    assert second._chunk.packaged is not None
+    torch.testing.assert_close(tr.C_hat, eager.C_hat, rtol=1e-10, atol=1e-10)
+
+
 def test_compiled_run_logs_what_the_eager_run_logs():
     settings = _settings(T=0.9)  # chunks of 400, 400 and a part-filled 100
     logs = {}

@@ -102,7 +102,8 @@ def test_an_evaluation_split_among_threads_gives_what_one_thread_gives(monkeypat
     W = torch.tensor([[0.7, 0.3, 1.4], [1.0, 0.9, 0.8]])
     ran = set()
 
-    def packaged(graph, sample, args, sample_args, options, key=None, runners=1, path=None):
+    def packaged(graph, sample, args, sample_args, options, key=None, runners=1, path=None,
+                 wait=True):
         def run(*inputs):  # the eager rollouts in the package's place (packages are off here)
             ran.add(threading.get_ident())
             return sample(*inputs)
@@ -152,12 +153,13 @@ def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cach
     proposals = []
     for cache in (None, package_cache):
         ta.aot.set_cache_dir(cache)
-        improvement = ModelPolicyImprovement(horizon=1.0, dt=0.1, count=8, iterations=4)
+        improvement = ModelPolicyImprovement(horizon=1.0, dt=0.1, count=8, iterations=4,
+                                             compile=True)
         if cache is not None:
             # prepared as the loop does before its first chunk: another process builds it,
             # and the proposal waits for that package instead of building one itself
             improvement.prepare(controller, na2014.reference)
-            assert len(ta.aot._building) == 1 and list(package_cache.glob("*.ep"))
+            assert list(package_cache.glob("*.lock"))
 
             def fails(*args):
                 raise AssertionError("built in this process")
@@ -167,7 +169,7 @@ def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cach
         fast = improvement._fast
         assert (fast is not None and None not in fast[1].built.values()) == (cache is not None)
         assert fast is None or fast[1].written_out == large
-    assert not ta.aot._building and not list(package_cache.glob("*.ep"))
+    assert not list(package_cache.glob("*.lock"))
     assert len(list(package_cache.glob("*.pt2"))) == 1
     for autograd, packaged in zip(*proposals):
         torch.testing.assert_close(packaged, autograd, rtol=1e-9, atol=1e-12)

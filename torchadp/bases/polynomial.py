@@ -15,9 +15,9 @@ class Polynomial(Basis):
     Monomials are ordered by degree, then lexicographically, so
     ``Polynomial(2, degree=2, min_degree=2)`` is ``[x0^2, x0 x1, x1^2]``, the
     critic basis of the paper's example (Section V). The Jacobian is the
-    closed form ``d/dx_j prod_i x_i^a_i = a_j x^(a - e_j)``, computed as the
-    sum, over the monomial's factors equal to ``x_j``, of the product of the
-    others.
+    closed form ``d/dx_j prod_i x_i^a_i = a_j x^(a - e_j)``: each entry a
+    product of gathered inputs, all ``F n`` of them in one gather and one
+    product (eagerly 6 operations, where a sum over the factors took 25).
 
     Parameters
     ----------
@@ -65,24 +65,28 @@ class Polynomial(Basis):
         factors = [[i for i, a in enumerate(row) for _ in range(a)] for row in exponents]
         self.register_buffer("factors", torch.tensor(
             [f + [n_inputs] * (degree - len(f)) for f in factors], dtype=torch.long))  # (F, D)
-
-    def _gathered(self, x):
-        padded = torch.cat([x, torch.ones_like(x[:, :1])], dim=1)
-        return padded[:, self.factors]  # (B, F, D)
+        # entry (f, j) of the Jacobian: a_fj times the factors of monomial f less one x_j
+        lowered, coefficients = [], []
+        for row, f in zip(exponents, factors):
+            for j in range(n_inputs):
+                rest = list(f)
+                if row[j]:
+                    rest.remove(j)
+                lowered.append(rest + [n_inputs] * (degree - 1 - len(rest)) if row[j]
+                               else [n_inputs] * (degree - 1))
+                coefficients.append(float(row[j]))
+        self.register_buffer("jacobian_factors", torch.tensor(
+            lowered, dtype=torch.long).reshape(len(exponents) * n_inputs, degree - 1))
+        self.register_buffer("jacobian_coefficients", torch.tensor(coefficients))  # (F n,)
 
     def _features(self, x):
-        return self._gathered(x).prod(-1)
+        padded = torch.cat([x, torch.ones_like(x[:, :1])], dim=1)
+        return padded[:, self.factors].prod(-1)  # (B, F, D) gathered, multiplied
 
     def _jacobian(self, x):
-        # d/dx_j prod_k x_{i_k} = sum over the factors k with i_k = j of the product of the others
-        G = self._gathered(x)
-        B, F, D = G.shape
-        J = x.new_zeros(B, F, self.n_inputs + 1)
-        for k in range(D):
-            others = torch.cat([G[..., :k], G[..., k + 1:]], dim=-1).prod(-1)
-            J = J.scatter_add(2, self.factors[:, k].expand(B, F).unsqueeze(-1),
-                              others.unsqueeze(-1))
-        return J[..., :self.n_inputs]
+        padded = torch.cat([x, torch.ones_like(x[:, :1])], dim=1)
+        entries = padded[:, self.jacobian_factors].prod(-1) * self.jacobian_coefficients
+        return entries.view(x.shape[0], self.n_features, self.n_inputs)
 
     def quadratic_form(self):
         """``T (F, n, n)``, ``x^T T_f x`` = monomial ``f``, when every monomial has degree 2."""

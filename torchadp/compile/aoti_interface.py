@@ -25,10 +25,9 @@ import os
 import shlex
 import subprocess
 import tempfile
-import time
 from pathlib import Path
 
-from ..utils.checkpoint import _pid_alive
+from ..utils import locks
 
 #: the line that ends the interface's definitions in the wrapper
 END = '} // extern "C"'
@@ -61,39 +60,6 @@ def _compile(command: list, source: int, output: int, text: str, target: Path, c
         os.replace(out, target)  # whole or not at all: a concurrent build may read it
 
 
-def _claim(lock: Path) -> bool:
-    """Take ``lock`` (a file holding this process's id); False where another process has it."""
-    for _ in range(2):
-        try:
-            handle = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            if _alive(lock):
-                return False
-            lock.unlink(missing_ok=True)  # left by a process that ended: taken over
-            continue
-        with os.fdopen(handle, "w") as out:
-            out.write(str(os.getpid()))
-        return True
-    return False
-
-
-def _alive(lock: Path) -> bool:
-    """Whether the process that holds ``lock`` still runs (a lock being written counts)."""
-    try:
-        pid = int(lock.read_text() or 0)
-    except (OSError, ValueError):
-        return lock.exists()
-    return not pid or _pid_alive(pid)
-
-
-def _wait(made: Path, lock: Path, timeout: float = WAIT_S) -> None:
-    """Until ``made`` exists, ``lock`` is released or its holder has ended, or ``timeout`` s."""
-    end = time.monotonic() + timeout
-    while (not made.exists() and lock.exists() and _alive(lock)
-           and time.monotonic() < end):
-        time.sleep(0.05)
-
-
 def _build_split(command_line: str, cwd, directory: Path) -> bool:
     """Compile a wrapper as interface and rest; False where it is not a wrapper's compile."""
     tokens = shlex.split(command_line)
@@ -115,7 +81,7 @@ def _build_split(command_line: str, cwd, directory: Path) -> bool:
     # the first build that needs the interface compiles it beside its rest (two g++ at
     # once); another one at the same time (a first run builds the improvement's package and
     # the chunk's) compiles its rest meanwhile and waits for it
-    owner = not shared.exists() and _claim(lock)
+    owner = not shared.exists() and locks.claim(lock)
     try:
         with concurrent.futures.ThreadPoolExecutor(1) as beside:
             made = None
@@ -128,7 +94,7 @@ def _build_split(command_line: str, cwd, directory: Path) -> bool:
         if owner:
             lock.unlink(missing_ok=True)
     if not shared.exists():
-        _wait(shared, lock)
+        locks.wait(lock, shared.exists, WAIT_S)
         if not shared.exists():  # its builder failed or was stopped: built here
             _compile(tokens, source, output, interface, shared, cwd)
     subprocess.run([tokens[0], "-r", "-nostdlib", str(shared), str(model), "-o", str(target)],

@@ -34,13 +34,19 @@ autograd) and :func:`clear_cache` deletes the packages. Building one costs
 10 to 30 s (the paper's chunk about 15 s, cold); loading it 2 ms. The builds
 share one compiled object of AOTInductor's runtime interface, kept beside the
 packages (:mod:`torchadp.compile.aoti_interface`: 5 s of ``g++`` a build, after the
-first). Where a process will need two, :func:`prepare` starts the second's
-build in another process, so the two are built side by side.
+first).
+
+A build can go on in a background process (:func:`build_later`: on Linux, a
+fork of the process that needs it, detached): ``packaged(..., wait=False)``
+starts one and returns :data:`PENDING`, so that a first run goes on without
+the package (eagerly) and a later one loads it; :func:`prepare` starts one
+that the process will wait for, so that a first run that needs two packages
+builds them side by side. :func:`wait_for_builds` waits for those under way.
 """
 
 from __future__ import annotations
 
-import atexit
+import contextlib
 import functools
 import hashlib
 import os
@@ -54,6 +60,7 @@ from pathlib import Path
 import torch
 from torch.overrides import TorchFunctionMode
 
+from ..utils import locks
 from . import aoti_interface as _aoti_interface
 
 __all__ = ["cache_dir", "set_cache_dir", "clear_cache"]
@@ -94,6 +101,8 @@ def clear_cache() -> int:
     for path in found:
         path.unlink(missing_ok=True)
         path.with_suffix(".so").unlink(missing_ok=True)  # its unpacked model library
+    for path in root.glob("*.failed"):  # background builds that failed: tried again
+        path.unlink(missing_ok=True)
     for path in root.glob(f"{_aoti_interface.PREFIX}*.o"):  # what the builds share
         path.unlink(missing_ok=True)
     return len(found)
@@ -378,11 +387,8 @@ def build(graph, args: tuple, options: dict, path: Path) -> None:
     compile_program(export(graph, args), options, path)
 
 
-#: packages another process is building (:func:`prepare`): path -> (process, saved program)
-_building: dict = {}
-
-
-def _package_path(sample, args: tuple, sample_args: tuple, options: dict, key) -> Path | None:
+def package_path(sample, args: tuple, sample_args: tuple, options: dict,
+                 key=None) -> Path | None:
     """Where the package of :func:`packaged`'s arguments is stored; None: packages are off."""
     root = cache_dir()
     if root is None:
@@ -392,77 +398,163 @@ def _package_path(sample, args: tuple, sample_args: tuple, options: dict, key) -
                    + SUFFIX)
 
 
+#: what :func:`packaged` returns for a package that a background process is building
+PENDING = "pending"
+
+
+def _lock(path: Path) -> Path:
+    return path.with_suffix(".lock")
+
+
+def _failed(path: Path) -> Path:
+    return path.with_suffix(".failed")
+
+
+def can_build_later() -> bool:
+    """Whether builds can go on in a background process here (Linux, where ``fork`` is safe)."""
+    return sys.platform.startswith("linux") and hasattr(os, "fork")
+
+
+#: how many :func:`deferred` blocks are open, and the pipes their builds wait on: the write
+#: end of each, by the package's path
+_deferred = {"depth": 0, "gates": {}}
+
+
+@contextlib.contextmanager
+def deferred():
+    """Queued background builds asked for inside start when the outermost of these blocks ends.
+
+    A build beside a run slows it (the paper's eager run, 20 s simulated:
+    6.4 s alone, 14 to 19 s beside its packages' build, on this project's
+    2-core machine, each process at a full core): the online loop's
+    :meth:`~torchadp.OnlineLoop.run` is one such block, and a command may
+    hold its builds until its own end by opening one around its work. A
+    build waits for its block on a pipe, so it also starts when this process
+    ends, whatever way it ends.
+    """
+    _deferred["depth"] += 1
+    try:
+        yield
+    finally:
+        _deferred["depth"] -= 1
+        if _deferred["depth"] == 0:
+            for path in list(_deferred["gates"]):
+                start_now(path)
+
+
+def start_now(path: Path) -> bool:
+    """Let the deferred build of ``path`` start now, its block still open; False: none waits."""
+    gate = _deferred["gates"].pop(path, None)
+    if gate is not None:
+        os.close(gate)
+    return gate is not None
+
+
+def build_later(graph, args: tuple, options: dict, path: Path, queued: bool = True) -> bool:
+    """Start building the package of ``graph(*args)`` at ``path`` in a background process.
+
+    The process is a fork of this one, so it exports the graph from the
+    objects as they are now (the key was taken from them), and it is
+    detached: it goes on after this process ends, and the next process to
+    need the package finds it. It holds ``path``'s lock file (``.lock``,
+    its process id) while it builds, so no second build of the package
+    starts meanwhile. ``queued`` builds are for a process that goes on
+    without them: they start when the :func:`deferred` block they were asked
+    for in ends, and run one at a time, at a lower priority; the others
+    (:func:`prepare`'s, which the process waits for) start at once. A build
+    that fails leaves its error in ``.failed`` beside the package and is not
+    tried in the background again (a later change of the sources is a new
+    key). False where no build was started and none is under way: builds
+    cannot go on in the background here (:func:`can_build_later`) or the
+    build failed before.
+    """
+    if not can_build_later() or _failed(path).exists():
+        return False
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.exists() or not locks.claim(_lock(path)):
+        return True  # built meanwhile, or under way in another process
+    gate = os.pipe() if queued and _deferred["depth"] else None
+    child = os.fork()
+    if child:
+        os.waitpid(child, 0)  # it forks the builder and ends at once: nothing left to reap
+        if gate is not None:
+            os.close(gate[0])
+            _deferred["gates"][path] = gate[1]
+        return True
+    try:  # the first child: a session of its own (Ctrl-C in the terminal does not reach it)
+        os.setsid()
+        if os.fork() == 0:
+            _build_detached(graph, args, options, path, queued,
+                            None if gate is None else gate[0])
+    finally:
+        os._exit(0)
+
+
+def _build_detached(graph, args: tuple, options: dict, path: Path, queued: bool,
+                    gate: int | None) -> None:
+    """The background process of :func:`build_later`: the build, alone, then its exit."""
+    import fcntl
+    import traceback
+
+    lock = _lock(path)
+    lock.write_text(str(os.getpid()))
+    # no pipe or socket of the process it was forked from stays open here (a reader of one
+    # would wait for this build to end; the gate's writer, for itself), and what it prints
+    # goes to /dev/null
+    null = os.open(os.devnull, os.O_RDWR)
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            kind = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue
+        if int(fd) != gate and (int(fd) <= 2 or kind.startswith(("pipe:", "socket:"))):
+            os.dup2(null, int(fd))
+    torch.set_num_threads(1)
+    try:
+        if gate is not None:
+            os.read(gate, 1)  # the end of the block, or of the process: every writer closed
+        if queued:
+            os.nice(10)
+            slot = open(path.parent / "build-queue", "a")
+            fcntl.flock(slot, fcntl.LOCK_EX)  # one queued build at a time on this cache
+        if not path.exists():
+            build(graph, args, {**options, "compile_threads": 1}, path)
+    except BaseException:  # noqa: BLE001  (whatever it was, it is written down)
+        _failed(path).write_text(traceback.format_exc())
+    finally:
+        lock.unlink(missing_ok=True)
+
+
 def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict,
-            key=None) -> Path | None:
+            key=None, queued: bool = False) -> Path | None:
     """Start building the package a later :func:`packaged` (same arguments) will load.
 
-    A build is an export (a fifth of it; it traces this process's Python)
-    and inductor's work on the exported program (the rest, half of it
-    ``g++``). Here the export runs now, in this process, and the rest in a
-    new one (one thread) from the saved program while this process goes on:
-    a first run that needs two packages builds them side by side on two
-    cores. That process is started before the export, so that its imports
-    (torch and inductor, 3 to 4 s) are made while the program is traced here.
-    :func:`packaged` waits for it. Nothing is done where packages are
-    off, the package is stored or on its way, or the export fails
-    (:func:`packaged` then meets the failure and says so). A build that no
-    :func:`packaged` waited for is stopped when this process exits. Returns
-    the package's path (None where packages are off), which :func:`packaged`
-    takes as ``path``.
+    The build goes on in a background process (:func:`build_later`) while
+    this process goes on; ``packaged(..., wait=True)`` waits for it. A first
+    run that needs two packages so builds them side by side (``queued``:
+    one after the other, at a lower priority, for a run that goes on without
+    them). Nothing is
+    done where packages are off, the package is stored or on its way, or
+    builds cannot go on in the background here. Returns the package's path
+    (None where packages are off), which :func:`packaged` takes as ``path``.
     """
-    path = _package_path(sample, args, sample_args, options, key)
-    if path is None or path.exists() or path in _building:
-        return path
-    import subprocess
-
-    process = subprocess.Popen(
-        [sys.executable, "-c", "import torchadp.compile.packages as a; a._builder()"],
-        # one thread; this process's import path (torchadp may be found by a path set here)
-        env={**os.environ, "OMP_NUM_THREADS": "1",
-             "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)},
-        stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True)
-    saved = None
-    try:
-        program = export(graph, args)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        handle, saved = tempfile.mkstemp(suffix=".ep", dir=path.parent)
-        with os.fdopen(handle, "wb") as out:  # a file object: torch warns of a path not *.pt2
-            torch.export.save(program, out)
-        process.stdin.write(f"{saved}\n{path}\n{sorted(options.items())!r}\n")
-        process.stdin.close()
-    except Exception:  # noqa: BLE001  (anything export may raise: packaged() says it)
-        _stop(process, saved)
-        return path
-    _building[path] = (process, saved)
+    path = package_path(sample, args, sample_args, options, key)
+    if path is not None and not path.exists():
+        build_later(graph, args, options, path, queued)
     return path
 
 
-def _stop(process, saved) -> None:
-    """End a build :func:`prepare` started, and delete its saved program."""
-    process.kill()
-    process.wait()
-    if saved is not None:
-        Path(saved).unlink(missing_ok=True)
-
-
-def _wait_for(path: Path) -> None:
-    """Wait for the process building ``path`` (:func:`prepare`), where there is one."""
-    building = _building.pop(path, None)
-    if building is not None:
-        process, saved = building
-        process.wait()
-        Path(saved).unlink(missing_ok=True)
-
-
-@atexit.register
-def _stop_building() -> None:
-    for process, saved in _building.values():
-        _stop(process, saved)
-    _building.clear()
+def wait_for_builds(timeout: float | None = None) -> int:
+    """Wait for the background builds under way in the cache; returns how many there were."""
+    root = cache_dir()
+    held = [] if root is None else [lock for lock in root.glob("*.lock") if locks.held(lock)]
+    for lock in held:
+        locks.wait(lock, timeout=timeout)
+    return len(held)
 
 
 def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=None,
-             runners: int = 1, path: Path | None = None):
+             runners: int = 1, path: Path | None = None, wait: bool = True):
     """``(run, path)``: ``graph`` built into a package (or found built) and loaded; or None.
 
     The key is :func:`fingerprint` of ``sample(*sample_args)`` (a part of the graph's work: one
@@ -473,12 +565,22 @@ def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=
     be exported or built (with a warning): the caller compiles or runs it otherwise. ``path``:
     what :func:`prepare` returned for the same arguments (the key is not taken again: a
     fingerprint runs the sample once, eagerly).
+
+    ``wait=False``: a package not stored is built in the background (:func:`build_later`) and
+    :data:`PENDING` returned at once, the caller running without it meanwhile and asking again
+    later; None where its background build failed before. ``wait=True`` waits for a build
+    under way, else builds here.
     """
     if path is None:
-        path = _package_path(sample, args, sample_args, options, key)
+        path = package_path(sample, args, sample_args, options, key)
     if path is None:
         return None
-    _wait_for(path)
+    if not path.exists() and not wait:
+        if locks.held(_lock(path)) or build_later(graph, args, options, path):
+            return PENDING
+        if _failed(path).exists():
+            return None
+    locks.wait(_lock(path), path.exists)  # a build under way (prepared, or in the background)
     if not path.exists():
         try:
             build(graph, args, options, path)
@@ -488,6 +590,7 @@ def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=
                           f"it is compiled or run in this process instead", RuntimeWarning,
                           stacklevel=3)
             return None
+        _failed(path).unlink(missing_ok=True)
     return load(path, runners), path
 
 
@@ -686,24 +789,3 @@ class Bound:
 def _delete_all(delete, handles):
     for handle in handles:
         delete(handle)
-
-
-def _builder() -> None:
-    """:func:`prepare`'s other process: what a build imports, then the build stdin names.
-
-    Stdin holds three lines: the saved program's path, the package's, and the
-    inductor options (a ``repr``); its end without them (the process that
-    started this one has ended) ends it.
-    """
-    import ast
-
-    from torch._inductor import aoti_compile_and_package  # noqa: F401  (imported while the
-
-    from .inductor import stack_allocation_options  # other process exports the program)
-
-    stack_allocation_options()
-    saved, target, options = (sys.stdin.readline().rstrip("\n") for _ in range(3))
-    if not saved:
-        return
-    with open(saved, "rb") as program:
-        compile_program(torch.export.load(program), dict(ast.literal_eval(options)), Path(target))

@@ -373,6 +373,13 @@ class ModelPolicyImprovement(PolicyImprovement):
         among them (:class:`.sensitivity.Packaged`; the numbers do not depend
         on it). ``'auto'``: one per core the process may use, at most one per
         tile (the paper's run: 256 rollouts, so two on two cores).
+    compile : True, False or 'auto', default 'auto'
+        The packaged sensitivities (:mod:`.sensitivity`, where they apply and
+        packages are on): ``True`` builds the package at the first
+        improvement and waits for it; ``'auto'`` takes it once it is stored,
+        building it in a background process meanwhile
+        (:func:`torchadp.aot.build_later`) and differentiating by autograd
+        until then (the two agree to rounding); ``False``: autograd always.
     every, gate, model_change :
         When to improve: see :class:`PolicyImprovement`.
     """
@@ -381,8 +388,11 @@ class ModelPolicyImprovement(PolicyImprovement):
                  radii=(0.1, 0.5), floor: float = 1e-2, count: int = 256,
                  window: float | None = None,
                  iterations: int = 8, tol: float = 1e-5, decay: float = 0.1,
-                 threads="auto", **when):
+                 threads="auto", compile="auto", **when):
         super().__init__(**when)
+        if compile not in (True, False, "auto"):
+            raise ValueError(f"compile must be True, False or 'auto', got {compile!r}")
+        self.compile = compile
         self.horizon = check.positive_float("horizon", horizon)
         self.dt = check.positive_float("dt", dt)
         if self.dt > self.horizon:
@@ -439,10 +449,11 @@ class ModelPolicyImprovement(PolicyImprovement):
     def _packaged(self, controller):
         """The objective with its gradient as a package (:mod:`.sensitivity`), or None.
 
-        None where packages are off (:func:`torchadp.aot.cache_dir`) or the
-        controller is not one the sensitivities serve: then autograd.
+        None where packages are off (:func:`torchadp.aot.cache_dir`),
+        ``compile=False``, or the controller is not one the sensitivities
+        serve: then autograd.
         """
-        if aot.cache_dir() is None or not sensitivity.applies(controller):
+        if not self.compile or aot.cache_dir() is None or not sensitivity.applies(controller):
             return None
         if self._fast is None or self._fast[0] is not controller:
             steps = max(1, round(self.horizon / self.dt))
@@ -450,7 +461,8 @@ class ModelPolicyImprovement(PolicyImprovement):
             # at most one thread per tile
             threads = _threads.tiles(self.threads, rollouts, least=sensitivity.TILE_ROLLOUTS)
             self._fast = controller, sensitivity.Packaged(controller, self.horizon / steps,
-                                                          self.decay, threads, rollouts)
+                                                          self.decay, threads, rollouts,
+                                                          wait=self.compile is True)
         return self._fast[1]
 
     def prepare(self, controller, reference) -> None:

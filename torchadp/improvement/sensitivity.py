@@ -280,7 +280,8 @@ class Packaged:
     :data:`SIMD_ROLLOUTS` on, the rollouts are written out where the sizes
     allow (:data:`WRITTEN_OUT_MAX`) and built with SIMD. ``None`` is returned
     by :meth:`__call__` where packages are off or the graph could not be
-    built: the caller takes its autograd path then.
+    built, and (``wait=False``) while its package is being built in a
+    background process: the caller takes its autograd path then.
     """
 
     #: an evaluation of at least this many rollouts (8 runs of 256 starts) is written out
@@ -291,7 +292,7 @@ class Packaged:
     SIMD_ROLLOUTS = 2048
 
     def __init__(self, controller, dt: float, decay: float, threads: int = 1,
-                 rollouts: int = 0):
+                 rollouts: int = 0, wait: bool = True):
         large = rollouts >= self.SIMD_ROLLOUTS
         self.written_out = large and fits_written_out(controller)
         # the key's sample (one step, recorded call by call): as tensors, the same inputs
@@ -301,7 +302,8 @@ class Packaged:
         self.graph = cost_and_gradient(controller, dt, decay, graph=True, per_rollout=True,
                                        written_out=self.written_out)
         self.options = {"cpp.vec_isa_ok": large}
-        self.threads, self.built, self._paths = threads, {}, {}  # paths: those prepare() found
+        self.threads, self.wait = threads, wait
+        self.built, self._paths = {}, {}  # paths: those prepare() found
 
     def split(self, C_hat, e0, xd, us) -> list:
         """``(runs, tables)`` of each tile: a block of runs (a slice) and the ``W``-free tables
@@ -338,7 +340,8 @@ class Packaged:
         """Start building the package for the tiles of these shapes (:func:`torchadp.aot.prepare`)."""
         runs, first = self.split(*tables)[0]
         args = (W[runs], *first)
-        self._paths[self._key(args)] = aot.prepare(*self._package_args(args))
+        self._paths[self._key(args)] = aot.prepare(*self._package_args(args),
+                                                   queued=not self.wait)
 
     def __call__(self, W, tiles: list):
         """``(J, stable, dJ/dW)`` of the runs' weights ``W`` on the tiles :meth:`split` made."""
@@ -346,8 +349,12 @@ class Packaged:
         key = self._key((W[runs], *first))
         threads = min(self.threads, len(tiles))
         if key not in self.built:
-            built = aot.packaged(*self._package_args((W[runs], *first)), runners=threads,
-                                 path=self._paths.get(key))
+            args = self._package_args((W[runs], *first))
+            if key not in self._paths:  # the key is taken once: a fingerprint runs a step
+                self._paths[key] = aot.package_path(*args[1:])
+            built = aot.packaged(*args, runners=threads, path=self._paths[key], wait=self.wait)
+            if built is aot.PENDING:  # asked again at the next evaluation
+                return None
             self.built[key] = None if built is None else built[0]
         run = self.built[key]
         if run is None:

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+import time
 import warnings
 
+from ..compile import packages as aot
 from .step import CompiledChunk
 
 #: a chunk's records are kept under this many numbers
@@ -14,6 +16,11 @@ _CHUNK_RECORD_NUMBERS = 4_000_000
 #: samples of one run computes (the paper's run, 20,000 samples: 0.086 s in chunks of 1000,
 #: 0.062 s in chunks of 5000); longer, a fault's eager replay from the chunk's start grows
 CHUNK_MAX_STEPS = 5000
+#: with compile='auto', a chunk's package asked for in the background is built after the run
+#: (beside it, a build slowed the paper's eager run two to three times) unless the run's eager
+#: remainder would take longer than this, s: then it is built at once and the run turns
+#: compiled when it is there (a build takes 15 to 30 s on this project's 2-core machine)
+BUILD_PAYS_S = 60.0
 
 
 def chunk_steps(chunk_steps, B, ident, critic, record_every, checkpoint_steps, N,
@@ -57,16 +64,20 @@ class ChunkRunner:
     tiles, stride : int
         As for :class:`~torchadp.runtime.step.CompiledChunk`.
     fall_back : bool
-        On an error building or running a graph, warn and go eager
-        (``compile='auto'``) instead of raising.
+        ``compile='auto'``: on an error building or running a graph, warn and
+        go eager instead of raising; and a package not stored yet is built in
+        a background process, the samples running eagerly until it is there
+        (:attr:`compiled_from`: the first sample run compiled).
     """
 
     def __init__(self, step, device, K: int, N: int, periods, tiles: int, stride: int,
                  fall_back: bool):
         self.step, self.device, self.K, self.N = step, device, K, N
         self.periods, self.tiles, self.fall_back = list(periods), tiles, fall_back
-        self.chunk = CompiledChunk(step, device, tiles=tiles, stride=stride)
+        self.chunk = CompiledChunk(step, device, tiles=tiles, stride=stride, background=fall_back)
         self.part = None  # the masked chunk, for chunks that end early
+        self.compiled_from = None
+        self._pending = None  # (sample, time) of the last call that found no package yet
 
     @classmethod
     def of_loop(cls, step, length, periods, N, log_every, record_every, tiles,
@@ -91,8 +102,18 @@ class ChunkRunner:
             last = min(last, -(-i // period) * period)
         return last
 
+    def _pays(self, chunk, first: int) -> None:
+        """Start the chunk's deferred build now where the eager rest of the run would outlast it."""
+        now = time.perf_counter()
+        if self._pending is not None and first > self._pending[0]:
+            per_step = (now - self._pending[1]) / (first - self._pending[0])
+            if (self.N - first) * per_step > BUILD_PAYS_S and chunk.pending is not None:
+                aot.start_now(chunk.pending)
+        self._pending = (first, now)
+
     def run(self, first: int, last: int, state: dict, inputs: dict):
-        """``(state, records)`` after samples ``first .. last``; None on a fault or a failure.
+        """``(state, records)`` after samples ``first .. last``; None on a fault, a failure, or a
+        package still being built in the background (the loop runs those samples eagerly).
 
         ``inputs``: :meth:`~torchadp.runtime.simulator.SimulatedPlant.chunk_inputs`, padded to ``K``.
         On a failure with ``fall_back`` the runner goes (:attr:`chunk` None).
@@ -103,10 +124,11 @@ class ChunkRunner:
             chunk = self.chunk
         else:
             if self.part is None:
-                self.part = CompiledChunk(self.step, self.device, masked=True, tiles=self.tiles)
+                self.part = CompiledChunk(self.step, self.device, masked=True, tiles=self.tiles,
+                                          background=self.fall_back)
             chunk = self.part
         try:
-            new, ys = chunk(state, inputs)
+            done = chunk(state, inputs)
         except Exception as err:  # noqa: BLE001  (anything torch.compile may raise)
             if not self.fall_back:
                 raise
@@ -115,6 +137,12 @@ class ChunkRunner:
                           stacklevel=5)
             self.chunk = None
             return None
+        if done is None:  # its package is being built in the background, or will be
+            self._pays(chunk, first)
+            return None
+        new, ys = done
         if "bad" in ys and bool(ys["bad"].any()):  # any fault up to each recorded sample
             return None
+        if self.compiled_from is None:
+            self.compiled_from = first
         return new, ys

@@ -9,6 +9,7 @@ from typing import Callable
 
 import torch
 
+from ..compile import packages as aot
 from ..improvement import PolicyImprovement
 from ..model.tracking import TrackingController
 from ..monitor.charts import RunLog
@@ -131,14 +132,22 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         package stored for later processes (:mod:`torchadp.aot`; about 15 s
         for the paper's example), which load it in milliseconds; elsewhere,
         or with packages off, it is compiled by ``torch.compile`` in each
-        process. With ``p``, ``l``, ``m`` at most :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES`
-        the chunk's solves are written out (an input gain ``g(x)``'s too);
+        process. With ``p``, ``l``, ``m`` at most
+        :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES` the chunk's solves
+        are written out (an input gain ``g(x)``'s too);
         above, the chunk calls ``torch.linalg``'s solves and takes the laws'
         Krylov steps as the eager loop does, in SIMD C++ (a 32-state linear
         plant, ``l = 528``: about 3 times the eager loop's samples a second
         where the critic learns; its package takes a minute or two to build).
         ``'auto'``: compiled for runs of at least :data:`COMPILE_MIN_STEPS`
-        steps and sizes up to :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES`, else eager.
+        steps and sizes up to :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES`,
+        else eager; a package not stored yet (a first run) is built in a
+        background process (:func:`torchadp.aot.build_later`, on Linux) while
+        the samples run eagerly, and the chunks run compiled from the first
+        one after it is there: a short first run is an eager one, a long one
+        turns compiled mid-way, and a later process loads the package.
+        ``Trajectory.extra['compiled_from_s']`` says from when (None: eager
+        throughout).
     chunk_steps : int, optional
         Samples per compiled chunk; default: up to 5000
         (:data:`torchadp.runtime.chunked.CHUNK_MAX_STEPS`), fewer for large
@@ -299,7 +308,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
     # -- the loop --------------------------------------------------------------
     def run(self) -> Trajectory:
         """Run from where the loop is to ``T``; returns the recorded :class:`Trajectory`."""
-        with _threads.intra_op(self.threads), _progress_bar(self):
+        # the packages asked for in the background are built after the run, not beside it
+        with _threads.intra_op(self.threads), _progress_bar(self), aot.deferred():
             return self._run()
 
     def _run(self) -> Trajectory:
@@ -325,9 +335,12 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
                 while i <= self.N:
                     last = self._chunk_end(i)
                     if last is None or not self._run_chunk(i, last):
-                        # eager, or replaying a chunk with a fault: the guard finds its step
-                        for j in range(i, (last or i) + 1):
-                            self._eager_step(j)
+                        # eager, or a chunk whose package is being built, or replaying a
+                        # chunk with a fault (the guard finds its step); in inference mode
+                        # (a compiled loop's no_grad costs an eager step twice as much)
+                        with torch.inference_mode():
+                            for j in range(i, (last or i) + 1):
+                                self._eager_step(j)
                         last = last or i
                     if "first_step_s" not in self.rec.extra:  # a compile happens here
                         self.rec.extra["first_step_s"] = time.perf_counter() - start
@@ -345,7 +358,10 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
             self._started = None
             self._leave_inference()
         self.rec.steps, self.rec.wall_s = self.N, self.wall_s
-        self.rec.extra.update(masked=dict(self.masked), chunk_threads=self.tiles)
+        self.rec.extra.update(masked=dict(self.masked), chunk_threads=self.tiles,
+                              compiled_from_s=None if self.runner is None
+                              or self.runner.compiled_from is None
+                              else self.runner.compiled_from * self.dt)
         if self.improvement is not None:
             self.rec.extra["improvements"] = self.improvement.history
         return self.rec

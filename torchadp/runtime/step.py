@@ -389,7 +389,10 @@ class CompiledChunk:
     with ``stride > 1`` a scan over groups of ``stride`` samples, each a scan),
     built at the first call: on CPU into a package stored for later
     processes (:mod:`torchadp.aot`; :attr:`packaged` is its path), else (or
-    with packages off, or where the export fails) by ``torch.compile``. The
+    with packages off, or where the export fails) by ``torch.compile``. With
+    ``background``, a package not stored yet is built in a background process
+    and the call returns None until it is there (the caller runs those
+    samples eagerly). The
     state, the inputs (per width of the batch dimension: shared by all runs
     or not) and the records each travel as one flat tensor
     (:class:`Packing`), and on CPU the body's small temporaries live on the
@@ -412,17 +415,18 @@ class CompiledChunk:
     """
 
     def __init__(self, step: OnlineStep, device: torch.device, masked: bool = False,
-                 stride: int = 1, tiles: int = 1):
+                 stride: int = 1, tiles: int = 1, background: bool = False):
         for name, value in (("stride", stride), ("tiles", tiles)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if masked and stride != 1:
             raise ValueError("a masked chunk records every sample (stride=1)")
         self.step, self.masked, self.stride, self.tiles = step, masked, stride, tiles
-        self.device = device
+        self.device, self.background = device, background
         self.options = None  # chosen at the first build: finding them imports inductor
         self.packaged = None  # the package's path, where the chunk runs from one
-        self._compiled = self._layouts = None
+        self.pending = None  # the package's path while it is built in the background
+        self._compiled = self._layouts = self._path = None
 
     def __call__(self, state: dict, inputs: dict):
         B = state["x"].shape[0]
@@ -437,7 +441,12 @@ class CompiledChunk:
         # a graph's first call compiles it: alone, before the other tiles use it (its outputs
         # copied: a compiled graph's small outputs are its thread's, and the next tile may run
         # in this thread too)
-        done = [] if ready else [tuple(t.clone() for t in self._run(layouts, *parts[0]))]
+        done = []
+        if not ready:
+            first = self._run(layouts, *parts[0])
+            if first is None:  # its package is being built in the background: not yet
+                return None
+            done.append(tuple(t.clone() for t in first))
         # the graph's C++ runs without the GIL: the other tiles run in threads beside this one
         done += _threads.in_parallel([functools.partial(self._run, layouts, *part)
                                       for part in parts[len(done):]])
@@ -467,6 +476,8 @@ class CompiledChunk:
         shapes = (layouts[0].slices, tuple(p.slices for p in layouts[1]), layouts[2].slices)
         ready = self._compiled is not None and shapes == self._layouts
         if not ready:
+            if shapes != self._layouts:
+                self._path = None
             self._compiled, self._layouts = None, shapes
         return layouts, ready
 
@@ -482,6 +493,8 @@ class CompiledChunk:
         args = self._args(layouts, carried, groups)
         if self._compiled is None:
             self._compiled = self._build(layouts, args)
+            if self._compiled is None:
+                return None
         if self.packaged is not None:
             return self._compiled(*args)
         try:
@@ -495,7 +508,11 @@ class CompiledChunk:
             return self._compiled(*args)
 
     def _build(self, layouts, args):
-        """The chunk's callable: a package (CPU, :mod:`torchadp.aot`) or ``torch.compile``'s."""
+        """The chunk's callable: a package (CPU, :mod:`torchadp.aot`) or ``torch.compile``'s.
+
+        None where the package is being built in the background (``background``):
+        the caller runs the samples otherwise, and a later call takes the package.
+        """
         graph, sample = self._graph(*layouts)
         if self.device.type == "cpu":
             first = tuple(x[0, 0] if self.stride > 1 else x[0] for x in args[1])
@@ -504,9 +521,14 @@ class CompiledChunk:
             if self.step.unrolled and runs >= BATCH_LAST_RUNS:
                 options = {**options, **LARGE, aot.BATCH_LAST: runs}
                 graph.lead_joins = True
-            built = aot.packaged(graph, sample, args, (args[0], first), options,
-                                 key={"stride": self.stride, "masked": self.masked},
-                                 runners=self.tiles)
+            key = {"stride": self.stride, "masked": self.masked}
+            if self._path is None:  # the key is taken once: a fingerprint runs a sample
+                self._path = aot.package_path(sample, args, (args[0], first), options, key)
+            built = aot.packaged(graph, sample, args, (args[0], first), options, key=key,
+                                 runners=self.tiles, path=self._path, wait=not self.background)
+            self.pending = self._path if built is aot.PENDING else None
+            if built is aot.PENDING:
+                return None
             if built is not None:
                 run, self.packaged = built
                 return run
