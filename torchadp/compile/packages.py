@@ -415,9 +415,9 @@ def can_build_later() -> bool:
     return sys.platform.startswith("linux") and hasattr(os, "fork")
 
 
-#: how many :func:`deferred` blocks are open, and the pipes their builds wait on: the write
-#: end of each, by the package's path
-_deferred = {"depth": 0, "gates": {}}
+#: how many :func:`deferred` blocks are open, and the builds asked for in them (path ->
+#: what builds it), started at the end of the outermost
+_deferred = {"depth": 0, "waiting": {}}
 
 
 @contextlib.contextmanager
@@ -428,9 +428,9 @@ def deferred():
     6.4 s alone, 14 to 19 s beside its packages' build, on this project's
     2-core machine, each process at a full core): the online loop's
     :meth:`~torchadp.OnlineLoop.run` is one such block, and a command may
-    hold its builds until its own end by opening one around its work. A
-    build waits for its block on a pipe, so it also starts when this process
-    ends, whatever way it ends.
+    hold its builds until its own end by opening one around its work. Until
+    it starts, this process holds the package's lock (a process that ends
+    without it, killed, leaves a lock that the next one takes over).
     """
     _deferred["depth"] += 1
     try:
@@ -438,60 +438,62 @@ def deferred():
     finally:
         _deferred["depth"] -= 1
         if _deferred["depth"] == 0:
-            for path in list(_deferred["gates"]):
+            for path in list(_deferred["waiting"]):
                 start_now(path)
 
 
 def start_now(path: Path) -> bool:
-    """Let the deferred build of ``path`` start now, its block still open; False: none waits."""
-    gate = _deferred["gates"].pop(path, None)
-    if gate is not None:
-        os.close(gate)
-    return gate is not None
+    """Start the deferred build of ``path`` now, its block still open; False: none waits."""
+    waiting = _deferred["waiting"].pop(path, None)
+    if waiting is not None:
+        _fork(*waiting, path, queued=True)
+    return waiting is not None
 
 
 def build_later(graph, args: tuple, options: dict, path: Path, queued: bool = True) -> bool:
     """Start building the package of ``graph(*args)`` at ``path`` in a background process.
 
     The process is a fork of this one, so it exports the graph from the
-    objects as they are now (the key was taken from them), and it is
-    detached: it goes on after this process ends, and the next process to
-    need the package finds it. It holds ``path``'s lock file (``.lock``,
-    its process id) while it builds, so no second build of the package
-    starts meanwhile. ``queued`` builds are for a process that goes on
-    without them: they start when the :func:`deferred` block they were asked
-    for in ends, and run one at a time, at a lower priority; the others
-    (:func:`prepare`'s, which the process waits for) start at once. A build
-    that fails leaves its error in ``.failed`` beside the package and is not
-    tried in the background again (a later change of the sources is a new
-    key). False where no build was started and none is under way: builds
-    cannot go on in the background here (:func:`can_build_later`) or the
-    build failed before.
+    objects as they are (the key was taken from them), and it is detached: it
+    goes on after this process ends, and the next process to need the
+    package finds it. It holds ``path``'s lock file (``.lock``, its process
+    id) while it builds, so no second build of the package starts meanwhile.
+    ``queued`` builds are for a process that goes on without them: asked for
+    in a :func:`deferred` block they start at its end, and they run one at a
+    time, at a lower priority; the others (:func:`prepare`'s, which the
+    process waits for) start at once. A build that fails leaves its error in
+    ``.failed`` beside the package and is not tried in the background again
+    (a later change of the sources is a new key). False where no build was
+    started and none is under way: builds cannot go on in the background
+    here (:func:`can_build_later`) or the build failed before.
     """
     if not can_build_later() or _failed(path).exists():
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists() or not locks.claim(_lock(path)):
         return True  # built meanwhile, or under way in another process
-    gate = os.pipe() if queued and _deferred["depth"] else None
+    if queued and _deferred["depth"]:
+        _deferred["waiting"][path] = (graph, args, options)
+    else:
+        _fork(graph, args, options, path, queued)
+    return True
+
+
+def _fork(graph, args: tuple, options: dict, path: Path, queued: bool) -> None:
+    """:func:`_build_detached` in a detached process (a session of its own, reaped at once)."""
     child = os.fork()
     if child:
         os.waitpid(child, 0)  # it forks the builder and ends at once: nothing left to reap
-        if gate is not None:
-            os.close(gate[0])
-            _deferred["gates"][path] = gate[1]
-        return True
-    try:  # the first child: a session of its own (Ctrl-C in the terminal does not reach it)
+        return
+    try:  # Ctrl-C in the terminal does not reach a session of its own
         os.setsid()
         if os.fork() == 0:
-            _build_detached(graph, args, options, path, queued,
-                            None if gate is None else gate[0])
+            _build_detached(graph, args, options, path, queued)
     finally:
         os._exit(0)
 
 
-def _build_detached(graph, args: tuple, options: dict, path: Path, queued: bool,
-                    gate: int | None) -> None:
+def _build_detached(graph, args: tuple, options: dict, path: Path, queued: bool) -> None:
     """The background process of :func:`build_later`: the build, alone, then its exit."""
     import fcntl
     import traceback
@@ -499,20 +501,17 @@ def _build_detached(graph, args: tuple, options: dict, path: Path, queued: bool,
     lock = _lock(path)
     lock.write_text(str(os.getpid()))
     # no pipe or socket of the process it was forked from stays open here (a reader of one
-    # would wait for this build to end; the gate's writer, for itself), and what it prints
-    # goes to /dev/null
+    # would wait for this build to end), and what it prints goes to /dev/null
     null = os.open(os.devnull, os.O_RDWR)
     for fd in os.listdir("/proc/self/fd"):
         try:
             kind = os.readlink(f"/proc/self/fd/{fd}")
         except OSError:
             continue
-        if int(fd) != gate and (int(fd) <= 2 or kind.startswith(("pipe:", "socket:"))):
+        if int(fd) <= 2 or kind.startswith(("pipe:", "socket:")):
             os.dup2(null, int(fd))
     torch.set_num_threads(1)
     try:
-        if gate is not None:
-            os.read(gate, 1)  # the end of the block, or of the process: every writer closed
         if queued:
             os.nice(10)
             slot = open(path.parent / "build-queue", "a")
