@@ -1,4 +1,4 @@
-"""Side measurements on the paper's example, behind the claims in the README.
+"""Side measurements on the paper's example, behind the claims in docs/results.md.
 
     python -m experiments.na2014_probes dt [--scenario noise]  # halving dt
     python -m experiments.na2014_probes noise-identifier       # C_hat while noise is on

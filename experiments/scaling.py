@@ -10,7 +10,7 @@ reference with a sum-of-sinusoids probing signal on every input
 out over 5 s at ``0.75 T``, so the last 5 s show the tracking without it);
 ``max(4, n)`` frequencies make the error span ``2n`` functions, whose
 products can excite all ``l = n(n+1)/2`` quadratic monomials of the critic
-(from n = 16 on, only weakly within a minute: see the README).
+(from n = 16 on, only weakly within a minute: see docs/results.md).
 ``Gamma1 = 500``, ``Gamma2 = 1e3``, ``ell = 1``, ``k = 1e-3``; ``C_hat(0) = 0``, ``W_hat(0)`` the weights of ``e^T e`` (admissible:
 ``ue = -B^T e``). The identifier learns from t = 0; the critic once the
 identifier's online error bound (Remark 3) is below ``critic_gate = 1e-3``

@@ -340,7 +340,7 @@ def test_a_chunk_of_large_laws_takes_the_library_solves_and_matches_eager(monkey
     # above COMPILE_MAX_FEATURES (l = 21 at n = 6) the chunk calls torch.linalg's solves and
     # the critic's Krylov step (forced here: 2 of 21) instead of writing them out. Traced as
     # one graph (fullgraph) and run by AOT autograd's eager backend: inductor's C++ of it
-    # takes about 90 s to build here (the speed: the README's "Large laws compiled"). The
+    # takes about 90 s to build here (docs/speed.md). The
     # filters' [P | Q] join the carried state laid out in their own shapes, as at n = 32
     from experiments import scaling
     from torchadp.runtime import step
