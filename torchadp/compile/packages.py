@@ -532,10 +532,10 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict,
     this process goes on; ``packaged(..., wait=True)`` waits for it. A first
     run that needs two packages so builds them side by side (``queued``:
     one after the other, at a lower priority, for a run that goes on without
-    them). Nothing is
-    done where packages are off, the package is stored or on its way, or
-    builds cannot go on in the background here. Returns the package's path
-    (None where packages are off), which :func:`packaged` takes as ``path``.
+    them). Nothing is done where packages are off, the package is stored or
+    on its way, or builds cannot go on in the background here. Returns the
+    package's path (None where packages are off), which :func:`packaged`
+    takes as ``path``.
     """
     path = package_path(sample, args, sample_args, options, key)
     if path is not None and not path.exists():
@@ -544,7 +544,12 @@ def prepare(graph, sample, args: tuple, sample_args: tuple, options: dict,
 
 
 def wait_for_builds(timeout: float | None = None) -> int:
-    """Wait for the background builds under way in the cache; returns how many there were."""
+    """Wait for the background builds under way in the cache; returns how many there were.
+
+    Those this process holds back (:func:`deferred`) start now.
+    """
+    for path in list(_deferred["waiting"]):
+        start_now(path)
     root = cache_dir()
     held = [] if root is None else [lock for lock in root.glob("*.lock") if locks.held(lock)]
     for lock in held:
@@ -579,6 +584,7 @@ def packaged(graph, sample, args: tuple, sample_args: tuple, options: dict, key=
             return PENDING
         if _failed(path).exists():
             return None
+    start_now(path)  # a build this process holds back would never end the wait below
     locks.wait(_lock(path), path.exists)  # a build under way (prepared, or in the background)
     if not path.exists():
         try:
