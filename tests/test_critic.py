@@ -56,6 +56,18 @@ def test_critic_learns_the_riccati_solution():
     assert ((tr.W_hat[-1] - W).norm(dim=-1) < 0.02 * start).all()
 
 
+def test_a_sample_without_its_hjb_part_gives_the_same_control():
+    ident = ta.Identifier(na2014.A, na2014.B, na2014.regressor(), k=1e-3, batch_size=3)
+    critic = ta.Critic(na2014.critic_basis(), na2014.B, na2014.Q, na2014.R, batch_size=3)
+    controller = ta.TrackingController(ident, critic)
+    xd, xd_dot = na2014.reference(torch.linspace(0, 2, 3))
+    x = xd + torch.randn(3, 2)
+    full = controller(x, xd, xd_dot, hold=1e-3)
+    bare = controller(x, xd, xd_dot, hold=1e-3, hjb=False)
+    assert full.xi.shape == (3, 3) and bare.xi is None and bare.target is None
+    assert torch.equal(bare.u, full.u) and torch.equal(bare.ue, full.ue)
+
+
 def test_steady_state_control_makes_the_reference_an_equilibrium():
     """With C_hat = C: plant(xd, us) = xd' whenever eps_phi = 0 ((18), (19))."""
     ident = ta.Identifier(na2014.A, na2014.B, na2014.regressor(), k=1e-3, C0=na2014.C_TRUE,

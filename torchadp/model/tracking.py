@@ -20,8 +20,8 @@ class ControlSample:
     us: torch.Tensor        # (B, m) steady-state control, eq. (18)
     ue: torch.Tensor        # (B, m) optimal feedback at the sample, eq. (28)
     e: torch.Tensor         # (B, n) tracking error x - xd
-    xi: torch.Tensor        # (B, l) HJB regressor, eq. (33)
-    target: torch.Tensor    # (B,) -Theta, eq. (33)
+    xi: torch.Tensor | None      # (B, l) HJB regressor, eq. (33) (None: not asked for)
+    target: torch.Tensor | None  # (B,) -Theta, eq. (33)
     grad_phi: torch.Tensor  # (B, l, n) critic basis Jacobian at e
     drift: torch.Tensor     # (B, n) identified error dynamics (19) without the feedback
     x: torch.Tensor         # (B, n) measured state
@@ -93,7 +93,7 @@ class TrackingController(nn.Module):
         return small.solve_normal(self.identifier.input_gain(x), v)
 
     def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None, C_hat=None,
-                W_hat=None, hold: float | None = None) -> ControlSample:
+                W_hat=None, hold: float | None = None, hjb: bool = True) -> ControlSample:
         """Control and HJB sample at measured state ``x`` and reference ``xd``, ``xd'``.
 
         ``f_x``, ``f_xd`` are ``f(x)``, ``f(xd)`` if already computed.
@@ -101,7 +101,8 @@ class TrackingController(nn.Module):
         coming hold interval, in :func:`~torchadp.simulate`) is used for ``us``
         instead of the sample's. ``C_hat``, ``W_hat`` default to the modules'
         own estimates (the online loop passes its current ones). ``hold``: see
-        :meth:`with_weights`.
+        :meth:`with_weights`. ``hjb=False`` leaves the HJB sample out (``xi``,
+        ``target`` None), for a loop with no critic law.
         """
         ident = self.identifier
         f_x = ident.regressor(x) if f_x is None else f_x
@@ -111,7 +112,8 @@ class TrackingController(nn.Module):
               else self.steady_state(*feedforward, C_hat))
         # identified error dynamics (19) before the feedback (eps terms unknown, left out)
         drift = ident.drift(e, f_x - f_xd, C_hat)
-        return self._feedback(e, us, self.critic.basis.jacobian(e), drift, W_hat, hold, x, xd_dot)
+        return self._feedback(e, us, self.critic.basis.jacobian(e), drift, W_hat, hold, x, xd_dot,
+                              hjb=hjb)
 
     def with_weights(self, sample: ControlSample, W_hat=None,
                      hold: float | None = None) -> ControlSample:
@@ -127,14 +129,14 @@ class TrackingController(nn.Module):
         return self._feedback(sample.e, sample.us, sample.grad_phi, sample.drift, W_hat, hold,
                               sample.x, sample.xd_dot, sample.input_matrix)
 
-    def _feedback(self, e, us, grad_phi, drift, W_hat, hold, x, xd_dot,
-                  input_matrix=None) -> ControlSample:
+    def _feedback(self, e, us, grad_phi, drift, W_hat, hold, x, xd_dot, input_matrix=None,
+                  hjb=True) -> ControlSample:
         critic, ident = self.critic, self.identifier
         if input_matrix is None:
             input_matrix = ident.input_matrix(x)
         ue = critic.control(e, grad_phi, W_hat, input_matrix)
         e_dot = drift + ident.input_effect(ue, input_matrix)
-        xi, target = critic.hjb_regression(e, e_dot, ue, grad_phi)
+        xi, target = critic.hjb_regression(e, e_dot, ue, grad_phi) if hjb else (None, None)
         held = ue
         if hold is not None:
             half = 0.5 * hold

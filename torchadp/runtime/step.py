@@ -137,7 +137,8 @@ class OnlineStep:
         W_hat = state["W_hat"]
         # with a critic law the corrector recomputes the held control: not needed here then
         cs = ctrl(xm, *ref[:2], f_x=filters[1], f_xd=ref[2], feedforward=feedforward,
-                  C_hat=C_hat, W_hat=W_hat, hold=dt if self.critic_law is None else None)
+                  C_hat=C_hat, W_hat=W_hat, hold=dt if self.critic_law is None else None,
+                  hjb=self.critic_law is not None)
         learning = None
         if self.critic_law is not None:
             update = True
