@@ -16,6 +16,11 @@ import torch
 from experiments import na2014 as experiment
 from torchadp import aot
 from torchadp.runtime.step import CompiledChunk
+from torchadp import compile as compiling
+
+#: the compiled paths are tested on their torch versions only (torchadp.compile.supported)
+pytestmark = pytest.mark.skipif(not compiling.supported(),
+                                reason="a torch older than the compiled paths'")
 
 CHUNK = 400
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,6 +12,11 @@ import torch
 import torchadp as ta
 from experiments import na2014 as experiment
 from torchadp.runtime import loop as loop_module
+from torchadp import compile as compiling
+
+#: the compiled paths are tested on their torch versions only (torchadp.compile.supported)
+pytestmark = pytest.mark.skipif(not compiling.supported(),
+                                reason="a torch older than the compiled paths'")
 
 CHUNK = 400
 

@@ -403,3 +403,19 @@ def test_booked_samples_index_as_slices_where_evenly_spaced():
                                                            values[1] - values[0]))
         assert isinstance(index, slice) == evenly, values
         assert torch.equal(x[index], x[torch.tensor(values)]), values
+
+
+def test_a_torch_older_than_the_compiled_paths_runs_auto_eagerly_and_refuses_compile_true(
+        monkeypatch):
+    from experiments import na2014 as experiment
+    from torchadp import compile as compiling
+
+    monkeypatch.setattr(compiling, "OLDEST_TORCH", (99, 0))
+    settings = {**experiment.DEFAULTS, "scenario": "noise-free", "noise": 0.0, "critic": "law"}
+    assert experiment.build(settings, compile="auto").runner is None  # 20,000 steps: eager
+    with pytest.raises(ValueError, match=r"compile=True needs torch 99\.0 or newer"):
+        experiment.build(settings, compile=True)
+    with pytest.raises(ValueError, match=r"compile=True needs torch 99\.0 or newer"):
+        loop = experiment.build(settings, compile=False)
+        ta.SampledController(loop.controller, loop.identifier_law, None, 1e-3, na2014.reference,
+                             compile=True)

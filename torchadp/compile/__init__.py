@@ -48,4 +48,28 @@ loop compiles with ``torch.compile`` alone, and the stack allocation and the
 layouts are left out. The test suite runs on the plain path, packages off
 (``TORCHADP_CACHE_DIR`` empty), but for the tests marked ``packages``
 (``tests/conftest.py``), which test the packages themselves.
+
+The compiled paths (the loop's chunks, the packages, the compiled sampled
+controller) are tested on torch 2.13 and 2.14; on an older torch
+:func:`supported` is False: ``compile='auto'`` then runs eagerly and
+``compile=True`` says so (torch 2.4.1, the oldest the package takes, runs
+the eager paths with the same results, but not the loop's ``scan`` as it is
+built here, nor inductor's options as they are given).
 """
+
+import torch as _torch
+
+#: the oldest torch the compiled paths are tested on (``benchmarks/torch_versions.py``)
+OLDEST_TORCH = (2, 13)
+
+
+def supported() -> bool:
+    """Whether this torch is one the compiled paths are tested on (:data:`OLDEST_TORCH` on)."""
+    return _torch.__version__ >= OLDEST_TORCH
+
+
+def check_supported(what: str) -> None:
+    """Raise ``ValueError`` naming ``what`` where this torch is older than the compiled paths'."""
+    if not supported():
+        raise ValueError(f"{what} needs torch {'.'.join(map(str, OLDEST_TORCH))} or newer "
+                         f"(this is {_torch.__version__}); compile=False runs eagerly")

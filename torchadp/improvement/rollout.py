@@ -6,6 +6,7 @@ import math
 
 import torch
 
+from .. import compile as compiling
 from ..compile import packages as aot
 from ..compile import small
 from ..utils import threads as _threads
@@ -453,7 +454,8 @@ class ModelPolicyImprovement(PolicyImprovement):
         ``compile=False``, or the controller is not one the sensitivities
         serve: then autograd.
         """
-        if not self.compile or aot.cache_dir() is None or not sensitivity.applies(controller):
+        if (not self.compile or not compiling.supported() or aot.cache_dir() is None
+                or not sensitivity.applies(controller)):
             return None
         if self._fast is None or self._fast[0] is not controller:
             steps = max(1, round(self.horizon / self.dt))

@@ -9,6 +9,7 @@ from typing import Callable
 
 import torch
 
+from .. import compile as compiling
 from ..compile import packages as aot
 from ..improvement import PolicyImprovement
 from ..model.tracking import TrackingController
@@ -44,8 +45,10 @@ def _wants_compile(compile, steps, p, l, m=1, off_trajectory=None) -> bool:
             raise ValueError("compile=True is not available with a critic law's off_trajectory "
                              "samples (use compile=False or 'auto')")
         return False
-    return compile is True or (compile == "auto" and solves_written_out(p, l, m)
-                               and steps >= COMPILE_MIN_STEPS)
+    if compile is True:
+        compiling.check_supported("compile=True")
+    return compile is True or (compile == "auto" and compiling.supported()
+                               and solves_written_out(p, l, m) and steps >= COMPILE_MIN_STEPS)
 
 
 class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):

@@ -7,6 +7,7 @@ from typing import Callable, NamedTuple
 
 import torch
 
+from .. import compile as compiling
 from ..monitor.guard import ExcitationMonitor, ExcitationWatch, FaultGuard
 from ..monitor.loggers import Logger, NullLogger
 from .controller_state import ControllerState
@@ -116,6 +117,8 @@ class SampledController(ControllerState):
                 raise ValueError(f"{name} must be a {want.__name__} or None, got {value!r}")
         if compile not in (True, False):
             raise ValueError(f"compile must be True or False, got {compile!r}")
+        if compile:
+            compiling.check_supported("compile=True")
         for name, value in (("fallback", fallback), ("on_report", on_report)):
             if value is not None and not callable(value):
                 raise ValueError(f"{name} must be callable or None, got {value!r}")
