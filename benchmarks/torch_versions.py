@@ -1,16 +1,18 @@
-"""The main command and the compiled tests on each end of the supported torch range.
+"""The main command and the test suite on each end of the supported torch range.
 
     python -m benchmarks.torch_versions                      # torch 2.4.1 and 2.14.1
     python -m benchmarks.torch_versions --versions 2.4.1 --skip-tests
+    python -m benchmarks.torch_versions --tests tests/test_compiled.py tests/test_aot.py
 
 For each torch version: a virtual environment of its own (under ``--venvs``,
 kept for the next time), that torch installed first, then torchadp with its
 test extra under a constraint that keeps that torch; then, in fresh
 processes with empty package and inductor caches, the main command
 (``python -m experiments.na2014 --no-figures``) twice, cold and warm, and
-the compiled tests (``tests/test_compiled.py``, ``tests/test_aot.py``). Prints
-per version the process walls, the run's figures (they should agree across
-versions to their printed digits) and the tests' outcome. A figure, not a test:
+the tests (the whole suite, or ``--tests``; the compiled paths' tests skip
+on a torch older than they are tested on, :func:`torchadp.compile.supported`).
+Prints per version the process walls, the run's figures (they should agree
+across versions to their printed digits) and the tests' outcome. A figure, not a test:
 installing torch downloads gigabytes (PyPI's builds of torch are CUDA builds).
 """
 
@@ -54,7 +56,7 @@ def timed(command: list, env: dict) -> tuple[float, subprocess.CompletedProcess]
     return time.perf_counter() - start, done
 
 
-def run_version(python: Path, tests: bool) -> dict:
+def run_version(python: Path, tests: list | None) -> dict:
     out = {}
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
@@ -74,11 +76,12 @@ def run_version(python: Path, tests: bool) -> dict:
             if name == "cold":  # a cold run leaves its packages building for the next one
                 subprocess.run([str(python), "-c", "import torchadp.aot as a; a.wait_for_builds()"],
                                cwd=ROOT, env=env, check=False)
-        if tests:
-            wall, done = timed([str(python), "-m", "pytest", "-q", "-n", "0", "-p",
-                                "no:cacheprovider", "tests/test_compiled.py", "tests/test_aot.py"],
-                               env)
-            out["tests"] = (done.stdout.strip().splitlines() or ["?"])[-1]
+        if tests is not None:
+            wall, done = timed([str(python), "-m", "pytest", "-p", "no:cacheprovider", "-rs",
+                                *tests], {**env, "TORCHADP_CACHE_DIR": ""})
+            lines = done.stdout.strip().splitlines() or ["?"]
+            out["tests"] = next((line for line in reversed(lines) if " passed" in line
+                                 or " failed" in line), lines[-1]).strip("= ")
             out["tests_s"] = round(wall, 1)
     return out
 
@@ -90,11 +93,13 @@ def main(argv=None) -> int:
     p.add_argument("--venvs", type=Path, default=Path.home() / ".cache" / "torchadp-venvs",
                    help="where the environments are made and kept")
     p.add_argument("--skip-tests", action="store_true", help="the main command alone")
+    p.add_argument("--tests", nargs="+", default=[], metavar="PATH",
+                   help="these tests, not the whole suite")
     args = p.parse_args(argv)
     args.venvs.mkdir(parents=True, exist_ok=True)
     for version in args.versions:
         python = environment(version, args.venvs)
-        result = run_version(python, not args.skip_tests)
+        result = run_version(python, None if args.skip_tests else args.tests)
         print(f"torch {version}: " + ", ".join(f"{k} {v}" for k, v in result.items()), flush=True)
     return 0
 

@@ -56,13 +56,20 @@ def refused(tmp_path, capsys):
 def pytest_configure(config):
     config.addinivalue_line("markers", "packages: a test of torchadp's compiled packages "
                                        "(it asks for the package_cache fixture)")
+    config.addinivalue_line("markers", "compiled: a test of a compiled path, skipped on a torch "
+                                       "older than those it is tested on (torchadp.compile)")
 
 
 def pytest_collection_modifyitems(items):
     """Marks the tests of packages; the tests of an ``xdist_group`` first (the Ray cluster's:
     about 110 s on one worker, one after another): collected last, they were the suite's tail
     while the other worker idled."""
+    from torchadp import compile as compiling
+
+    old = pytest.mark.skip(reason=f"torch {torch.__version__} is older than the compiled paths'")
     for item in items:
         if "package_cache" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.packages)
+        if item.get_closest_marker("compiled") and not compiling.supported():
+            item.add_marker(old)
     items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)

@@ -7,6 +7,8 @@ package it builds matches eager and torch's own loader there).
 import subprocess
 import sys
 
+import pytest
+
 from torchadp.compile import aoti_interface as interface
 
 WRAPPER = """#include <a.h>
@@ -64,6 +66,7 @@ def test_a_lock_is_held_by_one_process_and_taken_from_an_ended_one(tmp_path):
     assert not locks.held(lock)
 
 
+@pytest.mark.compiled
 def test_each_build_picks_its_simd_by_its_own_options():
     # inductor keeps the instruction sets it finds for the process, the AVX-512 ones whatever
     # cpp.vec_isa_ok was when first asked: each build finds them afresh by its own options

@@ -55,6 +55,7 @@ def test_a_never_converged_run_makes_the_worst_never():
     assert cmp._median_worst([None, None, 1.0]) == (None, None)
 
 
+@pytest.mark.compiled
 @pytest.mark.parametrize("law", ["gradient", "rls"])
 def test_baseline_laws_compiled_match_eager(law):
     settings = {**cmp.DEFAULTS, "batch": 1}

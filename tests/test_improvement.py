@@ -75,7 +75,8 @@ def _sensitivity_inputs(batch=2, count=8, horizon=1.0):
 
 
 @pytest.mark.parametrize("written_out", [True, False], ids=["written-out", "as-tensors"])
-@pytest.mark.parametrize("graph", [False, True], ids=["loop", "scan"])
+@pytest.mark.parametrize("graph", [False, pytest.param(True, marks=pytest.mark.compiled)],
+                         ids=["loop", "scan"])
 def test_sensitivities_give_the_cost_and_gradient_autograd_gives(graph, written_out,
                                                                  monkeypatch):
     from torchadp.improvement import sensitivity
@@ -141,6 +142,7 @@ def test_sensitivities_need_a_quadratic_critic_a_constant_b_and_a_written_jacobi
     assert not sensitivity.applies(controller)
 
 
+@pytest.mark.compiled
 @pytest.mark.parametrize("large", [False, True], ids=["as-tensors-scalar", "written-out-simd"])
 def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cache, monkeypatch,
                                                                    large):

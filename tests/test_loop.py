@@ -271,6 +271,7 @@ def test_law_must_act_on_the_controllers_estimate():
                     na2014.reference)
 
 
+@pytest.mark.compiled
 def test_compiled_step_matches_eager():
     results = []
     for compile in (False, True):

@@ -8,10 +8,8 @@ are not code.
 import os
 import re
 import subprocess
-import sys
 from pathlib import Path
 
-import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -33,7 +33,7 @@ def sampled(**options):
     return ta.SampledController(controller, id_law, critic_law, DT, na2014.reference, **options)
 
 
-@pytest.mark.parametrize("compile", [False, True])
+@pytest.mark.parametrize("compile", [False, pytest.param(True, marks=pytest.mark.compiled)])
 def test_fed_a_simulated_runs_measurements_it_gives_that_runs_controls_bit_for_bit(compile):
     tr = simulated(compile)
     sc = sampled(compile=compile)
@@ -151,6 +151,7 @@ def test_bad_settings_name_the_argument(options, match):
         sampled(**options)
 
 
+@pytest.mark.compiled
 def test_compile_needs_laws_whose_solves_can_be_written_out():
     from experiments import scaling
 
