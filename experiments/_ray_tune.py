@@ -93,7 +93,10 @@ def run(experiment: str, space: spaces.Space, out: Path, *, metric: str, mode: s
         ray.init(address=address, include_dashboard=False, log_to_driver=False,
                  logging_level="ERROR",
                  runtime_env={"env_vars": {"OMP_NUM_THREADS": str(cpus_per_trial),
-                                           "PYTHONPATH": pythonpath}})
+                                           "PYTHONPATH": pythonpath,
+                                           # no fork beside a worker's gRPC threads: a
+                                           # trial builds the packages it needs itself
+                                           "TORCHADP_BUILD_LATER": "0"}})
     try:
         fn = tune.with_resources(
             tune.with_parameters(trainable, experiment=experiment, space=space,

@@ -11,7 +11,7 @@ os.environ["TORCHADP_CACHE_DIR"] = ""
 
 @pytest.fixture(autouse=True)
 def _no_packages():
-    """The plain path: compiled chunks traced by ``torch.compile``, no package (:mod:`torchadp.aot`).
+    """The plain path: compiled chunks traced by ``torch.compile``, no package (``torchadp.aot``).
 
     So the suite shows that torchadp works without its packages, the part of
     :mod:`torchadp.compile` that leans most on torch's internals; and a

@@ -291,6 +291,15 @@ def test_a_package_built_in_the_background_after_its_block_is_found_by_the_next_
     assert aot.packaged(graph, graph, (x,), (x,), {}, wait=False) is None  # packages off
 
 
+def test_background_builds_turned_off_start_no_process(package_cache, monkeypatch):
+    monkeypatch.setenv("TORCHADP_BUILD_LATER", "0")
+    x = torch.ones(3)
+    path = aot.package_path(torch.neg, (x,), (x,), {})
+    assert not aot.can_build_later()
+    assert aot.build_later(torch.neg, (x,), {}, path) is False
+    assert not list(package_cache.glob("*.lock"))
+
+
 def test_a_background_build_that_fails_says_why_and_is_not_tried_again(package_cache):
     def graph(x):
         raise RuntimeError("this graph cannot be exported")

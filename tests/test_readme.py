@@ -57,11 +57,15 @@ def _run_python(page, heading, index=0):
 
 #: each block's test (its page, its heading): every one is below
 COVERED = {
-    ("README.md", "Set-up and the two commands"): "test_the_readmes_main_command_runs_the_papers_experiment",
+    ("README.md", "Set-up and the two commands"):
+        "test_the_readmes_main_command_runs_the_papers_experiment",
     ("README.md", "Quickstart: your own plant"): "test_quickstart_identifies_the_plant",
-    ("docs/runs.md", "When a run fails, and judging a run"): "test_failure_quickstart_keeps_the_partial_trajectory_and_uses_metrics",
-    ("docs/critic.md", "Policy improvement through the identified model"): "test_policy_improvement_quickstart_learns_the_critic",
-    ("docs/real-plant.md", "A real plant: the controller without the simulator"): "test_the_sampled_controller_on_a_simulated_rig_identifies_the_plant",
+    ("docs/runs.md", "When a run fails, and judging a run"):
+        "test_failure_quickstart_keeps_the_partial_trajectory_and_uses_metrics",
+    ("docs/critic.md", "Policy improvement through the identified model"):
+        "test_policy_improvement_quickstart_learns_the_critic",
+    ("docs/real-plant.md", "A real plant: the controller without the simulator"):
+        "test_the_sampled_controller_on_a_simulated_rig_identifies_the_plant",
     ("docs/extending.md", "A basis"): "test_the_new_basis_has_an_exact_jacobian_and_names",
     ("docs/sweeps.md", "The space file"): "test_the_space_file_loads",
     ("docs/sweeps.md", "A cluster"): "tests/test_cluster.py",

@@ -411,8 +411,14 @@ def _failed(path: Path) -> Path:
 
 
 def can_build_later() -> bool:
-    """Whether builds can go on in a background process here (Linux, where ``fork`` is safe)."""
-    return sys.platform.startswith("linux") and hasattr(os, "fork")
+    """Whether builds can go on in a background process here: on Linux, unless turned off.
+
+    ``TORCHADP_BUILD_LATER=0`` turns them off (a build is then made where it
+    is needed, as with ``compile=True``): for a process whose other threads
+    make ``fork`` unsafe, such as a Ray worker's (its gRPC threads).
+    """
+    return (sys.platform.startswith("linux") and hasattr(os, "fork")
+            and os.environ.get("TORCHADP_BUILD_LATER", "1") != "0")
 
 
 #: how many :func:`deferred` blocks are open, and the builds asked for in them (path ->
