@@ -65,27 +65,27 @@ class Polynomial(Basis):
         factors = [[i for i, a in enumerate(row) for _ in range(a)] for row in exponents]
         self.register_buffer("factors", torch.tensor(
             [f + [n_inputs] * (degree - len(f)) for f in factors], dtype=torch.long))  # (F, D)
-        # entry (f, j) of the Jacobian: a_fj times the factors of monomial f less one x_j
+        # entry (f, j) of the Jacobian: a_fj times the factors of monomial f less one x_j (where
+        # a_fj = 0 the factors do not matter), padded to degree - 1
         lowered, coefficients = [], []
         for row, f in zip(exponents, factors):
             for j in range(n_inputs):
-                rest = list(f)
-                if row[j]:
-                    rest.remove(j)
-                lowered.append(rest + [n_inputs] * (degree - 1 - len(rest)) if row[j]
-                               else [n_inputs] * (degree - 1))
+                rest = [i for k, i in enumerate(f) if k != (f.index(j) if row[j] else -1)]
+                lowered.append((rest + [n_inputs] * degree)[:degree - 1])
                 coefficients.append(float(row[j]))
         self.register_buffer("jacobian_factors", torch.tensor(
             lowered, dtype=torch.long).reshape(len(exponents) * n_inputs, degree - 1))
         self.register_buffer("jacobian_coefficients", torch.tensor(coefficients))  # (F n,)
 
+    @staticmethod
+    def _padded(x):  # the inputs and a constant 1, the padding factor
+        return torch.cat([x, torch.ones_like(x[:, :1])], dim=1)
+
     def _features(self, x):
-        padded = torch.cat([x, torch.ones_like(x[:, :1])], dim=1)
-        return padded[:, self.factors].prod(-1)  # (B, F, D) gathered, multiplied
+        return self._padded(x)[:, self.factors].prod(-1)  # (B, F, D) gathered, multiplied
 
     def _jacobian(self, x):
-        padded = torch.cat([x, torch.ones_like(x[:, :1])], dim=1)
-        entries = padded[:, self.jacobian_factors].prod(-1) * self.jacobian_coefficients
+        entries = self._padded(x)[:, self.jacobian_factors].prod(-1) * self.jacobian_coefficients
         return entries.view(x.shape[0], self.n_features, self.n_inputs)
 
     def quadratic_form(self):

@@ -107,8 +107,8 @@ class ChunkRunner:
         now = time.perf_counter()
         if self._pending is not None and first > self._pending[0]:
             per_step = (now - self._pending[1]) / (first - self._pending[0])
-            if (self.N - first) * per_step > BUILD_PAYS_S and chunk.pending is not None:
-                aot.start_now(chunk.pending)
+            if (self.N - first) * per_step > BUILD_PAYS_S:
+                aot.start_now(chunk.key_path)
         self._pending = (first, now)
 
     def run(self, first: int, last: int, state: dict, inputs: dict):

@@ -318,9 +318,10 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
     def _run(self) -> Trajectory:
         start = self._started = time.perf_counter()
         try:
-            # eager: inference_mode has less per-operation overhead than no_grad;
-            # compiled graphs measured slower under it at large batches
-            with torch.no_grad() if self._chunk is not None else torch.inference_mode():
+            # inference_mode has less per-operation overhead than no_grad (half an eager
+            # step's cost); compiled chunks measured slower under it at large batches and
+            # run under no_grad (_run_chunk)
+            with torch.inference_mode():
                 if self.step < 0:
                     noise, probe, ref, ff = self.sim.inputs(0)
                     xm = self.x if noise is None else self.x + noise
@@ -339,11 +340,9 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
                     last = self._chunk_end(i)
                     if last is None or not self._run_chunk(i, last):
                         # eager, or a chunk whose package is being built, or replaying a
-                        # chunk with a fault (the guard finds its step); in inference mode
-                        # (a compiled loop's no_grad costs an eager step twice as much)
-                        with torch.inference_mode():
-                            for j in range(i, (last or i) + 1):
-                                self._eager_step(j)
+                        # chunk with a fault: the guard finds its step
+                        for j in range(i, (last or i) + 1):
+                            self._eager_step(j)
                         last = last or i
                     if "first_step_s" not in self.rec.extra:  # a compile happens here
                         self.rec.extra["first_step_s"] = time.perf_counter() - start
@@ -386,8 +385,9 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
     def _run_chunk(self, first, last) -> bool:
         """Samples ``first .. last`` in one compiled graph; False (nothing changed) on a fault."""
         # the state packed into one new tensor: no graph input aliases the modules'
-        done = self.runner.run(first, last, self._live(), self._chunk_inputs(first,
-                                                                             last - first + 1))
+        with torch.inference_mode(False), torch.no_grad():
+            done = self.runner.run(first, last, self._live(),
+                                   self._chunk_inputs(first, last - first + 1))
         if done is None:
             return False
         new, ys = done

@@ -426,8 +426,8 @@ class CompiledChunk:
         self.device, self.background = device, background
         self.options = None  # chosen at the first build: finding them imports inductor
         self.packaged = None  # the package's path, where the chunk runs from one
-        self.pending = None  # the package's path while it is built in the background
-        self._compiled = self._layouts = self._path = None
+        self.key_path = None  # where its package lies, once its key is taken (on CPU)
+        self._compiled = self._layouts = None
 
     def __call__(self, state: dict, inputs: dict):
         B = state["x"].shape[0]
@@ -478,7 +478,7 @@ class CompiledChunk:
         ready = self._compiled is not None and shapes == self._layouts
         if not ready:
             if shapes != self._layouts:
-                self._path = None
+                self.key_path = None
             self._compiled, self._layouts = None, shapes
         return layouts, ready
 
@@ -523,11 +523,11 @@ class CompiledChunk:
                 options = {**options, **LARGE, aot.BATCH_LAST: runs}
                 graph.lead_joins = True
             key = {"stride": self.stride, "masked": self.masked}
-            if self._path is None:  # the key is taken once: a fingerprint runs a sample
-                self._path = aot.package_path(sample, args, (args[0], first), options, key)
+            if self.key_path is None:  # the key is taken once: a fingerprint runs a sample
+                self.key_path = aot.package_path(sample, args, (args[0], first), options, key)
             built = aot.packaged(graph, sample, args, (args[0], first), options, key=key,
-                                 runners=self.tiles, path=self._path, wait=not self.background)
-            self.pending = self._path if built is aot.PENDING else None
+                                 runners=self.tiles, path=self.key_path,
+                                 wait=not self.background)
             if built is aot.PENDING:
                 return None
             if built is not None:
