@@ -9,13 +9,18 @@ the control is applied from the moment it arrives (before it, the previous
 one is held, as on a rig), and one that has not arrived by the next sample
 is a deadline miss (the previous control is held over the whole interval).
 This process runs :class:`torchadp.SampledController`, built from the
-experiment's modules and laws (``python -m experiments.na2014``'s flags;
-the critic law, since a policy improvement is not a per-sample step).
+experiment's modules, laws and policy improvement (``python -m
+experiments.na2014``'s flags: by default ``--critic improvement``, its
+searches in a worker process, ``--improve-in``; ``--critic law`` for the
+paper's critic law). With a policy improvement the thread that answers the
+samples runs on the first core this process may use, the search on the last.
 
 Printed at the end: deadline misses, the controller's latency distribution
-(receive to send, this process) and the round trip (the plant's), and the
-tracking and identifier figures beside those of the simulated run of the
-same settings (:class:`torchadp.OnlineLoop`, the same horizon).
+(receive to send, this process; and apart, the calls made while a search
+was under way) and the round trip (the plant's), and the tracking,
+identifier and critic figures (the policy's regret against the best in its
+basis, ``models.na2014.policy_cost``) beside those of the simulated run of
+the same settings (:class:`torchadp.OnlineLoop`, the same horizon).
 """
 
 from __future__ import annotations
@@ -39,7 +44,8 @@ import numpy as np
 MEASUREMENT = struct.Struct("<qd2d")
 CONTROL = struct.Struct("<qd")
 #: the figures compared with the simulated run's
-FIGURES = ("tracking_rms", "tracking_rms_last_half", "identifier_settle_s", "identifier_rel_error")
+FIGURES = ("tracking_rms", "tracking_rms_last_half", "identifier_settle_s", "identifier_rel_error",
+           "critic_regret")
 #: samples between the estimates this process keeps (after the control is sent)
 RECORD_EVERY = 10
 #: the identifier has settled when its relative error stays below this
@@ -149,6 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wait for a measurement in a blocking receive instead of busy-polling "
                         "the socket (a core that sleeps between samples wakes with cold caches: "
                         "measured here, more latency and more misses)")
+    p.add_argument("--improve-in", choices=["process", "thread"], default="process",
+                   help="where the policy improvement's searches run (--critic improvement)")
     p.add_argument("--json", type=Path, help="write the summary here")
     p.add_argument("--apply", choices=["arrival", "sample"], default="arrival",
                    help="when the plant applies a control: when it arrives (the previous one "
@@ -159,15 +167,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def controller_of(settings: dict, compile: bool):
-    """The experiment's modules and laws as a :class:`torchadp.SampledController`."""
+def controller_of(settings: dict, compile: bool, improve_in: str = "process"):
+    """The experiment's modules, laws and policy improvement as a :class:`torchadp.SampledController`."""
     import torchadp as ta
     from experiments import na2014
 
     loop = na2014.build(settings, guard=None)
     return ta.SampledController(loop.controller, loop.identifier_law, loop.critic_law,
                                 settings["dt"], loop.reference, probing=loop.probing,
-                                critic_gate=loop.critic_gate, compile=compile)
+                                critic_gate=loop.critic_gate, compile=compile,
+                                policy_improvement=loop.improvement, improve_in=improve_in)
 
 
 def figures(x, t, C_hats, t_C, W_hat) -> dict:
@@ -178,6 +187,7 @@ def figures(x, t, C_hats, t_C, W_hat) -> dict:
     """
     import torch
 
+    from experiments import na2014
     from models import na2014 as model
 
     xd = model.reference(torch.as_tensor(t, dtype=torch.float64))[0].numpy()
@@ -192,7 +202,10 @@ def figures(x, t, C_hats, t_C, W_hat) -> dict:
             "tracking_rms_last_half": float(np.sqrt((e[half:] ** 2).sum(1).mean())),
             "identifier_rel_error": float(np.linalg.norm(np.asarray(C_hat) - C)
                                           / np.linalg.norm(C)),
-            "W_hat": [float(w) for w in np.asarray(W_hat).ravel()]}
+            "W_hat": [float(w) for w in np.asarray(W_hat).ravel()],
+            "critic_regret": regret if (regret := na2014.critic_cost(
+                torch.as_tensor(np.asarray(W_hat)).reshape(1, -1))["critic_regret"][0]) is not None
+            else math.inf}
 
 
 def main(argv=None) -> int:
@@ -216,7 +229,7 @@ def _run(args, rest) -> int:
     import torchadp as ta
     from experiments import na2014
 
-    flags = ["--critic", "law", "--T", str(args.T), "--no-figures", *rest]
+    flags = ["--T", str(args.T), "--no-figures", *rest]
     settings = na2014.settings_from_args(na2014.build_parser().parse_args(flags))
     if settings["batch"] != 1 or settings.get("noise", 0) > 0:
         print("error: the hardware-in-the-loop run is of one noise-free plant (--batch 1)",
@@ -224,7 +237,10 @@ def _run(args, rest) -> int:
         return 2
     dt = settings["dt"]
     samples = int(round(args.T / dt))
-    controller = controller_of(settings, compile=not args.eager)
+    controller = controller_of(settings, compile=not args.eager, improve_in=args.improve_in)
+    cores = os.sched_getaffinity(0)
+    if controller.improvement is not None:  # off the search's core (its default: the last)
+        os.sched_setaffinity(0, {min(cores)})
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     out = Path(f"/tmp/torchadp-hil-{sock.getsockname()[1]}.npz")
@@ -233,6 +249,7 @@ def _run(args, rest) -> int:
                               json.dumps(settings["x0"]), str(out), args.apply])
     latency = np.full(samples + 1, np.nan)
     calls = np.full(samples + 1, np.nan)
+    searching = np.zeros(samples + 1, dtype=bool)  # a policy improvement's search under way
     C_hats = np.full((samples // RECORD_EVERY + 1, 3, 2), np.nan)
     clock = time.perf_counter_ns
     sock.setblocking(args.block)
@@ -255,6 +272,7 @@ def _run(args, rest) -> int:
             i, t, *y = MEASUREMENT.unpack(data)
             if i < 0:
                 break
+            searching[i] = controller.searching
             u = controller(t, np.array(y))
             called = clock()
             sock.sendto(CONTROL.pack(i, float(u[0, 0])), where)
@@ -266,6 +284,8 @@ def _run(args, rest) -> int:
     finally:
         gc.enable()
         gc.unfreeze()
+        os.sched_setaffinity(0, cores)
+        controller.close()
         plant.wait(timeout=60)
     record = np.load(out)
     out.unlink()
@@ -279,16 +299,27 @@ def _run(args, rest) -> int:
         _, loop, tr, _ = na2014.run_flags(flags, guard=None, compile="auto")
     sim = figures(tr.x[:, 0].numpy(), tr.t.numpy(), tr.C_hat[:, 0].numpy(), tr.t.numpy(),
                   tr.W_hat[-1, 0].numpy())
+    sim_improved = [round(h["t"], 3) for h in tr.extra.get("improvements", []) if any(h["taken"])]
     q = np.percentile(lat, [50, 99])
-    call = calls[1:][np.isfinite(calls[1:])]
+    done = np.isfinite(calls[1:])
+    call, call_searching = calls[1:][done], calls[1:][done & searching[1:]]
+    improvements = [round(h["t_taken"], 3) for h in getattr(controller.improvement, "history", [])
+                    if any(h["taken"])]
+
+    def spread(values):
+        return ({"median": float(np.median(values)), "p99": float(np.percentile(values, 99)),
+                 "max": float(values.max()), "calls": int(len(values))} if len(values) else None)
+
     summary = {
         "plant_realtime_scheduler": bool(record["realtime"]), "controller_polls": not args.block,
         "controller_realtime_scheduler": realtime,
         "plant_send_late_us": {"median": float(np.median(record["late"][1:]) * 1e6),
                                "p99": float(np.percentile(record["late"][1:], 99) * 1e6),
                                "max": float(record["late"].max() * 1e6)},
-        "controller_call_us": {"median": float(np.median(call)),
-                               "p99": float(np.percentile(call, 99)), "max": float(call.max())},
+        "controller_call_us": spread(call),
+        "controller_call_while_searching_us": spread(call_searching),
+        "improvements_taken_at_s": improvements,
+        "search_s": [round(t, 4) for t in getattr(controller, "search_s", [])],
         "samples": samples, "dt": dt, "deadline_misses": int(len(misses)),
         "first_misses": misses[:10].tolist(),
         "latency_us": {"median": float(q[0]), "p99": float(q[1]), "max": float(lat.max())},
@@ -304,14 +335,21 @@ def _run(args, rest) -> int:
           f"controller {'blocking' if args.block else 'busy-polling'}; deadline misses: "
           f"{len(misses)}" + (f" (first at samples {misses[:10].tolist()})" if len(misses) else ""))
     for name, key in (("controller call (the sample)", "controller_call_us"),
+                      ("controller call while a search was under way",
+                       "controller_call_while_searching_us"),
                       ("controller receive to send", "latency_us"),
                       ("round trip at the plant", "round_trip_us"),
                       ("plant's send after its sample time", "plant_send_late_us")):
         f = summary[key]
+        if f is None:
+            continue
         print(f"{name}, us: median {f['median']:.1f}, p99 {f['p99']:.1f}, max {f['max']:.1f}")
     for key in FIGURES:
         print(f"{key}: hil {hil[key]:.4g}, simulated {sim[key]:.4g} "
               f"({100 * summary['relative_difference'][key]:.2f}% apart)")
+    if controller.improvement is not None:
+        print(f"policy improvements taken at {improvements} s (hil), "
+              f"{sim_improved} s (simulated)")
     print(f"W_hat: hil {np.round(hil['W_hat'], 4).tolist()}, simulated "
           f"{np.round(sim['W_hat'], 4).tolist()}; reports {dict(controller.counts)}")
     if args.json:

@@ -10,16 +10,8 @@ from ..optim import ParameterEstimationError
 from ..utils import validation as check
 
 
-def check_loop_options(ident, identifier_law, dt, *, log_every, record_every, policy_improvement,
-                 checkpoint_every, checkpoint_path, guard, excitation_watch, progress,
-                 callback=None, callback_every=1.0) -> None:
-    """Raise ``ValueError`` for an :class:`~torchadp.OnlineLoop` option out of its range or type.
-
-    Warns where ``dt`` is more than twice the filter constant.
-    """
-    for name, every in (("log_every", log_every), ("record_every", record_every)):
-        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ValueError(f"{name} must be a positive integer, got {every!r}")
+def check_improvement(policy_improvement, identifier_law) -> None:
+    """Raise ``ValueError`` for a policy improvement that is not one, or gated without a PEE law."""
     if policy_improvement is not None and not isinstance(policy_improvement,
                                                          PolicyImprovement):
         raise ValueError(f"policy_improvement must be a PolicyImprovement "
@@ -30,6 +22,19 @@ def check_loop_options(ident, identifier_law, dt, *, log_every, record_every, po
         raise ValueError("a policy_improvement with a gate needs a ParameterEstimationError "
                          "identifier_law (it gates on that law's online error bound); give "
                          "it gate=None to improve without one")
+
+
+def check_loop_options(ident, identifier_law, dt, *, log_every, record_every, policy_improvement,
+                 checkpoint_every, checkpoint_path, guard, excitation_watch, progress,
+                 callback=None, callback_every=1.0) -> None:
+    """Raise ``ValueError`` for an :class:`~torchadp.OnlineLoop` option out of its range or type.
+
+    Warns where ``dt`` is more than twice the filter constant.
+    """
+    for name, every in (("log_every", log_every), ("record_every", record_every)):
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"{name} must be a positive integer, got {every!r}")
+    check_improvement(policy_improvement, identifier_law)
     if dt > 2 * ident.k:
         warnings.warn(f"dt = {dt} is more than twice the filter constant k = {ident.k}: the "
                       f"filters (4) are then shorter than a sample and smooth nothing",

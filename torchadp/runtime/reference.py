@@ -60,7 +60,7 @@ class ReferenceBlocks:
         self.reference, self.probing, self.regressor = reference, probing, regressor
         self.dt, self.B, self.n, self.dtype, self.device = dt, B, n, dtype, device
         self.lookahead = lookahead
-        self.table = self.rows = self._ahead = None
+        self.table = self.rows = self._ahead = self._table_numpy = None
         self.start = None  # the first sample of the block in the table
 
     def row(self, i: int) -> int:
@@ -75,6 +75,7 @@ class ReferenceBlocks:
         packed = ahead[1] if ahead is not None and ahead[0] == start else self._tables(start)
         if self.table is None:
             self.table = packed
+            self._table_numpy = packed.numpy() if packed.device.type == "cpu" else None
         else:
             self.table.copy_(packed)
         self.start = start
@@ -85,6 +86,13 @@ class ReferenceBlocks:
         following = self.start + self.lookahead
         if self._ahead is None and index >= following - self.lookahead // 4:
             self._ahead = (following, self._tables(following))
+
+    def xd(self, i: int):
+        """The reference state of sample ``i`` (in the loaded block), ``(B, n)``: a numpy
+        view on the CPU (no torch call), else a tensor."""
+        start = self.rows.slices["ref.0"][0]
+        table = self.table if self._table_numpy is None else self._table_numpy
+        return table[i - self.start, start:start + self.n].T
 
     def parts(self, i: int) -> tuple:
         """``(ref, feedforward, probe)`` of sample ``i``, as :class:`~torchadp.OnlineStep` takes them."""

@@ -3,17 +3,27 @@
 from __future__ import annotations
 
 import collections
+import math
 from typing import Callable, NamedTuple
 
+import numpy as np
 import torch
 
 from .. import compile as compiling
 from ..monitor.guard import ExcitationMonitor, ExcitationWatch, FaultGuard
 from ..monitor.loggers import Logger, NullLogger
+from ..utils import validation as check
 from .controller_state import ControllerState
+from .improving import SearchWorker, snapshot
+from .loop_options import check_improvement
 from .reference import ReferenceBlocks, check_signal
 from .sample_graph import compiled_run, sample_function
 from .step import COMPILE_MAX_FEATURES, OnlineStep, Packing, out_of_bounds, solves_written_out
+
+
+#: samples between a call's checks on the policy improvement's worker, where no
+#: housekeeping does them
+CHECK_EVERY = 10
 
 
 class Report(NamedTuple):
@@ -21,7 +31,8 @@ class Report(NamedTuple):
 
     step: int  #: the grid sample it concerns
     t: float  #: the time the caller gave
-    kind: str  #: 'stale', 'dropout', 'late', 'gap', 'measurement', 'fault' or 'excitation'
+    #: 'stale', 'dropout', 'late', 'gap', 'measurement', 'fault', 'excitation' or 'improvement'
+    kind: str
     runs: tuple  #: the runs concerned
     text: str
 
@@ -95,6 +106,36 @@ class SampledController(ControllerState):
     logger : Logger, optional
     on_report : callable, optional
         Called with each :class:`Report`, inside the call that met it.
+    policy_improvement : PolicyImprovement, optional
+        Improves the critic's policy every ``policy_improvement.every``
+        seconds of the sample clock, off the deadline: see below.
+    improve_in : 'process' or 'thread', default 'process'
+        Where each search runs (:class:`~torchadp.runtime.improving.SearchWorker`):
+        a process disturbs the samples less; a thread takes objects that do not pickle.
+    improve_cores : set of int, optional
+        The cores the search runs on; default the last core this process may
+        use. Keep the thread that calls the controller off them.
+    improve_timeout : float, optional
+        Seconds of the sample clock after its snapshot within which a search's
+        weights are taken; a later result is dropped (its model is old).
+        Default: ten improvement periods.
+
+    **Policy improvement.** The search (:meth:`PolicyImprovement.improve
+    <torchadp.improvement.PolicyImprovement.improve>`, its truth-free gate
+    included) runs in a worker, on a snapshot of the identified model
+    (``C_hat``, the identifier law's state), of ``W_hat`` and of the error
+    scale: the largest ``|y - xd|`` the controller has seen. The controller
+    takes the snapshot when an improvement is due and, once the worker is
+    done, swaps the weights it took (only a finite, lower ``J_hat``, as in the
+    loop) into the state between two samples, for all runs at once; one search
+    is under way at a time. Both happen in :meth:`housekeeping` (where it is
+    never called, inside the call at every tenth sample, which then costs that
+    much more). A search that raises or ends late is reported
+    ``'improvement'`` and its weights dropped; either way no sample waits for
+    it. :meth:`state_dict` holds the improvement's state as of its last
+    search taken: a checkpoint taken while a search is under way drops that
+    search, and a controller restored from it searches again at its next due
+    sample. Call :meth:`close` to stop the worker.
     """
 
     def __init__(self, controller, identifier_law, critic_law, dt: float, reference: Callable,
@@ -103,7 +144,9 @@ class SampledController(ControllerState):
                  max_gap: int = 10, compile: bool = False,
                  excitation_watch: ExcitationWatch | None = ExcitationWatch(),
                  watch_every: int = 1000, lookahead: int = 1000, logger: Logger | None = None,
-                 on_report: Callable | None = None, carry_over: bool = False):
+                 on_report: Callable | None = None, carry_over: bool = False,
+                 policy_improvement=None, improve_in: str = "process",
+                 improve_cores=None, improve_timeout: float | None = None):
         self._gated = critic_law is not None and critic_gate is not None
         self._synced = True
         super().__init__(controller, identifier_law, critic_law, dt, critic_gate)
@@ -132,8 +175,9 @@ class SampledController(ControllerState):
         self.dtype, self.device = ident.A.dtype, ident.A.device
         if probing is not None:
             check_signal("probing", probing, self.B, self.m, self.dtype, self.device)
+        check_improvement(policy_improvement, identifier_law)
         if not carry_over:
-            self.warn_on_carry_over()
+            self.warn_on_carry_over(policy_improvement)
         self.fallback = fallback
         self.max_gap, self.watch_every, self.lookahead = max_gap, watch_every, lookahead
         self._blocks = ReferenceBlocks(reference, probing, ident.regressor, dt, self.B, self.n,
@@ -154,6 +198,20 @@ class SampledController(ControllerState):
         self.packaged = None  # the compiled sample's package, where it runs from one
         self._packing = self._buffer = self._run = self._inputs_numpy = None
         self._checked, self._housekeeper, self._watched = guard is not None, False, 0
+        self.improvement, self._worker, self._search = policy_improvement, None, None
+        self.search_s = []  # each search's wall time in the worker, s
+        self._improve_at = math.inf  # the next sample at which the call does the improvement's work
+        if policy_improvement is not None:
+            self._improve_steps = max(1, round(policy_improvement.every / dt))
+            timeout = (10 * policy_improvement.every if improve_timeout is None
+                       else check.positive_float("improve_timeout", improve_timeout))
+            self._timeout_steps = round(timeout / dt)
+            self._worker = SearchWorker(controller, identifier_law, reference,
+                                        policy_improvement, improve_in, improve_cores)
+            self.error_scale = like.new_zeros(self.B)  # the largest |y - xd| seen, per run
+            self._error_scale_numpy = (self.error_scale.numpy()
+                                       if self.device.type == "cpu" else None)
+            self._due = self._improve_at = self._improve_steps
 
     # -- the real-time call ----------------------------------------------------
     def __call__(self, t: float, y) -> torch.Tensor:
@@ -181,9 +239,12 @@ class SampledController(ControllerState):
         if self._checked and self._any_flag():
             return self._faulty(i, t)
         self.index, self._next, self._dropped, self._synced = i, i + 1, 0, False
-        if i - self._watched >= self.watch_every and not self._housekeeper and \
-                self.watch is not None:
-            self._watch_excitation(i)
+        if not self._housekeeper:
+            if i - self._watched >= self.watch_every and self.watch is not None:
+                self._watch_excitation(i)
+            if i >= self._improve_at:
+                self._improve_at = i + CHECK_EVERY
+                self._improvement_work(i)
         return self._control()
 
     def _special(self, i, t, y):
@@ -337,14 +398,24 @@ class SampledController(ControllerState):
     def state_dict(self) -> dict:
         """The modules', laws' and held control's state, the sample clock and the reports' counts."""
         self.sync()
-        return {**super().state_dict(), "index": self.index, "counts": dict(self.counts),
-                "dropped": self._dropped, **self.monitor.state_dict()}
+        state = {**super().state_dict(), "index": self.index, "counts": dict(self.counts),
+                 "dropped": self._dropped, **self.monitor.state_dict()}
+        if self.improvement is not None:  # as of its last search taken (see the class docstring)
+            state.update(improvement=self.improvement.state_dict(),
+                         error_scale=self.error_scale.clone(), improvement_due=self._due)
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         self.index, self._dropped = state["index"], state["dropped"]
         self.counts = collections.Counter(state["counts"])
         self.monitor.load_state_dict(state)
+        if self.improvement is not None and state.get("improvement") is not None:
+            self.improvement.load_state_dict(state["improvement"])
+            self.error_scale.copy_(state["error_scale"])
+            self._due = state["improvement_due"]
+            self._search = None  # a search under way belongs to the state left: dropped
+            self._improve_at = 0 if self.index is None else self.index
         self._next = None if self.index is None else self.index + 1
         if self.index is not None:
             self._blocks.row(self.index + 1)
@@ -415,6 +486,78 @@ class SampledController(ControllerState):
         if self.index - self._watched >= self.watch_every and self.watch is not None:
             self._watch_excitation(self.index)
         self._blocks.prepare(self.index)
+        if self.improvement is not None:
+            self._improvement_work(self.index)
+
+    # -- the policy improvement, between samples -------------------------------
+    def _improvement_work(self, i):
+        """The error scale updated; a finished search's weights taken, or a due one started."""
+        if self.index is None:
+            return
+        xd = self._blocks.xd(self.index)
+        if self._inputs_numpy is not None:  # numpy on the CPU: a few microseconds a sample
+            e = self._inputs_numpy[:, :self.n] - xd
+            np.maximum(self._error_scale_numpy, np.sqrt((e * e).sum(-1)),
+                       out=self._error_scale_numpy)
+        else:
+            e = self._inputs[:, :self.n] - xd
+            self.error_scale.copy_(torch.maximum(self.error_scale, e.norm(dim=-1)))
+        if self._search is not None:
+            if self._search[1].done():
+                self._finish(i)
+        elif i >= self._due:
+            self._due = i + self._improve_steps
+            # the packed state as the samples left it: no sync (one copy, not one per tensor)
+            self._search = (i, self._worker.submit(snapshot(
+                self._state, self._packing, self.improvement, i * self.dt, self.error_scale)))
+
+    def _finish(self, i):
+        """Take a finished search's weights (at most ``improve_timeout`` old), else report it."""
+        (started, future), self._search = self._search, None
+        t = i * self.dt
+        error = future.exception()
+        if error is not None:
+            self._report(i, t, "improvement", f"the policy improvement's search from "
+                         f"t = {started * self.dt:.6g} s raised {type(error).__name__}: "
+                         f"{error}; no weights taken")
+            return
+        if i - started > self._timeout_steps:
+            self._report(i, t, "improvement", f"the policy improvement's search from "
+                         f"t = {started * self.dt:.6g} s ended {(i - started) * self.dt:.3g} s "
+                         f"after its snapshot (more than improve_timeout): dropped")
+            return
+        result = future.result()
+        record = result["record"]
+        self.search_s.append(result["search_s"])
+        self.improvement.load_state_dict({**result["improvement"],
+                                          "history": self.improvement.history
+                                          + ([] if record is None else [{**record, "t_taken": t,
+                                                            "search_s": result["search_s"]}])})
+        taken = result["taken"].to(self.device)
+        if record is None or not bool(taken.any()):
+            return
+        # into the packed state, between two samples: the next one runs on the new weights
+        start, width = self._packing.slices["W_hat"][:2]
+        W_now = self._state[start:start + width]
+        W_now.copy_(torch.where(taken[None, :], result["W_hat"].to(W_now).T, W_now))
+        self._synced = False
+        self.logger.log_metrics({f"{'' if self.B == 1 else f'run{b}/'}critic/J_hat":
+                                 record["J_new"][b] for b in range(self.B) if record["taken"][b]},
+                                step=i)
+        self._report(i, t, "improvement", f"the policy improvement's search from "
+                     f"t = {started * self.dt:.6g} s gave new weights",
+                     runs=taken.nonzero().flatten().tolist())
+
+    @property
+    def searching(self) -> bool:
+        """Whether a policy improvement's search is under way."""
+        return self._search is not None
+
+    def close(self) -> None:
+        """Stop the policy improvement's worker (a search under way is dropped)."""
+        if self._worker is not None:
+            self._worker.close()
+            self._search = None
 
     # -- the sample as one graph ---------------------------------------------
     def _function(self, step):
