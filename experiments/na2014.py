@@ -88,7 +88,8 @@ DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[
                 critic_gate=0.05, device="cpu", dtype="float64", log_every=100,
                 checkpoint_every=5.0, on_fault="raise", state_bound=1e6, weight_bound=1e6,
                 threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0,
-                critic="improvement", improve_every=1.0, improve_gate=0.5, off_trajectory=0)
+                critic="improvement", improve_every=1.0, improve_gate=0.5, off_trajectory=0,
+                input_gain=None, learn_input=0.0)
 #: settings a scenario sets unless their flags are given (the paper's scenarios: DEFAULTS)
 SCENARIO_GAINS = {"probing": {"critic": "law", "gamma1": 3000.0, "gamma2": 1.0,
                               "critic_gate": None,
@@ -185,6 +186,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="relative online error bound of the identifier below which the policy "
                         "is improved once C_hat has settled; 'none': from the first "
                         "improvement (--critic improvement)")
+    p.add_argument("--input-gain", type=float, default=d["input_gain"], metavar="G",
+                   help="the input gain the controller is given (the plant's is 2: B = [0, "
+                        "2]^T); default the plant's")
+    p.add_argument("--learn-input", type=float, default=d["learn_input"], metavar="F",
+                   help="learn the input gain with C_hat, in the box of the given one -+ F of "
+                        "itself (ta.InputGainSet.relative); 0: taken as given")
     p.add_argument("--off-trajectory", type=int, default=d["off_trajectory"], metavar="N",
                    help="with --critic law: N HJB samples a step off the trajectory "
                         "(ta.OffTrajectorySamples; eager only); 0: none")
@@ -297,13 +304,17 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
     except (RuntimeError, AssertionError) as err:
         raise ValueError(f"device {s['device']!r} is not available here: {err}") from None
     like = dict(dtype=dtype, device=device)
-    A, B = torch.tensor(model.A, **like), torch.tensor(model.B, **like)
+    A, B = torch.tensor(model.A, **like), given_input(s, like)
     Bn = s["batch"]
-    identifier = ta.Identifier(A, B, model.regressor().to(**like), k=s["k"], batch_size=Bn)
+    input_set = (ta.InputGainSet.relative(B, s["learn_input"]) if s.get("learn_input")
+                 else None)
+    identifier = ta.Identifier(A, B, model.regressor().to(**like), k=s["k"], batch_size=Bn,
+                               input_set=input_set)
     critic = ta.Critic(model.critic_basis().to(**like), B, model.Q, model.R, W0=s["w0"],
                        batch_size=Bn)
     controller = ta.TrackingController(identifier, critic)
-    id_law = ta.ParameterEstimationError([identifier.C_hat], gain=s["gamma1"], ell=s["ell"])
+    id_law = ta.ParameterEstimationError([identifier.C_hat], gain=s["gamma1"], ell=s["ell"],
+                                         **identifier.bounds)
     critic_law = improvement = None
     if s.get("critic", "law") == "law":  # checkpoints from before the option: the law
         critic_law = ta.ParameterEstimationError(
@@ -326,7 +337,7 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
                                   fade_time=min(1.0, s["probe_until"]), **like)
     record_every = max(1, round(0.01 / ta.positive_float("dt", s["dt"])))
     # the critic's truth is the best policy in its basis (the paper's W* is not optimal here)
-    truth = {"C": torch.tensor(model.C_TRUE), "W": torch.tensor(model.W_BEST)}
+    truth = {"C": joint_truth(s), "W": torch.tensor(model.W_BEST)}
     guard = ta.FaultGuard(s["state_bound"], s["weight_bound"], s["on_fault"])
     every = s["checkpoint_every"] if checkpoint_path is not None and s["checkpoint_every"] else None
     loop_options = dict(measurement_noise=noise, probing=probe,
@@ -384,7 +395,23 @@ def _finite_or_none(values):
 #: the per-run figures of a summary
 SUMMARY_KEYS = ("C_hat", "W_hat", "c_err_final", "c_settle_s", "e_rms_last_5s",
                 "lambda_min_P1_min_after_0_5s", "lambda_min_P2_final", "J_W_hat",
-                "critic_regret", "critic_admissible", "improved_at_s")
+                "critic_regret", "critic_admissible", "improved_at_s", "input_gain_final")
+
+
+def given_input(s: dict, like: dict) -> torch.Tensor:
+    """The input matrix the controller is given: the plant's ``B``, or ``[0, input_gain]^T``."""
+    if s.get("input_gain") is None:
+        return torch.tensor(model.B, **like)
+    return torch.tensor([[0.0], [float(s["input_gain"])]], **like)
+
+
+def joint_truth(s: dict) -> torch.Tensor:
+    """What ``C_hat`` estimates: ``C``, and below it, where the input gain is learnt,
+    ``D = (B - B_given)^T``."""
+    C = torch.tensor(model.C_TRUE)
+    if not s.get("learn_input"):
+        return C
+    return torch.cat([C, (torch.tensor(model.B) - given_input(s, {})).mT.to(C)])
 
 
 def critic_cost(W_hat: torch.Tensor) -> dict:
@@ -432,7 +459,8 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
         curve["t"] = tr.t[idx].tolist()
         curve.update(step=[round(v / settings["dt"]) for v in curve["t"]],
                      J=judged["J_W_hat"][B:], regret=judged["critic_regret"][B:])
-        c_err = metrics.relative_error(tr.C_hat, C) * C.norm()  # ||C_hat - C||_F, (K, B)
+        # ||C_hat - C||_F, (K, B), of the plant's rows (not a learnt input gain's)
+        c_err = metrics.relative_error(tr.C_hat[..., :C.shape[0], :], C) * C.norm()
         per_run = {
             "C_hat": tr.C_hat[-1].tolist(),
             "W_hat": tr.W_hat[-1].tolist(),
@@ -448,6 +476,12 @@ def summarize(tr: ta.Trajectory, settings: dict, threads: int | None = None,
             # the times at which the policy improvement gave each run new weights
             "improved_at_s": [[h["t"] for h in tr.extra.get("improvements", []) if h["taken"][b]]
                               for b in range(tr.C_hat.shape[1])],
+            # the input gain the control used at the end (given, or learnt)
+            "input_gain_final": (given_input(settings, {}).to(tr.C_hat)[1, 0]
+                                 + tr.C_hat[-1, :, C.shape[0]:, 1].sum(-1)
+                                 if settings.get("learn_input")
+                                 else given_input(settings, {}).to(tr.C_hat)[1, 0].expand(
+                                     tr.C_hat.shape[1])).tolist(),
         }
     if tr.C_hat.shape[1] == 1:
         per_run = {key: value[0] for key, value in per_run.items()}
@@ -489,7 +523,7 @@ def trial_settings(config: dict) -> dict:
 
 def _progress(tr: ta.Trajectory) -> dict:
     C = torch.tensor(model.C_TRUE, dtype=tr.C_hat.dtype)
-    figures = {"c_err_final": (tr.C_hat[-1] - C).flatten(1).norm(dim=1).tolist(),
+    figures = {"c_err_final": (tr.C_hat[-1, :, :C.shape[0]] - C).flatten(1).norm(dim=1).tolist(),
                "e_rms_last_5s": metrics.rms_last(tr.t, tr.e, 5.0).tolist(),
                "cost": metrics.tracking_cost(tr.t, tr.e, tr.u, model.Q, model.R).tolist()}
     if tr.C_hat.shape[1] == 1:
@@ -590,6 +624,7 @@ def figure_data(tr: ta.Trajectory) -> dict:
     run0 = {key: getattr(tr, key)[:, 0].detach().cpu().numpy()
             for key in ("C_hat", "W_hat", "excitation_identifier", "excitation_critic",
                         "x", "xd", "e", "u")}
+    run0["C_hat"] = run0["C_hat"][:, :len(model.C_TRUE)]  # (a learnt input gain's rows apart)
     return {"t": tr.t.cpu().numpy(), **run0, "C_true": model.C_TRUE, "W_star": model.W_STAR,
             "W_best": model.W_BEST, "J_best": model.J_BEST, "J_W0": model.J_W0}
 

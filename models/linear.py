@@ -57,7 +57,7 @@ class LinearPlant:
         """``W*`` in :func:`critic_basis`: ``P_ii`` for ``e_i^2``, ``2 P_ij`` for ``e_i e_j``."""
         return quadratic_weights(self.riccati())
 
-    def policy_regret(self, W) -> float:
+    def policy_regret(self, W, B_hat=None) -> float:
         """``tr(P_W) / tr(P*) - 1`` of the critic weights ``W (l,)``; inf if their policy is unstable.
 
         The policy ``ue = -1/2 R^-1 B^T grad V(e) = -R^-1 B^T M e`` of
@@ -65,7 +65,9 @@ class LinearPlant:
         C^T) e + B ue`` costs ``e0^T P_W e0`` from ``e0``, with ``P_W`` from the
         Lyapunov equation of the closed loop; ``tr(P_W)`` is its mean over
         starts in every direction (``e0`` uniform on a sphere), ``tr(P*)`` the
-        Riccati policy's.
+        Riccati policy's. ``B_hat (n, m)``: the input matrix the controller
+        believes in (a learnt or a nominal one), in the policy's ``B^T``; the
+        plant's own ``B`` still moves the state.
         """
         n = self.n
         W = np.asarray(W, dtype=float)
@@ -73,7 +75,8 @@ class LinearPlant:
         M = np.zeros((n, n))
         M[iu] = W
         M = (M + M.T) / 2  # the off-diagonal weight 2 M_ij splits in two
-        K = np.linalg.solve(self.R, self.B.T @ M)
+        B_hat = self.B if B_hat is None else np.asarray(B_hat, dtype=float)
+        K = np.linalg.solve(self.R, B_hat.T @ M)
         closed = self.A + self.C.T - self.B @ K
         if np.linalg.eigvals(closed).real.max() >= 0:
             return math.inf

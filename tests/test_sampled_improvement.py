@@ -60,9 +60,8 @@ def drive(sc, samples, x=None, start=0, wait=True):
     for i in range(start, start + samples):
         u = sc(i * DT, x)
         sc.housekeeping()
-        if wait and sc.searching:  # submitted by that housekeeping: its result taken by the next
-            sc._search[1].exception(timeout=120)
-            sc.housekeeping()
+        if wait:  # a search submitted by that housekeeping: its result taken before the next
+            sc.wait_for_search(120)
         x = rk4(x, float(u[0, 0]), DT)
     return x
 

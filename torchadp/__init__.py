@@ -14,7 +14,7 @@ import sys as _sys
 
 from . import bases, improvement, optim
 from .compile import packages as aot
-from .model import ControlSample, Critic, Identifier, TrackingController
+from .model import ControlSample, Critic, Identifier, InputGainSet, TrackingController
 from .monitor import (Divergence, ExcitationWarning, ExcitationWatch, FaultGuard, Logger,
                       MemoryLogger, NullLogger, TensorBoardLogger, metrics)
 from .optim import (AdaptiveLaw, NormalisedGradient, ObserverGradient, OffTrajectorySamples,
@@ -35,6 +35,6 @@ __all__ = [
     "save_atomic", "AdaptiveLaw", "ParameterEstimationError", "NormalisedGradient",
     "RecursiveLeastSquares", "ObserverGradient", "OffTrajectorySamples", "SampledController",
     "Report", "HeldUniformNoise", "SumOfSinusoids", "VamvoudakisLewisProbe", "ControlSample",
-    "TrackingController", "OnlineStep", "positive_float",
+    "TrackingController", "OnlineStep", "positive_float", "InputGainSet",
 ]
 __version__ = "0.1.0"

@@ -103,8 +103,13 @@ def _feedforward(controller, known, f_xd, xd, C_hat):
     """
     K, Bf, S, p = f_xd.shape
     Bn, n = C_hat.shape[0], C_hat.shape[2]
-    if controller.B_pinv is None:  # g(xd)^+, per run and start
+    if controller.B_pinv is None:  # g(xd)^+ (or a learnt B_hat^+), per run and start
         v = known - torch.einsum("kbsp,bpn->kbsn", f_xd.expand(K, Bn, S, p), C_hat)
+        ident = controller.identifier
+        if ident.learns_input:  # each run's own B_hat, for all its times and starts
+            g = ident.input_matrix(None, C_hat)
+            g = g[None, :, None].expand(K, Bn, S, *g.shape[1:]).reshape(-1, *g.shape[1:])
+            return small.solve_normal(g, v.reshape(-1, n)).reshape(K, Bn, S, -1)
         return controller.input_inverse(v.reshape(-1, n), xd.expand(K, Bn, S, n).reshape(-1, n)
                                         ).reshape(K, Bn, S, -1)
     # B^+ v of rows v, whatever the state (x unused for a constant B)
@@ -175,12 +180,14 @@ def closed_loop_cost(dynamics, controller, W, C_hat, e0, t0, reference, horizon:
     e0, xd, us, steps, dt = rollout_tables(controller, C_hat, e0, t0, reference, horizon, dt,
                                            runs)
     value_gradient = _value_gradient(critic.basis, W, S)
+    learnt = rollout_input_matrix(ident, C_hat, S)
 
     def rate(j, x):  # x' and the running cost at stage time j
         e = x - xd[j]
-        g = ident.input_matrix(x)
+        g = ident.input_matrix(x) if learnt is None else learnt
         dV = value_gradient(e)                                  # (B S, n): dV/de
-        ue = -small.linear(dV if g is None else (dV.unsqueeze(1) @ g).squeeze(1), critic.G)
+        ue = -small.linear(dV if g is None else (dV.unsqueeze(1) @ g).squeeze(1),
+                           critic.feedback_gain(g))
         running = (small.linear(e, critic.Q) * e).sum(-1) + (small.linear(ue, critic.R)
                                                             * ue).sum(-1)
         return dynamics(x, us[j] + ue), running
@@ -199,6 +206,14 @@ def closed_loop_cost(dynamics, controller, W, C_hat, e0, t0, reference, horizon:
     stable = ((e_end * e_end).sum(-1) <= decay ** 2 * norm0).reshape(Bn, S).all(-1) & finite
     J = (cost / norm0).reshape(Bn, S).mean(-1)
     return torch.where(finite, J, torch.full_like(J, math.inf)), stable
+
+
+def rollout_input_matrix(ident, C_hat, S: int):
+    """A learnt ``B_hat`` of each run's ``C_hat`` for each of its ``S`` rollouts, ``(B S, n, m)``;
+    None where the input matrix is known (constant, or ``g(x)`` of the state)."""
+    if not ident.learns_input:
+        return None
+    return ident.input_matrix(None, C_hat).repeat_interleave(S, 0)
 
 
 def _value_gradient(basis, W, S):
@@ -438,10 +453,12 @@ class ModelPolicyImprovement(PolicyImprovement):
         C_hat = ident.C_hat.detach()[runs]
         S, R, n = self.count, W.shape[0], ident.n
 
+        learnt = rollout_input_matrix(ident, C_hat, S)
+
         def model(x, u):  # A x + C_hat^T f(x) + B u, the product with C_hat batched per run
             unknown = torch.bmm(ident.regressor(x).view(R, S, -1), C_hat).view(R * S, n)
             return (small.linear(x, ident.A) + unknown
-                    + ident.input_effect(u, ident.input_matrix(x)))
+                    + ident.input_effect(u, ident.input_matrix(x) if learnt is None else learnt))
 
         e0, t0 = self.starts(ident.n, t, scale)
         return closed_loop_cost(model, controller, W, C_hat, e0, t0, reference, self.horizon,

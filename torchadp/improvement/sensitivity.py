@@ -38,12 +38,12 @@ from ..utils import threads as _threads
 def applies(controller) -> bool:
     """Whether :func:`cost_and_gradient` serves this controller.
 
-    A critic of quadratic forms, a constant ``B`` and a regressor whose
+    A critic of quadratic forms, a constant known ``B`` and a regressor whose
     Jacobian is written out (``torch.func``'s cannot go inside the graph's loop:
     a :class:`~torchadp.bases.Custom` regressor needs its ``jacobian``).
     """
     return (controller.critic.basis.quadratic_form() is not None
-            and controller.identifier.B is not None
+            and controller.identifier.B is not None and not controller.identifier.learns_input
             and _closed_form(controller.identifier.regressor))
 
 

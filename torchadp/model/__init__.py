@@ -2,6 +2,7 @@
 
 from .critic import Critic
 from .identifier import Identifier
+from .input_gain import InputGainSet
 from .tracking import ControlSample, TrackingController
 
-__all__ = ["ControlSample", "Critic", "Identifier", "TrackingController"]
+__all__ = ["ControlSample", "Critic", "Identifier", "InputGainSet", "TrackingController"]

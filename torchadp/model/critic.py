@@ -72,6 +72,8 @@ class Critic(nn.Module):
         self.register_buffer("G", 0.5 * torch.linalg.solve(R, B.mT if B is not None else
                                                            torch.eye(m, dtype=R.dtype,
                                                                      device=R.device)))
+        # 1/2 R^-1 alone: for an input matrix given at each call (learnt), not kept in checkpoints
+        self.register_buffer("G_input", 0.5 * torch.linalg.inv(R), persistent=False)
         W0 = torch.zeros(l) if W0 is None else W0
         self.register_buffer("W0", check.batched("W0", W0, bs, (l,), dtype=like.dtype,
                                                  device=like.device))
@@ -97,17 +99,25 @@ class Critic(nn.Module):
 
         ``W_hat`` defaults to the module's own weights. With a state-dependent
         input gain, ``input_matrix = g(x)`` ``(B, n, m)`` at the measured state
-        takes the place of ``B``.
+        takes the place of ``B``; so does a learnt ``B_hat`` (an identifier's
+        ``input_set``) for a critic of a constant ``B``.
         """
         grad_phi = self.basis.jacobian(e) if grad_phi is None else grad_phi
         W_hat = self.W_hat if W_hat is None else W_hat
         dV = small.matmul(W_hat.unsqueeze(1), grad_phi).squeeze(1)  # (B, n): dV/de
-        if self.input_gain is None:
-            return -small.linear(dV, self.G)
         if input_matrix is None:
-            raise ValueError("this critic has a state-dependent input gain: pass "
-                             "input_matrix = g(x) at the measured state")
-        return -small.linear(small.matmul(dV.unsqueeze(1), input_matrix).squeeze(1), self.G)
+            if self.input_gain is not None:
+                raise ValueError("this critic has a state-dependent input gain: pass "
+                                 "input_matrix = g(x) at the measured state")
+            return -small.linear(dV, self.G)
+        return -small.linear(small.matmul(dV.unsqueeze(1), input_matrix).squeeze(1),
+                             self.feedback_gain(input_matrix))
+
+    def feedback_gain(self, input_matrix) -> torch.Tensor:
+        """``G`` of ``ue = -dV G^T``: ``1/2 R^-1 B^T`` for ``B``, ``1/2 R^-1`` for ``dV`` times an ``input_matrix``."""
+        if input_matrix is None:
+            return self.G
+        return self.G if self.input_gain is not None else self.G_input
 
     def hjb_regression(self, e, e_dot, ue, grad_phi=None):
         """Sample ``(Xi, -Theta)`` of the HJB relation (33), shapes ``(B, l)`` and ``(B,)``."""

@@ -10,6 +10,7 @@ from torch import nn
 from ..bases import Basis
 from ..compile import internals, small
 from ..utils import validation as check
+from .input_gain import InputGainSet, InputRows, estimate_bounds
 
 
 class Identifier(nn.Module):
@@ -67,10 +68,28 @@ class Identifier(nn.Module):
         Number of independent runs ``B``.
     filter_start : {'sample', 'zero'}, default 'sample'
         How the filtered derivative starts (see *Filter start* above).
+    input_set : InputGainSet, optional
+        Learn the input matrix too, in this box around the nominal ``B`` (a
+        constant one): see *Input gain* below.
+
+    **Input gain.** Actuator gains are often known to perhaps 30%. With
+    ``input_set`` the plant is ``x' = A x + B_true u + C^T f(x)`` with
+    ``B_true = B + D^T`` unknown in the box, and the regression (11) formed
+    with the nominal ``B`` is ``y = C^T f_f + D^T u_f``: linear in the joint
+    estimate ``[C; D]``, whose regressor ``[f_f; u_f]`` the filters (4) give
+    exactly for a held input. ``C_hat`` then has ``p + m`` rows (the
+    regressor becomes :class:`~torchadp.model.input_gain.InputRows`: its last
+    ``m`` features are zero, so ``C_hat^T f(x)`` reads the first ``p`` rows)
+    and :meth:`input_matrix` gives ``B_hat = B + D_hat^T``, which the control
+    uses in (18), (28) and the critic's HJB sample (certainty equivalence).
+    The identifier law must project the estimate into the box:
+    ``ParameterEstimationError([identifier.C_hat], gain, **identifier.bounds)``
+    holds each entry of ``B_hat`` there, and :meth:`input_at_bound` tells
+    the runs whose ``B_hat`` it holds on the box's boundary.
     """
 
     def __init__(self, A, B, regressor: Basis, k: float, C0=None, batch_size: int = 1,
-                 filter_start: str = "sample"):
+                 filter_start: str = "sample", input_set: InputGainSet | None = None):
         super().__init__()
         if not isinstance(regressor, Basis):
             raise ValueError(f"regressor must be a Basis, got {type(regressor).__name__}")
@@ -79,6 +98,14 @@ class Identifier(nn.Module):
         if A.shape != (n, n):
             raise ValueError(f"A must be square (n, n), got {tuple(A.shape)}")
         B, self.input_gain, m = check.input_gain("B", B, n, A)
+        if input_set is not None:
+            if not isinstance(input_set, InputGainSet):
+                raise ValueError(f"input_set must be an InputGainSet or None, got "
+                                 f"{type(input_set).__name__}")
+            if B is None:
+                raise ValueError("input_set learns a constant input matrix: give B as its "
+                                 "nominal (n, m) matrix, not a callable")
+            B_lower, B_upper = input_set.checked_for(B)
         if regressor.n_inputs != n:
             raise ValueError(f"regressor takes {regressor.n_inputs} inputs but the plant has "
                              f"n = {n} states (from A)")
@@ -88,11 +115,19 @@ class Identifier(nn.Module):
             raise ValueError(f"filter_start must be 'sample' or 'zero', got {filter_start!r}")
         self.filter_start = filter_start
         bs = check.batch_size(batch_size)
+        #: the features of the plant's own regressor (rows of C_hat before the input's)
+        self.p_plant = regressor.n_features
+        self.learns_input = input_set is not None
+        if self.learns_input:
+            regressor = InputRows(regressor, m)
         p = regressor.n_features
         self.n, self.m, self.p = n, m, p
         self.regressor = regressor
         self.register_buffer("A", A)
-        self.register_buffer("B", B)  # None with a state-dependent input gain
+        self.register_buffer("B", B)  # None with a state-dependent input gain; else the nominal
+        #: the law's entry bounds on the joint estimate (``{}`` without an input gain to learn)
+        self.bounds = ({} if not self.learns_input else
+                       estimate_bounds(self.p_plant, n, B, B_lower, B_upper))
         C0 = torch.zeros(p, n) if C0 is None else C0
         self.register_buffer("C0", check.batched("C0", C0, bs, (p, n), dtype=A.dtype,
                                                  device=A.device))
@@ -160,11 +195,45 @@ class Identifier(nn.Module):
         if self.filter_start == "zero":
             dx_f = (x - x_f) / self.k
         input_f = u_f if self.input_gain is not None else small.linear(u_f, self.B)
+        if self.learns_input:  # [f_f; u_f]: the filtered input into the input rows' place
+            f_f = torch.cat([f_f[..., :self.p_plant], u_f], -1)
         return f_f, dx_f - small.linear(x_f, self.A) - input_f
 
-    def input_matrix(self, x: torch.Tensor) -> torch.Tensor | None:
-        """``g(x)``, shape ``(B, n, m)``, for a state-dependent input gain; None for a constant ``B``."""
+    def input_matrix(self, x: torch.Tensor | None,
+                     C_hat: torch.Tensor | None = None) -> torch.Tensor | None:
+        """``g(x)``, shape ``(B, n, m)``, for a state-dependent input gain; None for a known ``B``.
+
+        With an input gain learnt, ``B_hat = B + D_hat^T`` of ``C_hat`` (default:
+        the module's own), ``(B, n, m)`` whatever ``x``.
+        """
+        if self.learns_input:
+            C_hat = self.C_hat if C_hat is None else C_hat
+            return self.B + C_hat[:, self.p_plant:].mT
         return None if self.input_gain is None else self.input_gain(x)
+
+    @property
+    def B_hat(self) -> torch.Tensor:
+        """The input matrix the control uses, ``(B, n, m)``: learnt, or the known ``B``."""
+        if self.learns_input:
+            return self.input_matrix(None)
+        if self.B is None:
+            raise ValueError("this identifier has a state-dependent input gain g(x): "
+                             "input_matrix(x) gives it")
+        return self.B.expand(self.batch_size, *self.B.shape)
+
+    def input_at_bound(self, C_hat: torch.Tensor | None = None) -> torch.Tensor:
+        """Runs whose learnt ``B_hat`` has an entry on its box's boundary, ``(B,)`` of bool.
+
+        The law's projection holds such an entry there (an entry known
+        exactly, ``lower = upper``, does not count). False without an input gain to learn.
+        """
+        C_hat = self.C_hat if C_hat is None else C_hat
+        if not self.learns_input:
+            return torch.zeros(C_hat.shape[0], dtype=torch.bool, device=C_hat.device)
+        D = C_hat[:, self.p_plant:]
+        lower, upper = (self.bounds[k][self.p_plant:] for k in ("lower", "upper"))
+        free = lower < upper
+        return (((D <= lower) | (D >= upper)) & free).flatten(1).any(-1)
 
     def input_effect(self, u: torch.Tensor, input_matrix: torch.Tensor | None = None):
         """``B u``, or ``g(x) u`` with ``input_matrix = g(x)``, shape ``(B, n)``."""

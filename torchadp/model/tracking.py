@@ -68,7 +68,8 @@ class TrackingController(nn.Module):
             raise ValueError(f"critic and identifier must have the same batch_size, got "
                              f"{critic.batch_size} and {identifier.batch_size}")
         self.identifier, self.critic = identifier, critic
-        self.register_buffer("B_pinv", None if identifier.B is None
+        # (a learnt input matrix moves: solved for at each use)
+        self.register_buffer("B_pinv", None if identifier.B is None or identifier.learns_input
                              else torch.linalg.pinv(identifier.B))
 
     def reset(self) -> None:
@@ -84,13 +85,17 @@ class TrackingController(nn.Module):
         With a state-dependent input gain, ``g(xd)^+ = (g^T g)^-1 g^T`` in place
         of ``B^+`` (``g(xd)`` of full column rank ``m``, as an input gain is).
         """
-        return self.input_inverse(xd_dot - self.identifier.drift(xd, f_xd, C_hat), xd)
+        return self.input_inverse(xd_dot - self.identifier.drift(xd, f_xd, C_hat), xd, C_hat)
 
-    def input_inverse(self, v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """``B^+ v``, or ``g(x)^+ v`` for a state-dependent input gain, shape ``(B, m)``."""
+    def input_inverse(self, v: torch.Tensor, x: torch.Tensor,
+                      C_hat: torch.Tensor | None = None) -> torch.Tensor:
+        """``B^+ v``, or ``g(x)^+ v`` for a state-dependent input gain, shape ``(B, m)``.
+
+        A learnt input matrix ``B_hat`` (of ``C_hat``, default the identifier's) takes ``B``'s place.
+        """
         if self.B_pinv is not None:
             return small.linear(v, self.B_pinv)
-        return small.solve_normal(self.identifier.input_gain(x), v)
+        return small.solve_normal(self.identifier.input_matrix(x, C_hat), v)
 
     def forward(self, x, xd, xd_dot, f_x=None, f_xd=None, feedforward=None, C_hat=None,
                 W_hat=None, hold: float | None = None, hjb: bool = True) -> ControlSample:
@@ -112,8 +117,9 @@ class TrackingController(nn.Module):
               else self.steady_state(*feedforward, C_hat))
         # identified error dynamics (19) before the feedback (eps terms unknown, left out)
         drift = ident.drift(e, f_x - f_xd, C_hat)
+        learnt = ident.input_matrix(x, C_hat) if ident.learns_input else None
         return self._feedback(e, us, self.critic.basis.jacobian(e), drift, W_hat, hold, x, xd_dot,
-                              hjb=hjb)
+                              learnt, hjb=hjb)
 
     def with_weights(self, sample: ControlSample, W_hat=None,
                      hold: float | None = None) -> ControlSample:
@@ -140,8 +146,8 @@ class TrackingController(nn.Module):
         held = ue
         if hold is not None:
             half = 0.5 * hold
-            g_mid = None if input_matrix is None else ident.input_matrix(
-                x + half * (e_dot + xd_dot))
+            g_mid = (input_matrix if input_matrix is None or ident.learns_input  # (constant)
+                     else ident.input_matrix(x + half * (e_dot + xd_dot)))
             held = critic.control(e + half * e_dot, W_hat=W_hat, input_matrix=g_mid)
         return ControlSample(u=us + held, us=us, ue=ue, e=e, xi=xi, target=target,
                              grad_phi=grad_phi, drift=drift, x=x, xd_dot=xd_dot,

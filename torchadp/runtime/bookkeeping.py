@@ -39,6 +39,13 @@ class Bookkeeping:
                 for name, i, _, text in reports:
                     warnings.warn(text, ExcitationWarning, stacklevel=5)
                     self.logger.log_event(f"events/loss_of_excitation_{name}", text, step=i)
+            runs = self.sampled.input_bound_news(C_hat[rows[-1]])
+            if runs:
+                text = (f"the learnt input matrix B_hat of runs {runs} has reached the boundary "
+                        f"of its input_set at t = {steps[rows[-1]] * self.dt:.3f} s: the "
+                        f"identifier law holds it there")
+                warnings.warn(text, UserWarning, stacklevel=5)
+                self.logger.log_event("events/input_gain_at_bound", text, step=steps[rows[-1]])
         if self.log.active:
             self.log.log(steps, x, xd, u, C_hat, W_hat, lam, diagnostics)
 

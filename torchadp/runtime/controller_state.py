@@ -37,6 +37,21 @@ def _warn_on_carry_over(ident, critic, identifier_law, critic_law, improvement=N
                       f"to continue on purpose pass carry_over=True", UserWarning, stacklevel=4)
 
 
+def check_input_bounds(ident, identifier_law) -> None:
+    """``ValueError`` unless a law on an identifier that learns ``B`` projects into its box."""
+    if identifier_law is None:
+        return
+    group = identifier_law.param_groups[0]
+    bounds = {k: group.get(k) for k in ("lower", "upper")}
+    if not isinstance(identifier_law, ParameterEstimationError) or any(
+            not isinstance(bounds[k], torch.Tensor) or not torch.equal(
+                bounds[k].to(ident.bounds[k]), ident.bounds[k]) for k in bounds):
+        raise ValueError("an identifier that learns its input matrix (input_set) needs a "
+                         "ParameterEstimationError law that keeps B_hat in that set: "
+                         "ParameterEstimationError([identifier.C_hat], gain, "
+                         "**identifier.bounds)")
+
+
 class ControllerState:
     """The controller's online state and its samples.
 
@@ -73,6 +88,8 @@ class ControllerState:
             if law is not None and law.estimate is not param:
                 raise ValueError(f"{name} must be a law on the controller's own estimate "
                                  f"({'identifier.C_hat' if param is ident.C_hat else 'critic.W_hat'})")
+        if ident.learns_input:
+            check_input_bounds(ident, identifier_law)
         if critic_gate is not None:
             critic_gate = check.positive_float("critic_gate", critic_gate)
             if not isinstance(identifier_law, ParameterEstimationError):
@@ -151,6 +168,21 @@ class ControllerState:
         self.put(new)
         self.learning = out["learning"]
         return out
+
+    def input_bound_news(self, C_hat: torch.Tensor) -> list:
+        """Runs whose learnt ``B_hat`` (of ``C_hat``) has newly come to its box's boundary.
+
+        The identifier law's projection holds it there (:meth:`Identifier.input_at_bound
+        <torchadp.Identifier.input_at_bound>`); a run is told again after it has left it.
+        """
+        ident = self.controller.identifier
+        if not ident.learns_input:
+            return []
+        at = ident.input_at_bound(C_hat)
+        before = getattr(self, "_at_bound", None)
+        news = at if before is None else at & ~before
+        self._at_bound = at
+        return news.nonzero().flatten().tolist()
 
     def warn_on_carry_over(self, improvement=None) -> None:
         """Warn where the modules and laws hold an earlier run's state (see ``carry_over``)."""

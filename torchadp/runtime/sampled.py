@@ -31,7 +31,8 @@ class Report(NamedTuple):
 
     step: int  #: the grid sample it concerns
     t: float  #: the time the caller gave
-    #: 'stale', 'dropout', 'late', 'gap', 'measurement', 'fault', 'excitation' or 'improvement'
+    #: 'stale', 'dropout', 'late', 'gap', 'measurement', 'fault', 'excitation', 'improvement'
+    #: or 'input_gain'
     kind: str
     runs: tuple  #: the runs concerned
     text: str
@@ -358,6 +359,11 @@ class SampledController(ControllerState):
         learning = None if self.learning is None else self.learning[None]
         for name, step, runs, text in self.monitor.update([i], self.dt, ranges, learning):
             self._report(step, step * self.dt, "excitation", text, runs=runs)
+        runs = self.input_bound_news(self.inplace["C_hat"])
+        if runs:
+            self._report(i, i * self.dt, "input_gain", "the learnt input matrix B_hat has "
+                         "reached the boundary of its input_set: the identifier law holds it "
+                         "there", runs=runs)
 
     # -- the state ---------------------------------------------------------------
     def live(self) -> dict:
@@ -547,6 +553,22 @@ class SampledController(ControllerState):
         self._report(i, t, "improvement", f"the policy improvement's search from "
                      f"t = {started * self.dt:.6g} s gave new weights",
                      runs=taken.nonzero().flatten().tolist())
+
+    def wait_for_search(self, timeout: float | None = None) -> bool:
+        """Wait for the search under way (up to ``timeout`` s) and take its result now.
+
+        For a plant simulated faster than real time (a run then does not depend
+        on the machine's speed); a real-time loop never waits. False where
+        none was under way or it did not end in time.
+        """
+        if self._search is None:
+            return False
+        try:
+            self._search[1].exception(timeout)
+        except TimeoutError:
+            return False
+        self._finish(self.index)
+        return True
 
     @property
     def searching(self) -> bool:
