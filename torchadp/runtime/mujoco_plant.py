@@ -73,10 +73,11 @@ class MujocoPlant:
         self._mujoco.mj_forward(self.model, self.data)
 
     def run(self, controller, T: float, record_every: int = 1, realtime: bool = False) -> dict:
-        """Samples from the data's time to ``T``: ``{'t', 'x', 'u'}``, arrays every ``record_every``.
+        """Samples from the data's time to ``T``: ``{'t', 'x', 'u', 'call_us'}``.
 
         ``t (K,)``, ``x (K, n)`` the measured states and ``u (K, m)`` the
-        controls returned at them (run 0 of the controller's batch).
+        controls returned at them (run 0 of the controller's batch), every
+        ``record_every`` samples; ``call_us`` every call's wall time, us.
         ``realtime=False``: a policy improvement's search is waited for before
         the next sample (:meth:`SampledController.wait_for_search
         <torchadp.SampledController.wait_for_search>`: the run does not depend
@@ -90,13 +91,16 @@ class MujocoPlant:
         first = round(data.time / self.dt)
         samples = round(T / self.dt) - first
         ts, xs, us = [], [], []
+        took = np.empty(samples + 1)
         for i in range(first, first + samples + 1):
             if realtime:
                 start = clock() - (i - first) * self.dt if start is None else start
                 while clock() < start + (i - first) * self.dt:
                     pass
             y = self.state(data)
+            began = clock()
             u = controller(i * self.dt, y).numpy()[0]
+            took[i - first] = (clock() - began) * 1e6
             self.control(data, u)
             if (i - first) % record_every == 0:
                 ts.append(i * self.dt)
@@ -108,4 +112,4 @@ class MujocoPlant:
                     controller.wait_for_search()
             if i < first + samples:
                 step(model, data, nstep=self.steps)
-        return {"t": np.array(ts), "x": np.array(xs), "u": np.array(us)}
+        return {"t": np.array(ts), "x": np.array(xs), "u": np.array(us), "call_us": took}
