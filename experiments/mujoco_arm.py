@@ -1,6 +1,6 @@
 """A two-link arm simulated by MuJoCo, tracked by the real plant's controller: learning on and off.
 
-``python -m experiments.mujoco_arm [--T 20] [--eager] [--out runs/mujoco_arm]``
+``python -m experiments.mujoco_arm [--T 20] [--eager] [--realtime] [--out runs/mujoco_arm]``
 
 The plant is ``models.two_link_arm`` (4 states, 2 motors) in MuJoCo, driven
 through :class:`torchadp.runtime.mujoco_plant.MujocoPlant`: the controller
@@ -12,7 +12,8 @@ rough constant input gain (``M(0)^-1`` 30% low; the true one is ``M(q)^-1``).
 * **learning**: the identifier law learns ``C_hat`` of the physics' terms
   (``two_link_arm.regressor``), and the policy improvement (its searches in a
   worker process, waited for at each sample: the simulated arm runs faster
-  than real time) improves the quadratic critic from the LQR of what is known.
+  than real time; with ``--realtime`` each sample keeps the wall clock and
+  nothing waits) improves the quadratic critic from the LQR of what is known.
   Its gate is off (``gate=None``): the model is an approximation (the gain's
   posture dependence is not in the regressor), and the identifier's relative
   error bound stays above the default 0.5.
@@ -66,7 +67,7 @@ def controller(learn: bool, compile: bool, logger=None, improve: bool = True):
                                 policy_improvement=improvement, logger=logger)
 
 
-def run(learn: bool, T: float, compile: bool, logger=None) -> dict:
+def run(learn: bool, T: float, compile: bool, logger=None, realtime: bool = False) -> dict:
     """One run from rest: the record of :meth:`MujocoPlant.run` and the controller's figures."""
     from models import two_link_arm as arm
     from torchadp.runtime.mujoco_plant import MujocoPlant
@@ -77,7 +78,7 @@ def run(learn: bool, T: float, compile: bool, logger=None) -> dict:
     try:
         with warnings.catch_warnings():  # (the excitation report is counted in sc.counts)
             warnings.simplefilter("ignore")
-            record = plant.run(sc, T, record_every=10)
+            record = plant.run(sc, T, record_every=10, realtime=realtime)
     finally:
         sc.close()
     calls = record["call_us"][1:]  # the first call builds or loads the graph
@@ -145,6 +146,9 @@ def main(argv=None) -> int:
     p.add_argument("--eager", action="store_true", help="the eager sample, not the compiled one")
     p.add_argument("--out", type=Path, default=Path("runs/mujoco_arm"))
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--realtime", action="store_true",
+                   help="each sample at its time on the wall clock, the searches not waited for "
+                        "(as on a rig); default: the searches waited for, as fast as it goes")
     args = p.parse_args(argv)
     try:
         import mujoco  # noqa: F401
@@ -155,8 +159,8 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    runs = {name: run(name == "learning", args.T, compile=not args.eager)
-            for name in ("learning", "baseline")}
+    runs = {name: run(name == "learning", args.T, compile=not args.eager,
+                      realtime=args.realtime) for name in ("learning", "baseline")}
     args.out.mkdir(parents=True, exist_ok=True)
     _charts(args.out, runs)
     if not args.no_figures:

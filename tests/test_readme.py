@@ -91,7 +91,7 @@ def test_the_readmes_main_command_runs_the_papers_experiment(tmp_path):
     install, run = text.strip().splitlines()[-1].split(" && ")
     # the install is the test command's: its extra holds the plots extra this one asks for
     assert language == "bash" and install == "python -m pip install -e '.[plots]'"
-    assert "torchadp[sweep,plots]" in (ROOT / "pyproject.toml").read_text()
+    assert "torchadp[sweep,plots,mujoco]" in (ROOT / "pyproject.toml").read_text()
     done = subprocess.run(run.split(), cwd=tmp_path, capture_output=True, text=True,
                           timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert done.returncode == 0, done.stderr[-2000:]

@@ -80,25 +80,24 @@ def search(controller, identifier_law, reference, improvement, snap: dict) -> di
             "search_s": time.perf_counter() - started}
 
 
+def _mapped(obj, leaf):
+    """``obj`` with ``leaf`` applied to each value inside its dicts, lists and tuples."""
+    if isinstance(obj, dict):
+        return {k: _mapped(v, leaf) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)) and not hasattr(obj, "_fields"):
+        return type(obj)(_mapped(v, leaf) for v in obj)
+    return leaf(obj)
+
+
 def _wire(obj):
     """``obj`` with its tensors as ``(numpy array, device)``: pickled many times faster."""
-    if isinstance(obj, torch.Tensor):
-        return _Tensor(obj.detach().cpu().numpy(), str(obj.device))
-    if isinstance(obj, dict):
-        return {k: _wire(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)) and not hasattr(obj, "_fields"):
-        return type(obj)(_wire(v) for v in obj)
-    return obj
+    return _mapped(obj, lambda v: _Tensor(v.detach().cpu().numpy(), str(v.device))
+                   if isinstance(v, torch.Tensor) else v)
 
 
 def _unwire(obj):
-    if isinstance(obj, _Tensor):
-        return torch.from_numpy(obj.array).to(obj.device)
-    if isinstance(obj, dict):
-        return {k: _unwire(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)) and not hasattr(obj, "_fields"):
-        return type(obj)(_unwire(v) for v in obj)
-    return obj
+    return _mapped(obj, lambda v: torch.from_numpy(v.array).to(v.device)
+                   if isinstance(v, _Tensor) else v)
 
 
 class _Tensor(NamedTuple):
