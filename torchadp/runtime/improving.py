@@ -120,16 +120,24 @@ def worker_cores(cores=None) -> set:
     return cores
 
 
+def _on_cores(cores=()) -> None:
+    """This thread (Linux: a thread has its own affinity and policy) on ``cores``."""
+    if cores and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(threading.get_native_id(), cores)
+
+
 def _lower_priority(cores=()) -> None:
-    """This thread (Linux: a thread has its own policy) below every ordinary one, on ``cores``.
+    """This thread on ``cores``, below every ordinary one: for a worker of its own process.
 
     ``SCHED_IDLE``: it then runs only when nothing else on its cores wants
     to, and gives way at once when the controller (or a plant on the same
     machine) is runnable. Where that is refused, a nice value of :data:`NICE`.
+    A thread of the controller's own process must not take it: holding the
+    interpreter's lock while the scheduler keeps it waiting, it would hold
+    the samples up (measured: searches that never ended, calls of 0.5 ms).
     """
     tid = threading.get_native_id()
-    if cores and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(tid, cores)
+    _on_cores(cores)
     try:
         os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
     except (AttributeError, OSError):
@@ -185,7 +193,8 @@ def serve(cores=()) -> None:
 
     Started by :class:`SearchWorker` as ``python -c`` (not ``multiprocessing``:
     its ``spawn`` runs the caller's main module again, which a script
-    without an ``if __name__ == '__main__'`` guard does not survive).
+    without an ``if __name__ == '__main__'`` guard does not survive). It
+    answers ``('ready', None)`` once its objects are loaded.
     """
     requests, replies = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # (whatever the search prints stays off the replies' pipe)
@@ -193,6 +202,7 @@ def serve(cores=()) -> None:
     _lower_priority(set(cores))
     torch.set_num_threads(1)
     held = _read(requests)
+    _write(replies, ("ready", None))
     while (snap := _read(requests)) is not None:
         try:
             reply = ("result", search(*held, snap))
@@ -242,6 +252,11 @@ class _ProcessWorker:
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, bufsize=0)
         self._process.stdin.write(_FRAME.pack(len(held_bytes)) + held_bytes)
         self._process.stdin.flush()
+        # ready before the controller's first sample: its imports (seconds of a core, its
+        # pages read) stay out of the samples
+        if _read(self._process.stdout) != ("ready", None):
+            raise RuntimeError(f"the policy improvement's worker process did not start "
+                               f"(exit {self._process.wait()})")
         self._waiting = collections.deque()
 
     def poll(self, timeout) -> None:
@@ -286,9 +301,9 @@ class _ProcessWorker:
 class SearchWorker:
     """One search at a time, off the caller's thread: ``submit(snapshot) -> Future``.
 
-    ``mode='thread'``: a thread of this process, at a lower priority; it
-    shares the interpreter's lock with the controller's samples, so its
-    Python steps between torch calls can delay a sample by that long.
+    ``mode='thread'``: a thread of this process, at its priority; it shares
+    the interpreter's lock with the controller's samples, so its Python
+    steps between torch calls can delay a sample by that long.
     ``mode='process'``: a process of its own (:func:`serve`; the modules,
     laws, reference and improvement must pickle), at the lowest priority,
     on one core, with one torch thread; its snapshots and results cross
@@ -296,12 +311,9 @@ class SearchWorker:
     Either holds its own copies of the modules, laws and improvement, taken at
     construction, and runs on ``cores`` (:func:`worker_cores`): keep the
     controller's thread off them (``os.sched_setaffinity``) and the search
-    never takes its core. Measured on the paper's plant, 2 cores
-    (``python -m benchmarks.controller_latency --improve none thread
-    process``): while a search ran, a compiled call's p99 was 31 to 37 us in a
-    process with the controller pinned to the other core, 35 to 61 us
-    unpinned, and 33 to 62 us in a thread (its median 15 us against 6: the
-    interpreter's lock).
+    never takes its core. What a search costs the samples, in a process
+    and in a thread: ``python -m benchmarks.controller_latency --improve
+    none thread process`` (figures in ``docs/real-plant.md``).
     """
 
     def __init__(self, controller, identifier_law, reference, improvement, mode: str = "process",
@@ -315,7 +327,7 @@ class SearchWorker:
         if mode == "thread":
             self._held = held
             self._pool = concurrent.futures.ThreadPoolExecutor(
-                1, thread_name_prefix="torchadp-improvement", initializer=_lower_priority,
+                1, thread_name_prefix="torchadp-improvement", initializer=_on_cores,
                 initargs=(cores,))
         else:
             self._pool = _ProcessWorker(held, cores)
