@@ -129,3 +129,25 @@ def test_a_linear_plant_with_b_given_30_percent_low_reaches_the_riccati_cost():
         nominal, _, _ = input_gain.run(plant, 30.0, learn=False)
     assert taken and learnt < 1e-3 and error < 1e-3
     assert nominal > 0.01
+
+
+@pytest.mark.compiled
+def test_the_compiled_sample_with_a_learnt_gain_is_the_eager_one():
+    """The paper's plant, its gain 2 given as 1.4: 300 samples, compiled against eager."""
+    from experiments.hil import rk4
+
+    def sampled(compile):
+        ident = learning_identifier()
+        critic = ta.Critic(na2014.critic_basis().double(), B_GIVEN, na2014.Q, na2014.R,
+                           W0=[1.0, 1.0, 1.0])
+        law = ta.ParameterEstimationError([ident.C_hat], gain=350.0, **ident.bounds)
+        return ta.SampledController(ta.TrackingController(ident, critic), law, None, 1e-3,
+                                    na2014.reference, compile=compile)
+
+    eager, compiled = sampled(False), sampled(True)
+    x = np.array([0.5, -0.3])
+    for i in range(300):
+        u = eager(i * 1e-3, x)
+        assert torch.allclose(compiled(i * 1e-3, x), u, rtol=1e-9, atol=1e-12), i
+        x = rk4(x, float(u[0, 0]), 1e-3)
+    assert torch.allclose(compiled.C_hat, eager.C_hat, rtol=1e-9, atol=1e-12)
