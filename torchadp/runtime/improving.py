@@ -28,8 +28,6 @@ from ..optim.base import EIGENVALUE_KEYS
 
 #: where a search runs
 MODES = ("thread", "process")
-#: a worker's nice value where its own scheduling policy is refused
-NICE = 19
 
 
 #: the keys of the controller's packed state (:meth:`ControllerState.live
@@ -126,27 +124,6 @@ def _on_cores(cores=()) -> None:
         os.sched_setaffinity(threading.get_native_id(), cores)
 
 
-def _lower_priority(cores=()) -> None:
-    """This thread on ``cores``, below every ordinary one: for a worker of its own process.
-
-    ``SCHED_IDLE``: it then runs only when nothing else on its cores wants
-    to, and gives way at once when the controller (or a plant on the same
-    machine) is runnable. Where that is refused, a nice value of :data:`NICE`.
-    A thread of the controller's own process must not take it: holding the
-    interpreter's lock while the scheduler keeps it waiting, it would hold
-    the samples up (measured: searches that never ended, calls of 0.5 ms).
-    """
-    tid = threading.get_native_id()
-    _on_cores(cores)
-    try:
-        os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, NICE)
-        except (AttributeError, OSError):  # (refused: the search still runs)
-            pass
-
-
 #: a frame on the process worker's pipes: its length, then a pickle
 _FRAME = struct.Struct("<Q")
 
@@ -177,18 +154,24 @@ def _exactly(stream, size: int):
 
 #: the worker process's program: at the lowest priority from its first step (its imports
 #: take a core for seconds), then :func:`serve`
-_SERVE = """import os, sys
+_SERVE = """import os
 try:
-    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     os.sched_setaffinity(0, {cores})
 except (AttributeError, OSError):
     pass
+try:  # below every ordinary process: it runs on what the controller leaves
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+except (AttributeError, OSError):
+    try:
+        os.nice(19)
+    except OSError:
+        pass
 from torchadp.runtime.improving import serve
-serve({cores})
+serve()
 """
 
 
-def serve(cores=()) -> None:
+def serve() -> None:
     """A process worker's life: its held objects, then one search per snapshot until the end.
 
     Started by :class:`SearchWorker` as ``python -c`` (not ``multiprocessing``:
@@ -198,8 +181,8 @@ def serve(cores=()) -> None:
     """
     requests, replies = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr  # (whatever the search prints stays off the replies' pipe)
-    # (on its cores, the threads of its search, 'auto': one per core, keep off the controller's)
-    _lower_priority(set(cores))
+    # (the program above put it on its cores: the threads of its search, 'auto': one per
+    # core, keep off the controller's)
     torch.set_num_threads(1)
     held = _read(requests)
     _write(replies, ("ready", None))

@@ -535,10 +535,10 @@ class SampledController(ControllerState):
         result = future.result()
         record = result["record"]
         self.search_s.append(result["search_s"])
-        self.improvement.load_state_dict({**result["improvement"],
-                                          "history": self.improvement.history
-                                          + ([] if record is None else [{**record, "t_taken": t,
-                                                            "search_s": result["search_s"]}])})
+        history = self.improvement.history
+        if record is not None:  # the call's record, with when its weights came
+            history = [*history, {**record, "t_taken": t, "search_s": result["search_s"]}]
+        self.improvement.load_state_dict({**result["improvement"], "history": history})
         taken = result["taken"].to(self.device)
         if record is None or not bool(taken.any()):
             return
