@@ -24,7 +24,8 @@ Printed: the tracking RMS of the joint angles over the last 5 s of each, their
 ratio, the controller's call latency (median, p99) and the improvements taken.
 Written under ``--out``: ``arm.png`` (the joint angles against the reference,
 and the tracking error, both runs) unless ``--no-figures``, and TensorBoard
-charts in ``tb/`` (``tracking/`` and ``control/`` of each run).
+charts in ``tb/`` (``tracking/`` and ``control/`` of each run: the joint errors, the
+log10 of their norm, the torques).
 """
 
 from __future__ import annotations
@@ -102,8 +103,10 @@ def _charts(out: Path, runs: dict) -> None:
         xd = arm.reference(torch.as_tensor(r["t"]))[0].numpy()
         for k, t in enumerate(r["t"]):
             e = r["x"][k, :2] - xd[k, :2]
+            # the error in log10 (as torchadp's convergence charts): it spans four decades
             logger.log_metrics({"tracking/e_q1": float(e[0]), "tracking/e_q2": float(e[1]),
-                                "tracking/e_norm": float(np.hypot(*e)),
+                                "tracking/log10_e_norm": float(np.log10(max(np.hypot(*e),
+                                                                            1e-12))),
                                 "control/u1": float(r["u"][k, 0]),
                                 "control/u2": float(r["u"][k, 1])}, step=round(t / arm.DT))
         logger.flush()

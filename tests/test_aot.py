@@ -316,7 +316,7 @@ def test_a_background_build_that_fails_says_why_and_is_not_tried_again(package_c
         if failed.exists() and "cannot be exported" in failed.read_text():
             break
         time.sleep(0.1)
-    assert "cannot be exported" in failed.read_text()
+    assert "cannot be exported" in failed.read_text(), failed.read_text()
     assert aot.packaged(graph, torch.neg, (x,), (x,), {}, wait=False) is None
     with pytest.warns(RuntimeWarning, match="could not package"):  # asked to wait: tried here
         assert aot.packaged(graph, torch.neg, (x,), (x,), {}) is None

@@ -505,19 +505,19 @@ def _build_detached(graph, args: tuple, options: dict, path: Path, queued: bool)
     import traceback
 
     lock = _lock(path)
-    lock.write_text(str(os.getpid()))
-    # no pipe or socket of the process it was forked from stays open here (a reader of one
-    # would wait for this build to end), and what it prints goes to /dev/null
-    null = os.open(os.devnull, os.O_RDWR)
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            kind = os.readlink(f"/proc/self/fd/{fd}")
-        except OSError:
-            continue
-        if int(fd) <= 2 or kind.startswith(("pipe:", "socket:")):
-            os.dup2(null, int(fd))
-    torch.set_num_threads(1)
-    try:
+    try:  # whatever fails here, the build included, is written down
+        lock.write_text(str(os.getpid()))
+        # no pipe or socket of the process it was forked from stays open here (a reader of one
+        # would wait for this build to end), and what it prints goes to /dev/null
+        null = os.open(os.devnull, os.O_RDWR)
+        for fd in os.listdir("/proc/self/fd"):
+            try:
+                kind = os.readlink(f"/proc/self/fd/{fd}")
+            except OSError:
+                continue
+            if int(fd) <= 2 or kind.startswith(("pipe:", "socket:")):
+                os.dup2(null, int(fd))
+        torch.set_num_threads(1)
         if queued:
             os.nice(10)
             slot = open(path.parent / "build-queue", "a")
