@@ -104,6 +104,7 @@ class ControllerState:
         self.inplace = {"C_hat": ident.C_hat.detach(), "W_hat": critic.W_hat.detach(),
                         **{f"identifier.{k}": getattr(ident, k) for k in ident.STATE}}
         self._steps = {}  # samples over intervals of a multiple of dt: {multiple: OnlineStep}
+        self._at_bound = None  # (B,): runs whose learnt B_hat was on its box's boundary
 
     def step_over(self, multiple: int = 1) -> OnlineStep:
         """The :class:`~torchadp.OnlineStep` of a sample ``multiple * dt`` after the last one."""
@@ -179,8 +180,7 @@ class ControllerState:
         if not ident.learns_input:
             return []
         at = ident.input_at_bound(C_hat)
-        before = getattr(self, "_at_bound", None)
-        news = at if before is None else at & ~before
+        news = at if self._at_bound is None else at & ~self._at_bound
         self._at_bound = at
         return news.nonzero().flatten().tolist()
 
