@@ -269,6 +269,10 @@ def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cach
     assert [OPTION in c for c in calls] == [True, False]
 
 
+# (the detached build of each of these was lost without a record in three of four fresh clones'
+# suites, their lock gone, while the Ray cluster's tests ran on the other worker: on that
+# worker instead, one after another)
+@pytest.mark.xdist_group("ray_cluster")
 def test_a_package_built_in_the_background_after_its_block_is_found_by_the_next_call(
         package_cache):
     import time
@@ -301,6 +305,10 @@ def test_background_builds_turned_off_start_no_process(package_cache, monkeypatc
     assert not list(package_cache.glob("*.lock"))
 
 
+# (the detached build of each of these was lost without a record in three of four fresh clones'
+# suites, their lock gone, while the Ray cluster's tests ran on the other worker: on that
+# worker instead, one after another)
+@pytest.mark.xdist_group("ray_cluster")
 def test_a_background_build_that_fails_says_why_and_is_not_tried_again(package_cache):
     def graph(x):
         raise RuntimeError("this graph cannot be exported")
