@@ -270,8 +270,9 @@ def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cach
 
 
 # (the detached build of each of these was lost without a record in three of four fresh clones'
-# suites, their lock gone, while the Ray cluster's tests ran on the other worker: on that
-# worker instead, one after another)
+# suites, its lock gone: each such run logged a python process's segfault in Ray's _raylet.so,
+# a fork of a worker where Ray had run in the process. On the Ray cluster's worker these run
+# first, before any Ray there; the next fresh clone's suite passed)
 @pytest.mark.xdist_group("ray_cluster")
 def test_a_package_built_in_the_background_after_its_block_is_found_by_the_next_call(
         package_cache):
@@ -306,8 +307,9 @@ def test_background_builds_turned_off_start_no_process(package_cache, monkeypatc
 
 
 # (the detached build of each of these was lost without a record in three of four fresh clones'
-# suites, their lock gone, while the Ray cluster's tests ran on the other worker: on that
-# worker instead, one after another)
+# suites, its lock gone: each such run logged a python process's segfault in Ray's _raylet.so,
+# a fork of a worker where Ray had run in the process. On the Ray cluster's worker these run
+# first, before any Ray there; the next fresh clone's suite passed)
 @pytest.mark.xdist_group("ray_cluster")
 def test_a_background_build_that_fails_says_why_and_is_not_tried_again(package_cache):
     def graph(x):
