@@ -110,11 +110,10 @@ def test_a_search_that_raises_is_reported_and_takes_no_weights(improve_in):
 def test_a_slow_search_delays_no_sample_and_a_late_one_takes_no_weights():
     Blocked.release.clear()
     sc = controller(Blocked(), improve_timeout=0.02, improve_in="thread")  # (its event here)
-    x = drive(sc, 40, wait=False)  # the search from sample 10 is blocked: the samples go on
+    drive(sc, 40, wait=False)  # the search from sample 10 is blocked: the samples go on
     assert sc.searching and sc.index == 39
     Blocked.release.set()
-    sc._search[1].exception(timeout=120)
-    drive(sc, 1, x, start=40)
+    assert sc.wait_for_search(30)  # taken at sample 39: 29 samples after its snapshot
     assert torch.equal(sc.W_hat, ONES)
     assert "more than improve_timeout" in sc.reports[-1].text
     sc.close()
