@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from models import na2014
-from torchadp.bases import Basis, Custom, GaussianRBF, Polynomial, RandomFourier
+from torchadp.bases import Basis, Custom, GaussianRBF, Polynomial, RandomFourier, Whitened
 
 
 def _cubic(x):
@@ -31,6 +31,9 @@ BASES = {
     "fourier": lambda: RandomFourier(3, 7, lengthscale=0.7, seed=3),
     "custom-paper-f": na2014.regressor,
     "custom-closed-form": lambda: Custom(_cubic, 2, ["x0^3", "x0 x1", "sin x1"], jacobian=_cubic_jac),
+    "poly-pairwise": lambda: Polynomial(4, degree=3, interactions=2),
+    "whitened-fourier": lambda: Whitened(RandomFourier(3, 7, seed=1),
+                                         torch.randn(200, 3, generator=torch.Generator().manual_seed(4))),
     "sum": lambda: Polynomial(2, degree=1) + GaussianRBF.grid([-1, -1], [1, 1], 2) + na2014.regressor(),
 }
 
@@ -124,6 +127,41 @@ def test_polynomial_counts():
     assert Polynomial(3, degree=2).n_features == 3 + 6  # no constant by default
     assert Polynomial(3, degree=2, min_degree=0).n_features == 10
     assert Polynomial(3, degree=3, cross_terms=False).n_features == 9
+    # at most two distinct inputs: 4 x 3 pure powers, 6 pairs x (x_i x_j, x_i^2 x_j, x_i x_j^2)
+    pairwise = Polynomial(4, degree=3, interactions=2)
+    assert pairwise.n_features == 12 + 6 * 3
+    assert all(len(set(n.replace("^2", "").replace("^3", "").split())) <= 2
+               for n in pairwise.feature_names())
+    assert Polynomial(3, degree=3, interactions=1).feature_names() == \
+        Polynomial(3, degree=3, cross_terms=False).feature_names()
+    assert Polynomial(3, degree=3, interactions=3).n_features == Polynomial(3, degree=3).n_features
+
+
+def test_whitening_is_exact_on_a_known_second_moment():
+    """States with second moment exactly S = L L^T: the linear features' map M has
+    M^T S M = I, their second moment on the states is I, and the Jacobian is M^T."""
+    g = torch.Generator().manual_seed(0)
+    Z, _ = torch.linalg.qr(torch.randn(400, 3, generator=g, dtype=torch.float64))
+    Z = Z * 400 ** 0.5  # Z^T Z / 400 = I exactly
+    L = torch.tensor([[2.0, 0, 0], [0.5, 0.1, 0], [-1.0, 3.0, 0.1]], dtype=torch.float64)
+    x = Z @ L.T
+    S = L @ L.T
+    w = Whitened(Polynomial(3, degree=1), x)
+    eye = torch.eye(3, dtype=torch.float64)
+    torch.testing.assert_close(w.map.T @ S @ w.map, eye, rtol=0, atol=1e-10)
+    torch.testing.assert_close(w(x).T @ w(x) / len(x), eye, rtol=0, atol=1e-10)
+    torch.testing.assert_close(w.jacobian(x[:2]), w.map.T.expand(2, 3, 3))
+    # a model in the features is one in the whitened features: C^T phi = (M^-1 C)^T psi
+    C = torch.randn(3, 2, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(w(x) @ torch.linalg.solve(w.map, C), x @ C)
+
+
+def test_whitening_drops_collinear_features():
+    x = torch.randn(50, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    both = Custom(lambda x: torch.stack([x[:, 0], 2 * x[:, 0], x[:, 1]], -1), 2, ["a", "b", "c"])
+    w = Whitened(both, x)
+    assert w.n_features == 2 and w(x).shape == (50, 2)
+    torch.testing.assert_close(w(x).T @ w(x) / 50, torch.eye(2, dtype=torch.float64))
 
 
 def test_fourier_seed_decides_features():
@@ -158,6 +196,12 @@ BAD = [
     (lambda: Custom(lambda x: x, 2, []), "names"),
     (lambda: Custom("not callable", 2, ["a"]), "fn"),
     (lambda: Polynomial(2) + Polynomial(3), "n_inputs"),
+    (lambda: Polynomial(3, interactions=0), "interactions"),
+    (lambda: Whitened(Polynomial(2), torch.zeros(4, 3)), "states"),
+    (lambda: Whitened(Polynomial(2), torch.full((4, 2), float("nan"))), "finite"),
+    (lambda: Whitened(Polynomial(2), torch.zeros(4, 2)), "zero on every"),
+    (lambda: Whitened(Polynomial(2), torch.ones(4, 2), rtol=0.0), "rtol"),
+    (lambda: Whitened("poly", torch.ones(4, 2)), "basis"),
 ]
 
 

@@ -290,6 +290,32 @@ def test_improvement_lowers_the_model_cost_and_waits_for_the_gate():
     assert after < before - 0.1  # J_W0 2.28 here
 
 
+def test_the_residual_gate_opens_on_a_model_that_predicts_whatever_lambda_min():
+    """Two collinear regressor entries: lambda_min(P1) = 0, so the bound never opens the gate;
+    the prediction residual does, for the model that predicts, and not for one that does not."""
+    controller = paper_controller(batch_size=2)
+    C_hat = controller.identifier.C_hat
+    law = ta.ParameterEstimationError([C_hat], gain=1.0)
+    C = torch.tensor(na2014.C_TRUE)
+    with torch.no_grad():
+        C_hat.copy_(torch.stack([C, C + 0.3]))
+    for k in range(200):  # phi = [a, a, b]: P1 singular; y predicted exactly by C
+        a, b = math.sin(3e-2 * k), math.cos(5e-2 * k)
+        phi = torch.tensor([[a, a, b]]).expand(2, 3)
+        law.step(phi, phi @ C, 1e-2, update=False)
+    residual = law.prediction_residual()
+    assert residual[0] < 1e-6 and residual[1] > 0.1
+    assert torch.isinf(law.error_bound()).all()
+    improvement = _Scripted(torch.full((2, 3), 2.0), torch.zeros(2), torch.ones(2), gate=0.05,
+                            gate_on="residual")
+    improvement.improve(controller, law, 0.0, na2014.reference, torch.ones(2))  # settling
+    assert improvement.improve(controller, law, 1.0, na2014.reference,
+                               torch.ones(2)).tolist() == [True, False]
+    bound = _Scripted(torch.full((2, 3), 2.0), torch.zeros(2), torch.ones(2), gate=0.5)
+    bound.improve(controller, law, 0.0, na2014.reference, torch.ones(2))
+    assert not bound.improve(controller, law, 1.0, na2014.reference, torch.ones(2)).any()
+
+
 def test_loop_improves_the_critic_without_a_critic_law():
     """The paper's plant, eager, 4 s: the gate opens, W_hat moves and the cost falls."""
     controller, id_law, _ = paper_setup()
@@ -350,6 +376,7 @@ def test_start_directions_are_unit_and_spread():
     (lambda: ModelPolicyImprovement(gate=-1.0), "gate"),
     (lambda: ModelPolicyImprovement(model_change=0.0), "model_change"),
     (lambda: ModelPolicyImprovement(settle=-1e-3), "settle"),
+    (lambda: ModelPolicyImprovement(gate_on="remark3"), "gate_on"),
 ])
 def test_bad_settings_name_the_argument(make, name):
     with pytest.raises(ValueError, match=name):

@@ -3,6 +3,7 @@
 import io
 import math
 
+import numpy as np
 import pytest
 import scipy.integrate
 import scipy.linalg
@@ -477,3 +478,35 @@ def test_eigenvalue_range_agrees_with_eigvalsh(p):
     if p > 3:
         with pytest.raises(ValueError, match="p <= 3"):
             closed_form_range(P)
+
+
+def test_prediction_residual_is_the_filtered_residual_of_the_samples():
+    """``E`` and ``YY`` against the integrals they stand for, by quadrature: second order in dt."""
+    ell, T = 0.7, 2.0
+    theta = torch.tensor([[[0.5], [-1.0]]], dtype=torch.float64)
+
+    def phi(t):
+        return np.array([np.sin(2 * t), 1 + 0.5 * np.cos(3 * t)])
+
+    def y(t):
+        return np.array([1.0 * np.sin(2 * t) - 0.8 * (1 + 0.5 * np.cos(3 * t)) + 0.3 * t])
+
+    def filtered(g):
+        return scipy.integrate.quad(lambda s: np.exp(-ell * (T - s)) * g(s), 0, T,
+                                    epsabs=1e-13, limit=200)[0]
+
+    YY = filtered(lambda s: y(s) @ y(s))
+    E = filtered(lambda s: float(np.sum((y(s) - phi(s) @ theta[0].numpy()) ** 2)))
+    errors = []
+    for dt in (1e-2, 5e-3):
+        est = theta.clone()
+        law = ParameterEstimationError([est], gain=1.0, ell=ell)
+        for k in range(round(T / dt) + 1):
+            t = k * dt
+            law.step(torch.tensor(phi(t)[None]), torch.tensor(y(t)[None]), dt, update=False)
+        got = float(law.prediction_residual()[0])
+        errors.append(abs(got - np.sqrt(E / YY)))
+        assert abs(float(law.state[est]["YY"][0]) - YY) < 1e-3 * YY
+    assert errors[0] < 1e-4 and 3.5 < errors[0] / errors[1] < 4.5
+    fresh = ParameterEstimationError([theta.clone()], gain=1.0)
+    assert torch.isinf(fresh.prediction_residual()).all()

@@ -10,6 +10,7 @@ import torchadp as ta
 from experiments import scaling
 from experiments import vl2010 as vl_experiment
 from models import converse_hjb, linear, vl2010
+from models.coupled_pendulums import CoupledPendulums, swinging_reference
 
 
 def linear_controller(plant, W0, batch_size=1):
@@ -110,10 +111,10 @@ def test_vl2010_experiment_reports_and_refuses_bad_flags(tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
-@pytest.mark.parametrize("n, m", [(4, 4), (6, 3)])
-def test_converse_hjb_value_solves_its_hjb_equation(n, m):
+@pytest.mark.parametrize("n, m, gain", [(4, 4, "state"), (6, 3, "state"), (5, 2, "constant")])
+def test_converse_hjb_value_solves_its_hjb_equation(n, m, gain):
     """grad V* (F + g u*) + x^T Q x + u*^T R u* = 0 at random points, u* its minimiser."""
-    plant = converse_hjb.seeded(n, m, seed=2)
+    plant = converse_hjb.seeded(n, m, seed=2, input_gain=gain, spread=0.5)
     x = 2 * torch.randn(500, n, generator=torch.Generator().manual_seed(1))
     u = plant.optimal_control(x)
     dV = 2 * x @ torch.tensor(plant.P)
@@ -129,6 +130,57 @@ def test_converse_hjb_value_solves_its_hjb_equation(n, m):
     ident = ta.Identifier(plant.A, plant.input_gain(), plant.regressor(), k=1e-3, C0=plant.C)
     g = ident.input_matrix(x)
     torch.testing.assert_close(ident.drift(x) + ident.input_effect(u, g), plant.dynamics()(x, u))
+    torch.testing.assert_close(plant.dynamics()(x, 0 * u) - x @ torch.tensor(plant.A).T,
+                               plant.unknown_part(x))
+
+
+def test_converse_hjb_constant_gain_is_nonlinear_with_a_linear_optimal_policy():
+    plant = converse_hjb.seeded(4, seed=1, input_gain="constant")
+    x = torch.randn(50, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    F = plant.dynamics()
+    zero = torch.zeros(50, 4, dtype=torch.float64)
+    assert (F(2 * x, zero) - 2 * F(x, zero)).abs().max() > 1e-2  # not linear
+    K = torch.tensor(np.linalg.solve(plant.R, plant.B0.T @ plant.P))
+    torch.testing.assert_close(plant.optimal_control(x), -x @ K.T)
+
+
+def test_converse_hjb_policy_regret_is_zero_at_the_optimum_and_positive_elsewhere():
+    plant = converse_hjb.seeded(4, seed=0, spread=0.5)
+    W = plant.critic_weights()
+    assert abs(plant.policy_regret(W)) < 1e-6
+    assert 0.01 < plant.policy_regret(1.3 * W) < plant.policy_regret(2.0 * W)
+    # V*(x(T)) as the tail: a short horizon scores the optimum as a long one does
+    assert abs(plant.policy_regret(W, T=1.0)) < 1e-6
+    with pytest.raises(ValueError, match="spread"):
+        converse_hjb.seeded(4, spread=-1.0)
+    with pytest.raises(ValueError, match="input_gain"):
+        converse_hjb.seeded(4, input_gain="x")
+
+
+def test_coupled_pendulums_dynamics_and_reference():
+    """The equations written out for the middle and end pendulums; the reference is a
+    trajectory of theta' = omega, and its derivative is the reference's own."""
+    plant = CoupledPendulums(pendulums=3, a=9.0, c=0.3, k=2.0, b=1.5)
+    x = torch.tensor([[0.1, -0.2, 0.3, 0.4, -0.5, 0.6]], dtype=torch.float64)
+    u = torch.tensor([[1.0, -2.0, 0.5]], dtype=torch.float64)
+    th, om = x[0, 0::2], x[0, 1::2]
+    accel = -9.0 * torch.sin(th) - 0.3 * om + 1.5 * u[0] + 2.0 * torch.stack([
+        th[1] - th[0], th[0] - 2 * th[1] + th[2], th[1] - th[2]])
+    expected = torch.stack([om, accel], -1).flatten()[None]
+    torch.testing.assert_close(plant.dynamics()(x, u), expected)
+    torch.testing.assert_close(plant.regressor()(x) @ torch.tensor(plant.C),
+                               plant.unknown_part(x))
+    reference = swinging_reference(3)
+    t = torch.linspace(0, 3, 7, dtype=torch.float64)
+    xd, dxd = reference(t)
+    torch.testing.assert_close(dxd[:, 0::2], xd[:, 1::2])
+    h = 1e-5
+    fd = (reference(t + h)[0] - reference(t - h)[0]) / (2 * h)
+    torch.testing.assert_close(dxd, fd, rtol=0, atol=1e-8)
+    # the linearisation with the true parameters is the Jacobian at rest
+    J = torch.func.jacrev(lambda z: plant.dynamics()(z[None], torch.zeros(1, 3,
+                                                     dtype=torch.float64))[0])(x[0] * 0)
+    torch.testing.assert_close(J, torch.tensor(plant.linearised(k_guess=2.0, c_guess=0.3)))
 
 
 def test_scaling_experiment_writes_its_rows(tmp_path):

@@ -5,5 +5,7 @@ from .custom import Custom
 from .fourier import RandomFourier
 from .polynomial import Polynomial
 from .rbf import GaussianRBF
+from .whitened import Whitened
 
-__all__ = ["Basis", "Concatenated", "Custom", "GaussianRBF", "Polynomial", "RandomFourier"]
+__all__ = ["Basis", "Concatenated", "Custom", "GaussianRBF", "Polynomial", "RandomFourier",
+           "Whitened"]

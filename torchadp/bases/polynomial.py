@@ -29,17 +29,30 @@ class Polynomial(Basis):
         Lowest total degree; 1 leaves out the constant, which carries no
         information for a value function or its gradient.
     cross_terms : bool, default True
-        If False, keep only pure powers ``x_i^d``.
+        If False, keep only pure powers ``x_i^d`` (``interactions=1``).
+    interactions : int or None, default None
+        Keep only monomials of at most this many distinct inputs: 1 is an
+        additive basis (``sum_i g_i(x_i)``), 2 a pairwise one
+        (``sum_ij g_ij(x_i, x_j)``), whose count grows as ``n^2 degree^2``
+        where all monomials grow as ``n^degree``; None: no limit. At ``n = 16``,
+        degree 3: 969 monomials, 408 pairwise, 48 additive.
 
     Examples
     --------
     >>> Polynomial(2, degree=2, min_degree=2).feature_names(["e1", "e2"])
     ['e1^2', 'e1 e2', 'e2^2']
+    >>> Polynomial(3, degree=2, interactions=1).feature_names()
+    ['x0', 'x1', 'x2', 'x0^2', 'x1^2', 'x2^2']
     """
 
     def __init__(self, n_inputs: int, degree: int = 2, min_degree: int = 1,
-                 cross_terms: bool = True):
+                 cross_terms: bool = True, interactions: int | None = None):
         super().__init__(n_inputs)
+        if interactions is not None and (isinstance(interactions, bool) or not isinstance(
+                interactions, int) or interactions < 1):
+            raise ValueError(f"interactions must be a positive integer or None, got "
+                             f"{interactions!r}")
+        most = 1 if not cross_terms else interactions or n_inputs
         for name, value in (("degree", degree), ("min_degree", min_degree)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
@@ -50,13 +63,14 @@ class Polynomial(Basis):
         exponents = []
         for d in range(min_degree, degree + 1):
             for combo in combinations_with_replacement(range(n_inputs), d):
-                if not cross_terms and len(set(combo)) > 1:
+                if len(set(combo)) > most:
                     continue
                 row = [0] * n_inputs
                 for i in combo:
                     row[i] += 1
                 exponents.append(row)
         self.degree, self.min_degree, self.cross_terms = degree, min_degree, cross_terms
+        self.interactions = interactions
         self.n_features = len(exponents)
         E = torch.tensor(exponents, dtype=torch.get_default_dtype())
         self.register_buffer("exponents", E)  # (F, n)
@@ -108,4 +122,5 @@ class Polynomial(Basis):
 
     def extra_repr(self):
         return (f"n_inputs={self.n_inputs}, degree={self.degree}, "
-                f"min_degree={self.min_degree}, cross_terms={self.cross_terms}")
+                f"min_degree={self.min_degree}, cross_terms={self.cross_terms}, "
+                f"interactions={self.interactions}")

@@ -9,6 +9,10 @@ import torch
 from ..utils import validation as check
 
 
+#: what a gate is compared with (:class:`PolicyImprovement`'s ``gate_on``)
+GATES = ("bound", "residual")
+
+
 class PolicyImprovement:
     r"""Improves the critic's weights ``W_hat`` between samples of the online loop.
 
@@ -54,15 +58,28 @@ class PolicyImprovement:
       ``J_old``: the controller never switches to a policy the model calls
       worse.
 
+    The bound is the test for a regressor that can hold the plant (the
+    paper's). A generic basis cannot, and its features are nearly collinear
+    where the run goes, so ``lambda_min(P1)`` is tiny and the bound stays far
+    above any gate while the model predicts well; there the test is the
+    prediction residual (``gate_on='residual'``, ``gate`` a few percent): the
+    share of the filtered data the model leaves unexplained.
+
     Parameters
     ----------
     every : float, default 1.0
         Simulated seconds between calls.
     gate : float or None, default 0.5
         Relative error bound of the identifier below which a settled run is
-        improved; None: no convergence test, every run is improved from the
-        first call (the identifier law need not then be a
+        improved (or its relative prediction residual: ``gate_on``); None: no
+        convergence test, every run is improved from the first call (the
+        identifier law need not then be a
         :class:`~torchadp.optim.ParameterEstimationError`).
+    gate_on : {'bound', 'residual'}, default 'bound'
+        What ``gate`` is compared with: the relative Remark-3 bound
+        ``||M1||_F / (lambda_min(P1) ||C_hat||_F)``, or the relative prediction
+        residual ``sqrt(int |y - C_hat^T f_f|^2 / int |y|^2)`` (both
+        exponentially weighted with the law's ``ell``; truth-free).
     settle : float, default 3e-3
         Relative change of ``C_hat`` over one call's period below which it has
         settled. On the paper's noise scenario ``C_hat`` moves 0.8% in the
@@ -75,9 +92,12 @@ class PolicyImprovement:
     """
 
     def __init__(self, every: float = 1.0, gate: float | None = 0.5, settle: float = 3e-3,
-                 model_change: float = 1e-2):
+                 model_change: float = 1e-2, gate_on: str = "bound"):
         self.every = check.positive_float("every", every)
         self.gate = None if gate is None else check.positive_float("gate", gate)
+        if gate_on not in GATES:
+            raise ValueError(f"gate_on must be one of {GATES}, got {gate_on!r}")
+        self.gate_on = gate_on
         self.settle = check.positive_float("settle", settle)
         self.model_change = check.positive_float("model_change", model_change)
         self.C_last = None     # (B, p, n): C_hat at each run's last improvement (nan: none)
@@ -132,8 +152,9 @@ class PolicyImprovement:
                 raise ValueError("a policy improvement with a gate needs a "
                                  "ParameterEstimationError identifier law (its online error "
                                  "bound); pass gate=None to improve without one")
-            due = due & (identifier_law.error_bound() / size < self.gate) & (
-                moved(self.C_prev) <= self.settle)
+            measure = (identifier_law.error_bound() / size if self.gate_on == "bound"
+                       else identifier_law.prediction_residual())
+            due = due & (measure < self.gate) & (moved(self.C_prev) <= self.settle)
         self.C_prev = C_hat.clone()
         return due
 

@@ -13,8 +13,8 @@ from .base import matrix as _matrix
 from .discretize import foh_coefficients
 from .off_trajectory import OffTrajectorySamples
 
-__all__ = ["ParameterEstimationError", "law_step", "regression_sample", "regressor_filter_step",
-           "eigenvalue_range"]
+__all__ = ["ParameterEstimationError", "law_step", "prediction_residual_of", "regression_sample",
+           "regressor_filter_step", "eigenvalue_range"]
 
 
 def _rank_two(sample0, sample1, c0, c1, p, extra=None):
@@ -400,7 +400,9 @@ class ParameterEstimationError(AdaptiveLaw):
             self.STATE = ParameterEstimationError.STATE + ("scale", "draws")
         self.off_trajectory = off_trajectory
 
-    STATE = ("PQ", "sample")
+    #: ``YY``: the targets' energy filtered as ``P``, ``Q`` are, ``int e^(-ell (t - s)) |y|^2``
+    #: (``(B,)``; :meth:`prediction_residual`)
+    STATE = ("PQ", "sample", "YY")
 
     @staticmethod
     def _checked_gain(gain, like):
@@ -425,7 +427,7 @@ class ParameterEstimationError(AdaptiveLaw):
         theta = _matrix(self.estimate)
         p = theta.shape[1]
         state = {"PQ": sample.new_zeros(sample.shape[0], p, p + theta.shape[2]),
-                 "sample": sample}
+                 "sample": sample, "YY": sample.new_zeros(sample.shape[0])}
         if self.off_trajectory is not None:
             state.update(scale=sample.new_zeros(sample.shape[0]),
                          draws=sample.new_zeros(sample.shape[0]))
@@ -490,7 +492,8 @@ class ParameterEstimationError(AdaptiveLaw):
     def restart_state(self, state, runs):
         """``P``, ``Q`` of the runs in ``runs`` back to zero: (5)/(34) start afresh."""
         # a new tensor: a reference to the old state stays valid
-        return {**state, "PQ": state["PQ"] * (~runs).to(state["PQ"].dtype)[:, None, None]}
+        keep = (~runs).to(state["PQ"].dtype)
+        return {**state, "PQ": state["PQ"] * keep[:, None, None], "YY": state["YY"] * keep}
 
     def excitation_matrix(self, state):
         """``P`` (Remark 3, Lemma 3)."""
@@ -539,6 +542,24 @@ class ParameterEstimationError(AdaptiveLaw):
             return positive_definite_unrolled(shifted)
         return torch.linalg.cholesky_ex(shifted)[1] == 0
 
+    def prediction_residual(self) -> torch.Tensor:
+        """The estimate's relative residual on the law's data, ``(B,)``; ``inf`` before any.
+
+        ``sqrt(E / YY)`` with ``E = tr(theta^T P theta) - 2 tr(theta^T Q) + YY =
+        int e^(-ell (t - s)) |y - theta^T phi|^2 ds``: the share of the filtered
+        targets the estimate leaves unexplained, in the same quadrature as
+        ``P`` and ``Q``. Unlike :meth:`error_bound` it does not divide by
+        ``lambda_min(P)``, and unlike ``M`` it does not vanish when the law has
+        merely converged: it is the prediction error of a model on the data it
+        was fitted to, a truth-free test of a generic basis's model (the policy
+        improvement's ``gate_on='residual'``).
+        """
+        P, Q = self.filtered_matrices()
+        YY = self._state().get("YY")
+        if YY is None:
+            return torch.full(P.shape[:1], math.inf, dtype=P.dtype, device=P.device)
+        return prediction_residual_of(P, Q, YY, self.estimate)
+
     def load_state_dict(self, state_dict):
         super().load_state_dict(state_dict)
         # the gain lives in param_groups; rebuild its checked form from what was loaded
@@ -581,6 +602,8 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
           else regressor_filter_step(start, sample_before, sample, decay, c0, c1, unrolled,
                                      extra))
     kept = {k: v for k, v in state.items() if k not in ("PQ", "sample")}  # scale, draws
+    if "YY" in state:
+        kept["YY"] = _target_energy(state["YY"], sample_before, sample, decay, c0, c1, p, extra)
     space = None  # what a Krylov prediction leaves its corrector
     if not isinstance(update, torch.Tensor) and not update:
         return (theta, space) if predict and memo else theta if predict else (
@@ -627,6 +650,22 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
     if predict:
         return (new, space) if memo else new
     return {**kept, "PQ": PQ, "sample": sample}, new
+
+
+def prediction_residual_of(P, Q, YY, theta):
+    """:meth:`ParameterEstimationError.prediction_residual` of given ``P``, ``Q``, ``YY``."""
+    theta = _matrix(theta)
+    E = (theta * (P @ theta - 2 * Q)).flatten(1).sum(1) + YY
+    return torch.where(YY > 0, (E.clamp(min=0) / YY.clamp(min=torch.finfo(YY.dtype).tiny)).sqrt(),
+                       torch.full_like(YY, math.inf))
+
+
+def _target_energy(YY, sample0, sample1, decay, c0, c1, p, extra=None):
+    """``YY`` over one interval, the same products as :func:`_rank_two` in its target rows."""
+    new = YY * decay + c0 * sample0[:, p:].square().sum(1) + c1 * sample1[:, p:].square().sum(1)
+    if extra is not None:
+        new = new + (c0 + c1) * extra[..., p:].square().sum(-1).mean(-1)
+    return new
 
 
 def _as(bound, like):
