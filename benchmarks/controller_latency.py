@@ -1,7 +1,7 @@
 """The sampled controller's latency on the paper's plant: one call per sample, B = 1.
 
 ``python -m benchmarks.controller_latency [--samples 100000] [--eager]
-[--improve none thread process] [--realtime]``: the plant (42) is integrated
+[--improve none thread process] [--realtime] [--features P]``: the plant (42) is integrated
 beside the controller (the hardware-in-the-loop demonstration's numpy RK4,
 the control held; outside the timed call), and every call ``u =
 controller(t, y)`` is timed; ``controller.housekeeping()`` follows each,
@@ -18,6 +18,11 @@ samples of every controller measured keep real time (``--realtime`` is
 implied: the worker's search runs in wall time, so a loop faster than real
 time would see fewer searches per sample); the figures of the samples taken while a search was under way are
 printed apart.
+
+``--features P``: the identifier's regressor is generic instead of the
+paper's, ``Polynomial(2, 1) + RandomFourier(2, P - 2)`` (``p = P``; above
+:data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES` the compiled sample calls
+torch.linalg's solves).
 
 The calling thread runs on the first core this process may use, the search
 on the last (its default ``improve_cores``).
@@ -36,19 +41,23 @@ import numpy as np
 import torch
 
 import torchadp as ta
+from torchadp.bases import Polynomial, RandomFourier
 from torchadp.improvement import ModelPolicyImprovement
 from experiments.hil import rk4
 from models import na2014
 
 
 def build(compile: bool, dt: float = 1e-3, gamma1: float = 350.0, gamma2: float = 0.2,
-          improve_in: str | None = None):
+          improve_in: str | None = None, features: int | None = None):
     """The paper's controller with its laws (the experiment's defaults), as a :class:`~torchadp.SampledController`.
 
     ``improve_in``: with the experiment's policy improvement instead of the critic law,
-    its searches in a ``'thread'`` or a ``'process'``.
+    its searches in a ``'thread'`` or a ``'process'``; ``features``: a generic regressor of
+    that many features (see the module docstring).
     """
-    ident = ta.Identifier(na2014.A, na2014.B, na2014.regressor(), k=1e-3)
+    regressor = na2014.regressor() if features is None else (
+        Polynomial(2, 1) + RandomFourier(2, features - 2, seed=0))
+    ident = ta.Identifier(na2014.A, na2014.B, regressor, k=1e-3)
     critic = ta.Critic(na2014.critic_basis(), na2014.B, na2014.Q, na2014.R, W0=[1.0, 1.0, 1.0])
     controller = ta.TrackingController(ident, critic)
     identifier_law = ta.ParameterEstimationError([ident.C_hat], gain=gamma1)
@@ -98,9 +107,13 @@ def main(argv=None):
     parser.add_argument("--improve", nargs="+", choices=("none", "thread", "process"),
                         default=["none"], help="the controllers measured (see above)")
     parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--features", type=int, default=None,
+                        help="a generic regressor of this many features (>= 3)")
     parser.add_argument("--realtime", action="store_true",
                         help="keep real time (implied by a policy improvement)")
     args = parser.parse_args(argv)
+    if args.features is not None and args.features < 3:
+        parser.error(f"--features must be at least 3, got {args.features}")
     torch.set_num_threads(1)
     # every controller of one run keeps the same clock: pacing alone raises the tail
     # (cold caches between samples: p99 8 us back to back, 14 to 27 us in real time)
@@ -108,7 +121,8 @@ def main(argv=None):
     for r in range(args.rounds):
         for mode in args.improve:
             improve_in = None if mode == "none" else mode
-            controller = build(compile=not args.eager, improve_in=improve_in)
+            controller = build(compile=not args.eager, improve_in=improve_in,
+                               features=args.features)
             # the calling thread off the search's core (the last), every controller alike
             cores = os.sched_getaffinity(0)
             os.sched_setaffinity(0, {min(cores)})
@@ -119,6 +133,7 @@ def main(argv=None):
                 controller.close()
             rest, searching = took[1:], searching[1:]  # the first call builds or loads the graph
             print(f"round {r + 1}, {'eager' if args.eager else 'compiled'} sample, B = 1, "
+                  f"p = {controller.controller.identifier.p}, "
                   f"policy improvement: {mode}; first call {took[0] / 1e3:.1f} ms")
             _print_latency("all", rest)
             if searching.any():

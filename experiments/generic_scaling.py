@@ -20,13 +20,19 @@ Each row is ``plant:n:basis[:size]``:
   ``F`` random features of length scale ``--lengthscale``). A ``white-``
   prefix whitens the basis (``Whitened``) on the box's states (below).
 
-The run: ``--T`` s, ``dt = 1e-3``, the identifier's PEE law (7) (``Gamma1 =
---gamma1``, ``ell = 1``, ``k = 1e-3``, ``C_hat(0) = 0``) and a probing
+The run: ``--T`` s, ``dt = 1e-3``, the identifier's PEE law (7) in its
+least-squares form (``ParameterEstimationError(least_squares=--least-squares)``:
+every excited direction converges at the rate ``--gamma1``, 500/s, however
+weakly excited; ``'none'``: the paper's law with that gain), a long memory
+(``ell = 0.02``: the data of the last 50 s or so), ``k = 1e-3``, ``C_hat(0) =
+0``, and a probing
 sum-of-sinusoids on every input (``max(4, n)`` frequencies, amplitude
-``--probe`` each, to ``0.75 T``, faded over 2 s). The critic is quadratic
+``--probe`` each, to ``--probe-until`` of ``T``, faded over 2 s: 0.75 for the regulators, 0.5
+for the pendulums, whose tracking is judged). The critic is quadratic
 (``l = n(n+1)/2``), starts from ``--w0`` (``identity``: ``e^T e``; ``lqr``:
 the LQR of the known linear part, for the pendulums a linearisation with
-gravity guessed 20% low and no springs) and is improved by
+gravity guessed 20% low and no springs; ``auto``: ``lqr`` for the pendulums,
+``identity`` for the others) and is improved by
 ``ModelPolicyImprovement`` through the identified model, behind the
 truth-free gate ``gate_on='residual'`` (the model's prediction residual on
 the law's data below ``--gate``). The loop is compiled (``--compile``).
@@ -72,16 +78,17 @@ from torchadp import metrics
 from torchadp.bases import Polynomial, RandomFourier, Whitened
 from torchadp.improvement import ModelPolicyImprovement
 
-from ._cli import COMPILE, Parser, remove_new
+from ._cli import COMPILE, Parser, number_or_none, remove_new
 
 PLANTS = ("converse", "converse-constant", "pendulums")
 FAMILIES = ("exact", "poly", "pairwise", "additive", "rff")
 #: the default table
-TABLE = ("converse:4:exact", "converse:4:white-poly:3", "converse:8:exact",
-         "converse:8:white-pairwise:3", "converse:8:white-poly:3", "converse:16:white-pairwise:3",
+TABLE = ("converse:4:exact", "converse:4:white-pairwise:3", "converse:8:exact",
+         "converse:8:white-pairwise:3", "converse:8:white-rff:256",
+         "converse-constant:8:white-pairwise:3", "converse:16:white-pairwise:3",
          "pendulums:8:exact", "pendulums:8:white-pairwise:3", "pendulums:8:white-rff:256")
-DEFAULTS = dict(T=30.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=500.0, probe=0.1, box=0.4,
-                lengthscale=1.5, gate=0.05, w0="identity", compile="on", tube=0.05)
+DEFAULTS = dict(T=40.0, dt=1e-3, k=1e-3, ell=0.02, gamma1=500.0, least_squares=1e-10, probe=0.1,
+                probe_until=None, box=0.4, lengthscale=1.5, gate=0.05, w0="auto", compile="on", tube=0.05)
 ROW_KEYS = ("row", "p", "l", "tube_err", "box_err", "regret", "regret_w0", "e_rms_rel",
             "improvements", "steps_per_s")
 
@@ -141,6 +148,7 @@ def make_basis(plant_model, n, family, size, white, states, lengthscale, seed):
         basis = Polynomial(n, size, interactions=1)
     else:
         basis = Polynomial(n, 1) + RandomFourier(n, size, lengthscale=lengthscale, seed=seed)
+    basis = basis.to(states.dtype)
     return Whitened(basis, states) if white else basis
 
 
@@ -163,7 +171,7 @@ def _reference(plant, n):
 
 def _w0(plant, model, settings):
     n = model.n
-    if settings["w0"] == "identity":
+    if settings["w0"] == "identity" or (settings["w0"] == "auto" and plant != "pendulums"):
         return quadratic_weights(np.eye(n))
     if plant == "pendulums":
         return model.lqr_weights(a_guess=0.8 * model.a)
@@ -187,10 +195,11 @@ def run_row(spec: str, seed: int, settings: dict) -> dict:
     ident = ta.Identifier(torch.tensor(model.A, **f64), B, basis, k=settings["k"])
     critic = ta.Critic(Polynomial(n, 2, min_degree=2), B, Q, R, W0=_w0(plant, model, settings))
     controller = ta.TrackingController(ident, critic)
-    law = ta.ParameterEstimationError([ident.C_hat], gain=settings["gamma1"], ell=settings["ell"])
+    law = ta.ParameterEstimationError([ident.C_hat], gain=settings["gamma1"], ell=settings["ell"],
+                                      least_squares=settings["least_squares"])
     improvement = ModelPolicyImprovement(gate=settings["gate"], gate_on="residual")
     frequencies = max(4, n)
-    until = 0.75 * T
+    until = (settings["probe_until"] or (0.5 if plant == "pendulums" else 0.75)) * T
     probe = ta.SumOfSinusoids(settings["probe"] * frequencies, (1, model.m),
                               n_frequencies=frequencies, seed=seed + 1, until=until,
                               fade_time=min(2.0, until), **f64)
@@ -231,23 +240,30 @@ def run_row(spec: str, seed: int, settings: dict) -> dict:
             "first_chunk_s": first, "wall_s": wall, "diverged_at_s": diverged}
 
 
-def _fmt(values):
+#: the worst of a figure over seeds: the fewest improvements, the slowest steps; the most else
+WORST = {"improvements": min, "steps_per_s": min}
+
+
+def _fmt(key, values):
     values = [v for v in values if v is not None]
     if not values:
         return "-"
-    if all(isinstance(v, int) for v in values):
-        return f"{int(np.median(values))}" + (f" ({min(values)})" if len(values) > 1 else "")
-    med, worst = float(np.median(values)), max(values)
-    return f"{med:.3g}" + (f" ({worst:.3g})" if len(values) > 1 else "")
+    worst = WORST.get(key, max)(values)
+    med = float(np.median(values))
+    if key in ("p", "l") or len(values) == 1:
+        return f"{values[0]}" if key in ("p", "l", "improvements") else f"{med:.3g}"
+    if key == "improvements":
+        return f"{int(med)} ({worst})"
+    return f"{med:.3g} ({worst:.3g})"
 
 
 def table(rows: list[dict]) -> str:
-    """Median over seeds, the worst in brackets (for ``improvements`` the fewest)."""
-    lines = ["  ".join(f"{k:>12}" if k != "row" else f"{k:<30}" for k in ROW_KEYS)]
+    """Median over seeds, the worst in brackets (:data:`WORST`)."""
+    lines = [" ".join(f"{k:>18}" if k != "row" else f"{k:<38}" for k in ROW_KEYS)]
     for spec in dict.fromkeys(r["row"] for r in rows):
         mine = [r for r in rows if r["row"] == spec]
-        cells = [f"{spec:<30}"] + [f"{_fmt([r[k] for r in mine]):>12}" for k in ROW_KEYS[1:]]
-        lines.append("  ".join(cells))
+        cells = [f"{spec:<38}"] + [f"{_fmt(k, [r[k] for r in mine]):>18}" for k in ROW_KEYS[1:]]
+        lines.append(" ".join(cells))
     return "\n".join(lines)
 
 
@@ -259,17 +275,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="seeds of each row")
     p.add_argument("--T", type=float, default=d["T"], help="horizon in s")
     p.add_argument("--gamma1", type=float, default=d["gamma1"], help="identifier gain (7)")
+    p.add_argument("--least-squares", type=number_or_none, default=d["least_squares"],
+                   metavar="DELTA",
+                   help="the identifier law in its least-squares form (ParameterEstimationError"
+                        "(least_squares=DELTA)), --gamma1 then a rate in 1/s; 'none': the "
+                        "paper's law, --gamma1 its gain")
     p.add_argument("--ell", type=float, default=d["ell"],
                    help="forgetting rate of (5): the law's data span about 1 / ell s")
     p.add_argument("--probe", type=float, default=d["probe"],
                    help="probing amplitude of each sinusoid (max(4, n) per input)")
+    p.add_argument("--probe-until", type=float, default=d["probe_until"],
+                   help="the probing ends at this fraction of --T (faded over 2 s); default "
+                        "0.75 for the regulators, 0.5 for the pendulums (whose tracking is "
+                        "judged over the last 5 s)")
     p.add_argument("--box", type=float, default=d["box"], help="half-width of the held-out box")
     p.add_argument("--lengthscale", type=float, default=d["lengthscale"],
                    help="random features' length scale")
     p.add_argument("--gate", type=float, default=d["gate"],
                    help="prediction residual below which the policy improvement runs")
-    p.add_argument("--w0", choices=("identity", "lqr"), default=d["w0"],
-                   help="the critic's initial weights")
+    p.add_argument("--w0", choices=("auto", "identity", "lqr"), default=d["w0"],
+                   help="the critic's initial weights ('auto': lqr for the pendulums, identity "
+                        "for the converse-HJB plants, whose known part's LQR ignores a "
+                        "destabilising unknown part)")
     p.add_argument("--compile", choices=sorted(COMPILE), default=d["compile"],
                    help="the loop compiled ('on'), eager ('off') or as OnlineLoop decides")
     p.add_argument("--out", default="runs/generic-scaling", help="output directory")
@@ -280,13 +307,16 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     settings = {**DEFAULTS, **{k: getattr(args, k) for k in (
-        "T", "gamma1", "ell", "probe", "box", "lengthscale", "gate", "w0", "compile")}}
+        "T", "gamma1", "ell", "least_squares", "probe", "probe_until", "box", "lengthscale",
+        "gate", "w0", "compile")}}
     out = Path(args.out)
     before = set(out.rglob("*")) if out.exists() else None
     rows = []
     try:
-        for key in ("T", "gamma1", "ell", "probe", "box", "lengthscale", "gate"):
-            ta.positive_float("--" + key, settings[key])
+        for key in ("T", "gamma1", "ell", "probe", "probe_until", "box", "lengthscale", "gate",
+                    "least_squares"):
+            if settings[key] is not None:
+                ta.positive_float("--" + key.replace("_", "-"), settings[key])
         for spec in args.rows:
             parse_row(spec)
         out.mkdir(parents=True, exist_ok=True)

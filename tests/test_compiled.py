@@ -366,5 +366,5 @@ def test_a_chunk_of_large_laws_takes_the_library_solves_and_matches_eager(monkey
         torch.testing.assert_close(getattr(compiled, name), getattr(eager, name),
                                    rtol=0, atol=1e-10, msg=name)
     assert (eager.W_hat[-1] - eager.W_hat[0]).abs().max() > 1e-3  # the critic learnt
-    # 'auto' keeps such sizes eager
-    assert scaling.build(6, {**settings, "T": 20.0})[0]._chunk is None
+    # 'auto' compiles such sizes too, for a long run (its package built in the background)
+    assert scaling.build(6, {**settings, "T": 20.0})[0]._chunk is not None

@@ -16,8 +16,13 @@ def test_a_short_row_writes_its_figures(tmp_path):
     assert [r["row"] for r in rows] == ["converse:2:white-poly:2", "converse:2:exact"]
     assert set(gs.ROW_KEYS) <= set(rows[0])
     assert rows[0]["p"] == 5 and rows[1]["p"] == 2 and rows[0]["l"] == 3
-    # nothing learnt in 0.3 s from C_hat(0) = 0: the model's error is its whole unknown part
-    assert rows[1]["tube_err"] == pytest.approx(1.0, abs=0.2)
+    # the law's least-squares form learns the exact regressor's model in 0.3 s; the paper's
+    # law, at the same gain, is still far off
+    assert rows[1]["tube_err"] < 1e-3
+    assert gs.main(["--rows", "converse:2:exact", "--T", "0.3", "--compile", "off",
+                    "--least-squares", "none", "--out", str(tmp_path / "paper")]) == 0
+    paper = json.loads((tmp_path / "paper" / "summary.json").read_text())["rows"][0]
+    assert paper["tube_err"] > 100 * rows[1]["tube_err"]
     assert rows[0]["regret_w0"] == pytest.approx(
         converse_hjb.seeded(2, seed=0, spread=0.5).policy_regret(
             converse_hjb.quadratic_weights(torch.eye(2).numpy())), rel=1e-9)

@@ -11,6 +11,7 @@ import torch
 
 from torchadp.optim.discretize import foh_coefficients
 from torchadp.optim import ParameterEstimationError, RecursiveLeastSquares, law_step
+from torchadp.optim.pee import least_squares_step
 
 THETA = torch.tensor([[[2.0, -1.0], [0.5, 3.0], [-1.5, 0.25]]], dtype=torch.float64)  # (1, 3, 2)
 
@@ -510,3 +511,45 @@ def test_prediction_residual_is_the_filtered_residual_of_the_samples():
     assert errors[0] < 1e-4 and 3.5 < errors[0] / errors[1] < 4.5
     fresh = ParameterEstimationError([theta.clone()], gain=1.0)
     assert torch.isinf(fresh.prediction_residual()).all()
+
+
+def test_least_squares_form_contracts_every_excited_direction_alike():
+    """P with eigenvalues 1 to 1e-8 held fixed, Q = P theta*: each step shrinks the error
+    along eigenvalue lambda by exactly (lambda + delta) / ((1 + h g) lambda + delta); the
+    paper's scalar law leaves the weak directions where they start."""
+    g = torch.Generator().manual_seed(0)
+    V, _ = torch.linalg.qr(torch.randn(4, 4, generator=g, dtype=torch.float64))
+    lam = torch.tensor([1.0, 1e-2, 1e-5, 1e-8], dtype=torch.float64)
+    P = (V * lam) @ V.T
+    star = torch.randn(1, 4, 2, generator=g, dtype=torch.float64)
+    Q = P @ star
+    theta = torch.zeros(1, 4, 2, dtype=torch.float64)
+    gain, dt, floor, steps = 1000.0, 1e-3, 1e-12, 30
+    delta = floor * lam.sum() / 4
+    for _ in range(steps):
+        theta = least_squares_step(theta, P[None], Q, gain, dt, floor)
+    shrink = ((lam + delta) / ((1 + gain * dt) * lam + delta)) ** steps
+    # (to the solve's rounding: cond((1 + h g) P + delta I) is 2e8 here)
+    torch.testing.assert_close(V.T @ (theta - star)[0], -(V.T @ star[0]) * shrink[:, None],
+                               rtol=0, atol=1e-7)
+    assert shrink.max() < 1e-8  # all four, the 1e-8 direction too
+    scalar = torch.zeros(1, 4, 2, dtype=torch.float64)
+    for _ in range(steps):
+        scalar = law_step(scalar, P[None], Q, gain, dt)
+    weak = (V.T @ (scalar - star)[0])[-1].norm() / (V.T @ star[0])[-1].norm()
+    assert weak > 0.99
+    # before any data the estimate stays; the unrolled solve is the same step
+    torch.testing.assert_close(least_squares_step(star, 0 * P[None], 0 * Q, gain, dt, floor),
+                               star, rtol=0, atol=1e-15)
+    torch.testing.assert_close(least_squares_step(star, P[None], Q + 1, gain, dt, 1e-3, True),
+                               least_squares_step(star, P[None], Q + 1, gain, dt, 1e-3))
+
+
+def test_least_squares_form_settings_are_checked():
+    theta = torch.zeros(1, 3, 1)
+    with pytest.raises(ValueError, match="least_squares"):
+        ParameterEstimationError([theta], gain=1.0, least_squares=0.0)
+    with pytest.raises(ValueError, match="matrix"):
+        ParameterEstimationError([theta], gain=torch.eye(3), least_squares=1e-9)
+    law = ParameterEstimationError([theta], gain=1.0, least_squares=1e-9, krylov_dim=2)
+    assert law.param_groups[0]["krylov_dim"] is None

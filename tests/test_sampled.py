@@ -152,13 +152,29 @@ def test_bad_settings_name_the_argument(options, match):
 
 
 @pytest.mark.compiled
-def test_compile_needs_laws_whose_solves_can_be_written_out():
+def test_compiled_above_the_written_out_size_gives_the_eager_controls():
+    """p = 64 random features and a critic of 21 weights: the sample compiled with
+    torch.linalg's solves inside gives the eager sample's controls."""
     from experiments import scaling
+    from torchadp.bases import Polynomial, RandomFourier
 
-    loop, _ = scaling.build(6, scaling.DEFAULTS)  # a critic of 21 weights
-    with pytest.raises(ValueError, match="compile=True needs at most 16 .* l = 21"):
-        ta.SampledController(loop.controller, loop.identifier_law, loop.critic_law, 1e-3,
-                             loop.reference, compile=True)
+    def build(compile):
+        loop, _ = scaling.build(6, scaling.DEFAULTS)  # a critic of 21 weights
+        ident = loop.controller.identifier
+        regressor = Polynomial(6, 1) + RandomFourier(6, 58, seed=1)
+        ident2 = ta.Identifier(ident.A, ident.B, regressor, k=1e-3)
+        controller = ta.TrackingController(ident2, loop.controller.critic)
+        law = ta.ParameterEstimationError([ident2.C_hat], gain=500.0)
+        return ta.SampledController(controller, law, loop.critic_law, 1e-3, loop.reference,
+                                    compile=compile)
+
+    eager, compiled = build(False), build(True)
+    assert compiled.controller.identifier.p == 64
+    g = torch.Generator().manual_seed(0)
+    for i in range(40):
+        y = 0.3 * torch.randn(1, 6, generator=g, dtype=torch.float64)
+        torch.testing.assert_close(compiled(i * 1e-3, y), eager(i * 1e-3, y), rtol=0, atol=1e-10)
+    torch.testing.assert_close(compiled.C_hat, eager.C_hat, rtol=0, atol=1e-10)
 
 
 def test_hardware_in_the_loop_runs_the_plant_in_another_process(tmp_path):

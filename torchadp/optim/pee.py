@@ -8,13 +8,14 @@ import math
 import torch
 
 from ..compile import small
+from ..utils.validation import positive_float
 from .base import AdaptiveLaw, eigenvalue_range, positive_gain, regression_sample, where_update
 from .base import matrix as _matrix
 from .discretize import foh_coefficients
 from .off_trajectory import OffTrajectorySamples
 
-__all__ = ["ParameterEstimationError", "law_step", "prediction_residual_of", "regression_sample",
-           "regressor_filter_step", "eigenvalue_range"]
+__all__ = ["ParameterEstimationError", "law_step", "least_squares_step", "prediction_residual_of",
+           "regression_sample", "regressor_filter_step", "eigenvalue_range"]
 
 
 def _rank_two(sample0, sample1, c0, c1, p, extra=None):
@@ -251,6 +252,41 @@ def law_step(theta, P, Q, gain, dt, unrolled=False, krylov_dim=None, matvec=None
     return gain @ z if factor else z
 
 
+def least_squares_step(theta, P, Q, gain, dt, floor, unrolled=False):
+    """One implicit-Euler step of the least-squares form ``theta' = -g (P + delta I)^-1 (P theta - Q)``.
+
+    ``delta = floor tr(P) / p``:
+    ``((1 + h g) P + delta I) theta_new = (P + delta I) theta + h g Q``. In an
+    eigendirection of ``P`` with eigenvalue ``lambda`` the error to the
+    least-squares estimate shrinks by ``(lambda + delta) / ((1 + h g) lambda +
+    delta)`` a step: ``1 / (1 + h g)`` wherever ``lambda >> delta``, 1 where the
+    direction is not excited (it keeps its value). ``gain``: a float or
+    ``(B, 1, 1)``. Before any data (``P = 0``) ``theta`` stays.
+
+    Parameters
+    ----------
+    theta, P, Q : Tensor (B, p, n), (B, p, p), (B, p, n)
+    gain : float or Tensor (B, 1, 1)
+    dt : float
+    floor : float
+        ``delta`` relative to the mean eigenvalue ``tr(P) / p``.
+    unrolled : bool, default False
+        Solve with :func:`torchadp.compile.small.solve_unrolled` (a compiled loop, small ``p``).
+    """
+    p = P.shape[-1]
+    eye = torch.eye(p, dtype=P.dtype, device=P.device)
+    trace = (P * eye).sum((-2, -1), keepdim=True)
+    tiny = torch.finfo(P.dtype).tiny
+    delta = (trace * (floor / p)).clamp(min=tiny)  # (B, 1, 1); at P = 0, theta_new = theta
+    hg = gain * dt
+    Pd = P + delta * eye
+    M = Pd + hg * P
+    rhs = (small.matmul(Pd, theta) if unrolled else torch.bmm(Pd, theta)) + hg * Q
+    if unrolled:
+        return small.solve_unrolled(M, rhs)
+    return torch.linalg.solve_ex(M, rhs)[0]
+
+
 def _in_gain_coordinates(gain):
     """``(to_z, to_b, S_of, back)`` of the law in the coordinates ``theta = L z`` of :func:`law_step`.
 
@@ -358,6 +394,19 @@ class ParameterEstimationError(AdaptiveLaw):
         ``p >`` :data:`KRYLOV_ABOVE` on, dense below; None: always dense.
         In the online loop the critic's corrector steps in its predictor's
         space widened by the new sample instead (:meth:`predictor_corrector`).
+    least_squares : float or None, default None
+        The law in its least-squares form: the gain scaled by the information,
+        ``Gamma = gain (P + delta I)^-1`` with ``delta = least_squares tr(P) / p``,
+        so that every direction excited above ``delta`` converges at the rate
+        ``gain`` (1/s) whatever its ``lambda(P)``, where the scalar gain's rate
+        is ``gain lambda``. For regressors with many nearly collinear features
+        (a generic basis over several states), where ``lambda_min(P) /
+        lambda_max(P)`` is 1e-8 and the scalar law never reaches those
+        directions. Its step is implicit Euler,
+        ``((1 + h gain) P + delta I) theta_new = (P + delta I) theta + h gain Q``
+        (:func:`least_squares_step`): one dense ``p x p`` solve a sample
+        (``krylov_dim`` does not apply); ``gain`` must be a scalar or one per
+        run. None: the paper's law.
 
     Examples
     --------
@@ -373,13 +422,19 @@ class ParameterEstimationError(AdaptiveLaw):
     """
 
     def __init__(self, params, gain, ell: float = 1.0, lower=None, upper=None,
-                 krylov_dim="auto", off_trajectory=None):
+                 krylov_dim="auto", off_trajectory=None, least_squares: float | None = None):
         if isinstance(ell, bool) or not (isinstance(ell, (int, float)) and math.isfinite(ell)
                                          and ell > 0):
             raise ValueError(f"ell must be a finite number > 0, got {ell!r}")
         params = list(params)
+        if least_squares is not None:
+            least_squares = positive_float("least_squares", least_squares)
+            if isinstance(gain, torch.Tensor) and gain.ndim == 2:
+                raise ValueError("gain must be a scalar or one per run with least_squares, got "
+                                 "a matrix")
+            krylov_dim = None  # the form's step is a dense solve
         super().__init__(params, dict(gain=gain, ell=float(ell), lower=lower, upper=upper,
-                                      krylov_dim=krylov_dim))
+                                      krylov_dim=krylov_dim, least_squares=least_squares))
         theta = self.estimate
         self._gain = self._checked_gain(gain, theta)
         if krylov_dim == "auto":
@@ -460,7 +515,8 @@ class ParameterEstimationError(AdaptiveLaw):
         return functools.partial(_interval, coefficients=self._coefficients[1], gain=self._gain,
                                  dt=dt, lower=_as(group["lower"], theta),
                                  upper=_as(group["upper"], theta),
-                                 unrolled=unrolled, krylov_dim=group.get("krylov_dim"))
+                                 unrolled=unrolled, krylov_dim=group.get("krylov_dim"),
+                                 least_squares=group.get("least_squares"))
 
     def prediction_function(self, dt, unrolled=False):
         """The estimate one interval on, from the step's own equations.
@@ -586,7 +642,8 @@ CORRECTOR_DEPTH = 2
 
 
 def _interval(state, sample, theta, update=True, extra=None, *, coefficients, gain, dt, lower,
-              upper, unrolled, krylov_dim=None, predict=False, memo=False, prediction=None):
+              upper, unrolled, krylov_dim=None, predict=False, memo=False, prediction=None,
+              least_squares=None):
     """See :meth:`ParameterEstimationError.interval_function`; ``predict``: the estimate alone
     (:meth:`ParameterEstimationError.prediction_function`); ``extra``: samples held over the
     interval (off the trajectory, :func:`_rank_two`). With the Krylov step, ``memo``: the
@@ -639,6 +696,10 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
                                    memo=keep)
             if keep:
                 new, space = new[0], {**new[1], "U": U, "V": V}
+    elif least_squares is not None:
+        mid = (start + PQ) * 0.5
+        new = least_squares_step(_matrix(theta), mid[..., :p], mid[..., p:], gain, dt,
+                                 least_squares, unrolled)
     else:
         mid = (start + PQ) * 0.5
         new = law_step(_matrix(theta), mid[..., :p], mid[..., p:], gain, dt, unrolled,

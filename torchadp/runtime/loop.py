@@ -37,7 +37,7 @@ __all__ = ["OnlineLoop", "Trajectory", "simulate"]
 COMPILE_MIN_STEPS = 10_000
 
 
-def _wants_compile(compile, steps, p, l, m=1, off_trajectory=None) -> bool:
+def _wants_compile(compile, steps, off_trajectory=None) -> bool:
     if compile not in (True, False, "auto"):
         raise ValueError(f"compile must be True, False or 'auto', got {compile!r}")
     if off_trajectory is not None:  # its points' Jacobians: the chunk is not built for them
@@ -48,7 +48,7 @@ def _wants_compile(compile, steps, p, l, m=1, off_trajectory=None) -> bool:
     if compile is True:
         compiling.check_supported("compile=True")
     return compile is True or (compile == "auto" and compiling.supported()
-                               and solves_written_out(p, l, m) and steps >= COMPILE_MIN_STEPS)
+                               and steps >= COMPILE_MIN_STEPS)
 
 
 class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
@@ -143,8 +143,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         plant, ``l = 528``: about 3 times the eager loop's samples a second
         where the critic learns; its package takes a minute or two to build).
         ``'auto'``: compiled for runs of at least :data:`COMPILE_MIN_STEPS`
-        steps and sizes up to :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES`,
-        else eager; a package not stored yet (a first run) is built in a
+        steps, at any size, else eager; a package not stored yet (a first run) is built in a
         background process (:func:`torchadp.aot.build_later`, on Linux) while
         the samples run eagerly, and the chunks run compiled from the first
         one after it is there: a short first run is an eager one, a long one
@@ -260,7 +259,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         widths = dict(zip(SIGNALS, (n, n, m, p * n, l)))
         self._bounds = None if guard is None else guard.bounds(widths, self.sim.x)
         self.runner = self._chunk_step = None
-        if _wants_compile(compile, N, p, l, m, getattr(critic_law, "off_trajectory", None)):
+        if _wants_compile(compile, N, getattr(critic_law, "off_trajectory", None)):
             self._chunk_step = OnlineStep(plant, controller, identifier_law, critic_law, dt,
                                           critic_gate, bounds=self._bounds,
                                           unrolled=solves_written_out(p, l, m),

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import torch
 
-from .step import AOT_OPTIONS, INDUCTOR_OPTIONS, out_of_bounds
+from .step import AOT_OPTIONS, INDUCTOR_OPTIONS, LARGE, out_of_bounds
 
 
 def sample_function(step, packing, rows, bounds, gated: bool, n: int):
@@ -45,8 +45,14 @@ def sample_function(step, packing, rows, bounds, gated: bool, n: int):
     return sample
 
 
-def compiled_run(function, args: tuple, buffer: torch.Tensor):
+def compiled_run(function, args: tuple, buffer: torch.Tensor, large: bool = False):
     """``(run, package)``: ``run()`` writes ``function(*args)``, compiled, into ``buffer``.
+
+    ``large``: a sample of large laws (their solves torch.linalg's), its
+    package built in SIMD C++ (:data:`~torchadp.runtime.step.LARGE`). Not
+    ``torch.compile``'s graph: with the C++ wrapper its precompiled header is
+    shared with the scalar builds of the process, and a SIMD build after one
+    failed to compile (``at::vec`` undeclared, torch 2.13).
 
     On CPU a package (:mod:`torchadp.aot`) bound to the buffers
     (:class:`~torchadp.aot.Bound`: no torch call from Python), ``package`` its
@@ -56,7 +62,8 @@ def compiled_run(function, args: tuple, buffer: torch.Tensor):
 
     if buffer.device.type == "cpu":
         sample = tuple(a.clone() for a in args)
-        built = aot.packaged(function, function, sample, sample, AOT_OPTIONS, key={"sampled": 1})
+        options = {**AOT_OPTIONS, **LARGE} if large else AOT_OPTIONS
+        built = aot.packaged(function, function, sample, sample, options, key={"sampled": 1})
         if built is not None:
             run, path = built
             if isinstance(run, aot._CModel):
