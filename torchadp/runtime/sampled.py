@@ -103,9 +103,9 @@ class SampledController(ControllerState):
         The sample as one graph. For ``p``, ``l``, ``m`` up to
         :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES` its solves are
         written out; above, the graph calls torch.linalg's (and, where the law
-        takes it, the Krylov step), built in SIMD C++. At ``p = 128`` a call
-        took 370-450 us compiled against 1.1-2.1 ms eagerly (the law's
-        ``p x p`` step is most of it).
+        takes it, the Krylov step), its package built in SIMD C++. At
+        ``p = 128`` a call took a median of 292 us compiled, 1.8 ms eagerly
+        (the law's ``p x p`` step is most of it; docs/real-plant.md).
     excitation_watch : ExcitationWatch or None, default ExcitationWatch()
         Checked every ``watch_every`` samples (eigenvalues: kept off most samples).
     logger : Logger, optional
