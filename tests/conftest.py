@@ -58,12 +58,20 @@ def pytest_configure(config):
                                        "(it asks for the package_cache fixture)")
     config.addinivalue_line("markers", "compiled: a test of a compiled path, skipped on a torch "
                                        "older than those it is tested on (torchadp.compile)")
+    config.addinivalue_line("markers", "forks_a_build: a test whose package is built in a fork "
+                                       "of the worker; run first on the Ray cluster's worker")
 
 
 def pytest_collection_modifyitems(items):
     """Marks the tests of packages; the tests of an ``xdist_group`` first (the Ray cluster's:
     about 110 s on one worker, one after another): collected last, they were the suite's tail
-    while the other worker idled."""
+    while the other worker idled.
+
+    ``forks_a_build`` tests join that group and run first in it: a fork of a worker in which
+    Ray has run segfaults in Ray's ``_raylet.so`` (logged in ``dmesg``), and the detached
+    build is lost without a record. Ray runs in the group's tests, and in some others of
+    ``test_sweep.py`` wherever xdist puts them, so first on the group's worker is the one
+    place sure to come before it."""
     from torchadp import compile as compiling
 
     old = pytest.mark.skip(reason=f"torch {torch.__version__} is older than the compiled paths'")
@@ -72,4 +80,7 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.packages)
         if item.get_closest_marker("compiled") and not compiling.supported():
             item.add_marker(old)
-    items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)
+        if item.get_closest_marker("forks_a_build"):
+            item.add_marker(pytest.mark.xdist_group("ray_cluster"))
+    items.sort(key=lambda item: (item.get_closest_marker("xdist_group") is None,
+                                 item.get_closest_marker("forks_a_build") is None))

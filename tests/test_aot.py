@@ -269,11 +269,7 @@ def test_a_package_whose_stack_allocation_fails_is_built_without_it(package_cach
     assert [OPTION in c for c in calls] == [True, False]
 
 
-# (the detached build of each of these was lost without a record in three of four fresh clones'
-# suites, its lock gone: each such run logged a python process's segfault in Ray's _raylet.so,
-# a fork of a worker where Ray had run in the process. On the Ray cluster's worker these run
-# first, before any Ray there; the next fresh clone's suite passed)
-@pytest.mark.xdist_group("ray_cluster")
+@pytest.mark.forks_a_build  # (see tests/conftest.py)
 def test_a_package_built_in_the_background_after_its_block_is_found_by_the_next_call(
         package_cache):
     import time
@@ -306,11 +302,7 @@ def test_background_builds_turned_off_start_no_process(package_cache, monkeypatc
     assert not list(package_cache.glob("*.lock"))
 
 
-# (the detached build of each of these was lost without a record in three of four fresh clones'
-# suites, its lock gone: each such run logged a python process's segfault in Ray's _raylet.so,
-# a fork of a worker where Ray had run in the process. On the Ray cluster's worker these run
-# first, before any Ray there; the next fresh clone's suite passed)
-@pytest.mark.xdist_group("ray_cluster")
+@pytest.mark.forks_a_build  # (see tests/conftest.py)
 def test_a_background_build_that_fails_says_why_and_is_not_tried_again(package_cache):
     def graph(x):
         raise RuntimeError("this graph cannot be exported")

@@ -150,6 +150,7 @@ def test_auto_falls_back_to_eager_when_the_plant_cannot_be_compiled(monkeypatch)
     assert torch.equal(tr.x, eager.run().x)
 
 
+@pytest.mark.forks_a_build  # (see tests/conftest.py)
 def test_auto_runs_a_first_run_eagerly_and_leaves_its_package_built_for_the_next(
         package_cache, monkeypatch):
     monkeypatch.setattr(loop_module, "COMPILE_MIN_STEPS", 10)
