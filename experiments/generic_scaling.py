@@ -52,10 +52,12 @@ phases for ``pendulums``):
 * ``e_rms_rel``: the tracking error's rms over the last 5 s over the
   reference's rms (regulation: the error's rms itself);
 * ``improvements``: weights taken by the policy improvement; ``steps_per_s``
-  after the first chunk (its build is ``first_chunk_s``).
+  after the first chunk (its build is ``first_chunk_s``), the improvement's
+  searches included.
 
 Writes ``OUT/summary.json`` (``rows``, one per row and seed) and a table on
-stdout, the median and worst over seeds.
+stdout, the median and worst over seeds; with ``--tb``, TensorBoard charts of
+each run under ``OUT/tb``.
 """
 
 from __future__ import annotations
@@ -180,8 +182,9 @@ def _w0(plant, model, settings):
                                                                model.Q, model.R))
 
 
-def run_row(spec: str, seed: int, settings: dict) -> dict:
-    """One row's run for one seed: its figures (see the module docstring)."""
+def run_row(spec: str, seed: int, settings: dict, logger: ta.Logger | None = None) -> dict:
+    """One row's run for one seed: its figures (see the module docstring); ``logger``: the
+    loop's charts (convergence, excitation, estimates) of the run."""
     plant, n, family, size, white = parse_row(spec)
     f64 = {"dtype": torch.float64}
     model = make_plant(plant, n, seed)
@@ -206,6 +209,7 @@ def run_row(spec: str, seed: int, settings: dict) -> dict:
     x0 = reference(torch.zeros(1, **f64))[0][0]
     loop = ta.OnlineLoop(model.dynamics(), controller, law, None, x0, T, settings["dt"],
                          reference, probing=probe, record_every=10, excitation_watch=None,
+                         logger=logger, log_every=100,
                          compile=COMPILE[settings["compile"]], policy_improvement=improvement)
     start = time.perf_counter()
     diverged = None
@@ -299,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "destabilising unknown part)")
     p.add_argument("--compile", choices=sorted(COMPILE), default=d["compile"],
                    help="the loop compiled ('on'), eager ('off') or as OnlineLoop decides")
+    p.add_argument("--tb", action="store_true",
+                   help="TensorBoard charts of each run under OUT/tb/<plant>-<n>-<basis>-seed<k> "
+                        "(the loop's convergence and excitation charts: truth-free)")
     p.add_argument("--out", default="runs/generic-scaling", help="output directory")
     return p
 
@@ -322,7 +329,13 @@ def main(argv=None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         for spec in args.rows:
             for seed in args.seeds:
-                rows.append(run_row(spec, seed, settings))
+                logger = ta.TensorBoardLogger(
+                    out / "tb" / f"{spec.replace(':', '-')}-seed{seed}") if args.tb else None
+                try:
+                    rows.append(run_row(spec, seed, settings, logger))
+                finally:
+                    if logger is not None:
+                        logger.finalize()
                 r = rows[-1]
                 print(f"{spec} seed {seed}: " + ", ".join(
                     f"{k} {r[k]:.3g}" if isinstance(r[k], float) else f"{k} {r[k]}"

@@ -65,6 +65,29 @@ def test_logger_receives_every_signal_of_the_figures():
     assert log.charts["identifier C[2,1] (C_true: the truth)"] == ["C_hat/2_1", "C_true/2_1"]
 
 
+def test_a_large_estimate_is_charted_as_its_norm():
+    """A regressor of 70 features (140 entries of C_hat > ENTRY_CHARTS_MAX): one chart of
+    ||C_hat||_F, the convergence charts kept, the critic's three weights still one by one."""
+    from torchadp.bases import Polynomial, RandomFourier
+    from torchadp.monitor import charts
+
+    regressor = Polynomial(2, 1) + RandomFourier(2, 68, seed=0)
+    ident = ta.Identifier(na2014.A, na2014.B, regressor.double(), k=1e-3)
+    critic = ta.Critic(na2014.critic_basis(), na2014.B, na2014.Q, na2014.R, W0=[1.0, 1.0, 1.0])
+    controller = ta.TrackingController(ident, critic)
+    log = ta.MemoryLogger()
+    ta.simulate(na2014.dynamics, controller, ta.ParameterEstimationError([ident.C_hat], 350.0),
+                ta.ParameterEstimationError([critic.W_hat], 1.0), [0.0, 0.0], 0.2, 1e-3,
+                na2014.reference, logger=log, log_every=50)
+    assert 70 * 2 > charts.ENTRY_CHARTS_MAX
+    assert not [t for t in log.history if t.startswith("C_hat/")]
+    norms = dict(log.history["estimates/norm_C_hat"])
+    torch.testing.assert_close(norms[200], float(ident.C_hat.detach()[0].norm()))
+    assert log.charts["identifier ||C_hat||_F"] == ["estimates/norm_C_hat"]
+    assert "W_hat/2" in log.history and "critic W[2] (W_true: the truth)" in log.charts
+    assert any(title.startswith("convergence:") for title in log.charts)
+
+
 def test_tensorboard_events_hold_the_scalars_and_hparams(tmp_path):
     pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator

@@ -13,6 +13,10 @@ WINDOW_S = 1.0
 GAIN_FLOOR = 1e-16
 #: log10 of a zero lambda_min is drawn at this floor (TensorBoard has no -inf)
 LOG10_FLOOR = -30.0
+#: an estimate of at most this many entries is charted entry by entry; a larger one (a
+#: generic regressor's C_hat: 864 entries at p = 108, n = 8) as its Frobenius norm alone
+#: (``estimates/norm_C_hat``), where hundreds of charts would bury the convergence ones
+ENTRY_CHARTS_MAX = 128
 
 
 def _log10(value: float) -> float:
@@ -30,9 +34,20 @@ def _entries(tag, values) -> dict:
     return out
 
 
+def _charted(values) -> bool:
+    """Whether an estimate (a list, or a list of lists) is charted entry by entry."""
+    return sum(len(v) if isinstance(v, list) else 1 for v in values) <= ENTRY_CHARTS_MAX
+
+
 def _metrics(prefix, x, xd, e, u, C_hat, W_hat, ex1, ex2) -> dict:
     """Scalars of one run at one sample, from its values as Python lists and floats."""
-    out = {**_entries(f"{prefix}C_hat", C_hat), **_entries(f"{prefix}W_hat", W_hat)}
+    out = {}
+    for name, values in (("C_hat", C_hat), ("W_hat", W_hat)):
+        if _charted(values):
+            out.update(_entries(f"{prefix}{name}", values))
+        else:
+            flat = [v for row in values for v in (row if isinstance(row, list) else [row])]
+            out[f"{prefix}estimates/norm_{name}"] = math.sqrt(sum(v * v for v in flat))
     for name, sig in (("x", x), ("xd", xd), ("e", e), ("u", u)):
         out.update({f"{prefix}signals/{name}{i}": v for i, v in enumerate(sig)})
     for name, value in (("P1", ex1), ("P2", ex2)):
@@ -78,7 +93,7 @@ def _truth_metrics(prefix, truth, names=("C_true", "W_true")):
     """
     out = {}
     for key, name in zip(("C", "W"), names):
-        if key in truth:
+        if key in truth and _charted(truth[key].tolist()):
             out.update(_entries(f"{prefix}{name}", truth[key].tolist()))
     return out
 
@@ -106,13 +121,20 @@ CONVERGENCE_TITLES = {
 def _charts(prefix, p, n, l, truth, convergence=()):
     """The charts of one run; ``convergence``: the ``convergence/log10_`` tags it logs."""
     charts = {}
-    for i in range(p):
-        for j in range(n):
-            tags = [f"{prefix}C_hat/{i}_{j}"] + ([f"{prefix}C_true/{i}_{j}"] if "C" in truth else [])
-            charts[f"{prefix}identifier C[{i},{j}] (C_true: the truth)"] = tags
-    for i in range(l):
-        tags = [f"{prefix}W_hat/{i}"] + ([f"{prefix}W_true/{i}"] if "W" in truth else [])
-        charts[f"{prefix}critic W[{i}] (W_true: the truth)"] = tags
+    if p * n <= ENTRY_CHARTS_MAX:
+        for i in range(p):
+            for j in range(n):
+                tags = [f"{prefix}C_hat/{i}_{j}"] + (
+                    [f"{prefix}C_true/{i}_{j}"] if "C" in truth else [])
+                charts[f"{prefix}identifier C[{i},{j}] (C_true: the truth)"] = tags
+    else:
+        charts[f"{prefix}identifier ||C_hat||_F"] = [f"{prefix}estimates/norm_C_hat"]
+    if l <= ENTRY_CHARTS_MAX:
+        for i in range(l):
+            tags = [f"{prefix}W_hat/{i}"] + ([f"{prefix}W_true/{i}"] if "W" in truth else [])
+            charts[f"{prefix}critic W[{i}] (W_true: the truth)"] = tags
+    else:
+        charts[f"{prefix}critic ||W_hat||"] = [f"{prefix}estimates/norm_W_hat"]
     for i in range(n):
         charts[f"{prefix}tracking x{i}"] = [f"{prefix}signals/x{i}", f"{prefix}signals/xd{i}"]
     for name in convergence:  # one chart each: a line of its own, titled by what it means
