@@ -118,6 +118,7 @@ def parse_row(text: str) -> tuple:
 
 
 def make_plant(plant: str, n: int, seed: int):
+    """The row's plant model: a seeded converse-HJB plant (``spread=0.5``) or the pendulums."""
     if plant == "pendulums":
         return CoupledPendulums(pendulums=n // 2)
     return converse_hjb.seeded(n, seed=seed, input_gain="state" if plant == "converse"
@@ -140,6 +141,7 @@ def tube_states(x, spread, count=2000, seed=0):
 
 
 def make_basis(plant_model, n, family, size, white, states, lengthscale, seed):
+    """The row's regressor (see the module docstring), whitened on ``states`` if ``white``."""
     if family == "exact":
         basis = plant_model.regressor()
     elif family == "poly":
