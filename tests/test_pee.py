@@ -553,3 +553,18 @@ def test_least_squares_form_settings_are_checked():
         ParameterEstimationError([theta], gain=torch.eye(3), least_squares=1e-9)
     law = ParameterEstimationError([theta], gain=1.0, least_squares=1e-9, krylov_dim=2)
     assert law.param_groups[0]["krylov_dim"] is None
+
+
+def test_a_state_saved_without_the_target_energy_loads_with_an_unknown_residual():
+    theta = torch.zeros(1, 2, 1, dtype=torch.float64)
+    law = ParameterEstimationError([theta], gain=10.0)
+    for k in range(3):
+        law.step(torch.tensor([[1.0, float(k)]], dtype=torch.float64),
+                 torch.tensor([[1.0]], dtype=torch.float64), 1e-2)
+    saved = law.state_dict()
+    del saved["state"][0]["YY"]
+    law.load_state_dict(saved)
+    assert torch.isinf(law.prediction_residual()).all()
+    law.step(torch.tensor([[1.0, 3.0]], dtype=torch.float64),
+             torch.tensor([[1.0]], dtype=torch.float64), 1e-2)
+    assert torch.isinf(law.prediction_residual()).all() and torch.isfinite(theta).all()

@@ -599,7 +599,8 @@ class ParameterEstimationError(AdaptiveLaw):
         return torch.linalg.cholesky_ex(shifted)[1] == 0
 
     def prediction_residual(self) -> torch.Tensor:
-        """The estimate's relative residual on the law's data, ``(B,)``; ``inf`` before any.
+        """The estimate's relative residual on the law's data, ``(B,)``; ``inf`` before any
+        (and after loading a state saved without the targets' energy ``YY``).
 
         ``sqrt(E / YY)`` with ``E = tr(theta^T P theta) - 2 tr(theta^T Q) + YY =
         int e^(-ell (t - s)) |y - theta^T phi|^2 ds``: the share of the filtered
@@ -618,6 +619,11 @@ class ParameterEstimationError(AdaptiveLaw):
 
     def load_state_dict(self, state_dict):
         super().load_state_dict(state_dict)
+        state = self._state()
+        if "sample" in state and "YY" not in state:  # a state saved before YY was kept:
+            # unknown, so the residual reads inf (a residual gate stays shut), never too low
+            state["YY"] = torch.full(state["sample"].shape[:1], math.nan,
+                                     dtype=state["sample"].dtype, device=state["sample"].device)
         # the gain lives in param_groups; rebuild its checked form from what was loaded
         self._gain = self._checked_gain(self.param_groups[0]["gain"], self.estimate)
 
