@@ -35,7 +35,7 @@ class Polynomial(Basis):
         additive basis (``sum_i g_i(x_i)``), 2 a pairwise one
         (``sum_ij g_ij(x_i, x_j)``), whose count grows as ``n^2 degree^2``
         where all monomials grow as ``n^degree``; None: no limit. At ``n = 16``,
-        degree 3: 969 monomials, 408 pairwise, 48 additive.
+        degree 3: 968 monomials, 408 pairwise, 48 additive.
 
     Examples
     --------

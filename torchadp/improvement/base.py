@@ -151,7 +151,8 @@ class PolicyImprovement:
             if not hasattr(identifier_law, "error_bound"):
                 raise ValueError("a policy improvement with a gate needs a "
                                  "ParameterEstimationError identifier law (its online error "
-                                 "bound); pass gate=None to improve without one")
+                                 "bound, or its prediction residual); pass gate=None to "
+                                 "improve without one")
             measure = (identifier_law.error_bound() / size if self.gate_on == "bound"
                        else identifier_law.prediction_residual())
             due = due & (measure < self.gate) & (moved(self.C_prev) <= self.settle)

@@ -241,7 +241,7 @@ INDUCTOR_OPTIONS = {"cpp_wrapper": True, "cpp.vec_isa_ok": False,
                     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.scan":
                                                           "torchadp-5"}}
 #: a compiled step writes its solves out elementwise for p, l, m up to this; above, the
-#: loop's chunk calls torch.linalg's and takes the Krylov step (compile='auto' stays eager)
+#: loop's chunk and the sampled controller's sample call torch.linalg's (and the Krylov step)
 COMPILE_MAX_FEATURES = 16
 
 
