@@ -43,3 +43,9 @@ def test_bad_rows_are_refused(tmp_path, row, word, capsys):
         gs.parse_row(row)
     assert gs.main(["--rows", row, "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("flag", ["--probe-band", "--least-squares", "--ell"])
+def test_bad_settings_are_refused(tmp_path, flag):
+    assert gs.main(["--rows", "converse:2:exact", flag, "-1", "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
