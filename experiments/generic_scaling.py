@@ -82,6 +82,7 @@ from torchadp.bases import Polynomial, RandomFourier, Whitened
 from torchadp.improvement import ModelPolicyImprovement
 
 from ._cli import COMPILE, Parser, number_or_none, remove_new
+from .scaling import _zero_reference
 
 PLANTS = ("converse", "converse-constant", "pendulums")
 FAMILIES = ("exact", "poly", "pairwise", "additive", "rff")
@@ -166,13 +167,7 @@ def model_error(C_hat, basis, truth, states) -> float:
 
 
 def _reference(plant, n):
-    if plant == "pendulums":
-        return swinging_reference(n // 2)
-
-    def zero(t):
-        z = torch.zeros(len(t), n, dtype=torch.float64)
-        return z, z.clone()
-    return zero
+    return swinging_reference(n // 2) if plant == "pendulums" else _zero_reference(n)
 
 
 def _w0(plant, model, settings):

@@ -73,10 +73,10 @@ class Whitened(Basis):
         self.n_features = int(keep.sum())
 
     def _features(self, x):
-        return self.basis._features(x) @ self.map.to(x)
+        return self.basis._features(x) @ self.map
 
     def _jacobian(self, x):
-        return self.map.to(x).mT @ self.basis._jacobian(x)
+        return self.map.mT @ self.basis._jacobian(x)
 
     def feature_names(self, input_names=None):
         self.basis.feature_names(input_names)  # checks the names

@@ -275,7 +275,7 @@ def least_squares_step(theta, P, Q, gain, dt, floor, unrolled=False):
     """
     p = P.shape[-1]
     eye = torch.eye(p, dtype=P.dtype, device=P.device)
-    trace = (P * eye).sum((-2, -1), keepdim=True)
+    trace = P.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None]
     tiny = torch.finfo(P.dtype).tiny
     delta = (trace * (floor / p)).clamp(min=tiny)  # (B, 1, 1); at P = 0, theta_new = theta
     hg = gain * dt
@@ -665,7 +665,7 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
           else regressor_filter_step(start, sample_before, sample, decay, c0, c1, unrolled,
                                      extra))
     kept = {k: v for k, v in state.items() if k not in ("PQ", "sample")}  # scale, draws
-    if "YY" in state:
+    if "YY" in state and not predict:  # (a prediction hands on no state)
         kept["YY"] = _target_energy(state["YY"], sample_before, sample, decay, c0, c1, p, extra)
     space = None  # what a Krylov prediction leaves its corrector
     if not isinstance(update, torch.Tensor) and not update:
