@@ -568,3 +568,141 @@ def test_a_state_saved_without_the_target_energy_loads_with_an_unknown_residual(
     law.step(torch.tensor([[1.0, 3.0]], dtype=torch.float64),
              torch.tensor([[1.0]], dtype=torch.float64), 1e-2)
     assert torch.isinf(law.prediction_residual()).all() and torch.isfinite(theta).all()
+
+
+def _recursive_pair(floor=1e-6, ell=0.5, p=5, B=2):
+    """The least-squares form stepped densely and recursively on the same data."""
+    theta = [torch.zeros(B, p, 2, dtype=torch.float64) for _ in range(2)]
+    laws = [ParameterEstimationError([t], gain=50.0, ell=ell, least_squares=floor,
+                                     recursive=r) for t, r in zip(theta, (False, True))]
+    return theta, laws
+
+
+def _features(t, p):
+    return torch.sin(torch.linspace(1.0, 7.0, p, dtype=torch.float64) * t
+                     + torch.arange(p, dtype=torch.float64))
+
+
+def test_recursive_least_squares_keeps_the_inverse_and_reaches_the_estimate():
+    """R stays (P + D)^-1 through forgetting, top-ups and a restart; on exact data the
+    estimate reaches theta* and then closes on it at exactly exp(-gain dt) a sample."""
+    g = torch.Generator().manual_seed(3)
+    p, dt = 5, 1e-3
+    star = torch.randn(1, p, 2, generator=g, dtype=torch.float64)
+    (dense, rec), (_, law) = _recursive_pair(p=p)
+    assert law.param_groups[0]["recursive"] and "inverse" in law.STATE
+    for i in range(1500):
+        phi = _features(i * dt, p).expand(2, p)
+        law.step(phi, (phi.unsqueeze(1) @ star).squeeze(1), dt)
+        if i == 700:
+            law.restart(torch.tensor([False, True]))
+    state = law._state()
+    P, _ = law.filtered_matrices()
+    exact = torch.linalg.inv(P + torch.diag_embed(state["regulariser"]))
+    assert float((state["inverse"] - exact).norm() / exact.norm()) < 1e-6  # cond(P + D): 1e8
+    trace = P.diagonal(dim1=-2, dim2=-1).sum(-1, keepdim=True)
+    ratio = state["regulariser"] / (1e-6 * trace / p)
+    # run 0 is topped up to the target in turn; run 1's started afresh at the trace's steady
+    # level, a multiple of I that stays one (forgetting with P) while above the target
+    assert bool((ratio[0] <= 1 + 1e-12).all()) and bool((ratio[0] > 0.98).all())
+    assert float(ratio[1].min()) > 1 and float(ratio[1].max() - ratio[1].min()) < 1e-12
+    # (run 1 has 0.8 s of data since its restart: its weakest direction is still on its way)
+    torch.testing.assert_close(state["ls_estimate"][0], star[0], rtol=0, atol=1e-5)
+    before = rec.clone()
+    phi = _features(1500 * dt, p).expand(2, p)
+    law.step(phi, (phi.unsqueeze(1) @ star).squeeze(1), dt)
+    Z = law._state()["ls_estimate"]  # theta' = -gain (theta - Z), exactly over the interval
+    torch.testing.assert_close(rec - Z, (before - Z) * math.exp(-50.0 * dt), rtol=1e-12,
+                               atol=1e-15)
+
+
+def test_recursive_step_written_out_is_the_library_step():
+    """The graph form (elementwise products, the unrolled solve) equals the eager one,
+    with a run that starts afresh beside one that goes on."""
+    from torchadp.optim.pee import recursive_least_squares_step as step
+    g = torch.Generator().manual_seed(0)
+    B, p, n = 2, 7, 3
+    X = torch.randn(B, p, p, generator=g, dtype=torch.float64)
+    P = X @ X.mT
+    D = torch.rand(B, p, generator=g, dtype=torch.float64) + 0.1
+    D[1] = 0  # run 1 starts afresh
+    args = (torch.linalg.inv(P + torch.diag_embed(D)), torch.randn(B, p, n, generator=g,
+            dtype=torch.float64), D, torch.tensor([3.0, 5.0], dtype=torch.float64),
+            torch.randn(B, p, n, generator=g, dtype=torch.float64),
+            torch.randn(B, p, 2, generator=g, dtype=torch.float64), [0.3, 0.2],
+            torch.randn(B, 2, n, generator=g, dtype=torch.float64),
+            torch.tensor([50.0, 60.0], dtype=torch.float64), 1e-2, 0.9)
+    for a, b in zip(step(*args), step(*args, unrolled=True)):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    R, Z, D_new, turn = step(*args)
+    U, w = args[5], torch.tensor([0.3, 0.2], dtype=torch.float64)
+    P_new = 0.9 * P * torch.tensor([1.0, 0.0], dtype=P.dtype)[:, None, None] + U @ torch.diag(
+        w) @ U.mT  # a fresh run's P was zero
+    torch.testing.assert_close(R @ (P_new + torch.diag_embed(D_new)),
+                               torch.eye(p, dtype=R.dtype).expand(B, p, p), rtol=0, atol=1e-10)
+    assert turn.tolist() == [4.0, 0.0]
+    torch.testing.assert_close(D_new[1], torch.full((p,), 1e-2 * 60.0 / p / (1 - 0.9),
+                                                    dtype=D.dtype), rtol=1e-14, atol=0)
+
+
+def test_recursive_and_dense_least_squares_agree_and_hold_an_unexcited_direction():
+    """On data with one direction never excited (two equal features), both steps fit the
+    data alike; the dense step leaves that direction where it was to rounding, the
+    recursive one within 1% of the estimate (its regulariser is diagonal, not a multiple
+    of I, while it is topped up)."""
+    g = torch.Generator().manual_seed(1)
+    p, dt = 6, 1e-3
+    star = torch.randn(1, p, 2, generator=g, dtype=torch.float64)
+    (dense, rec), laws = _recursive_pair(floor=1e-8, p=p)
+    for i in range(3000):
+        phi = _features(i * dt, p).expand(2, p).clone()
+        phi[1, -1] = phi[1, 0]
+        for law in laws:
+            law.step(phi, (phi.unsqueeze(1) @ star).squeeze(1), dt)
+    torch.testing.assert_close(rec[0], dense[0], rtol=0, atol=1e-6)
+    for law in laws:
+        assert float(law.prediction_residual()[1]) < 1e-6
+    v = torch.zeros(p, dtype=torch.float64)
+    v[0], v[-1] = 2 ** -0.5, -(2 ** -0.5)
+    assert float((v @ dense[1]).norm()) < 1e-5
+    assert float((v @ rec[1]).norm()) < 0.01 * float(rec[1].norm())
+
+
+def test_recursive_setting_is_checked():
+    theta = torch.zeros(1, 40, 1)
+    with pytest.raises(ValueError, match="recursive"):
+        ParameterEstimationError([theta], gain=1.0, recursive="yes")
+    with pytest.raises(ValueError, match="least_squares"):
+        ParameterEstimationError([theta], gain=1.0, recursive=True)
+    auto = ParameterEstimationError([theta], gain=1.0, least_squares=1e-9)
+    small_p = ParameterEstimationError([torch.zeros(1, 8, 1)], gain=1.0, least_squares=1e-9)
+    paper = ParameterEstimationError([theta], gain=1.0)
+    assert [law.param_groups[0]["recursive"] for law in (auto, small_p, paper)] == [
+        True, False, False]
+
+
+def test_a_recursive_law_continues_from_its_saved_state_exactly():
+    """The recursive step's state goes through state_dict; a state saved by the dense step
+    loads as the dense step (the step its P, Q were followed with)."""
+    def stepped(law, theta, start, stop):
+        for i in range(start, stop):
+            phi = _features(i * 1e-3, 40)[None]
+            law.step(phi, phi[:, :2] * 2.0, 1e-3)
+        return theta
+
+    theta = torch.zeros(1, 40, 2, dtype=torch.float64)
+    law = ParameterEstimationError([theta], gain=50.0, least_squares=1e-8)
+    stepped(law, theta, 0, 50)
+    buffer = io.BytesIO()
+    torch.save(law.state_dict(), buffer)
+    other = theta.clone()
+    loaded = ParameterEstimationError([other], gain=50.0, least_squares=1e-8)
+    buffer.seek(0)
+    loaded.load_state_dict(torch.load(buffer))
+    torch.testing.assert_close(stepped(loaded, other, 50, 80), stepped(law, theta, 50, 80),
+                               rtol=0, atol=0)
+    dense = ParameterEstimationError([theta.clone()], gain=50.0, least_squares=1e-8,
+                                     recursive=False)
+    as_saved = ParameterEstimationError([theta.clone()], gain=50.0, least_squares=1e-8)
+    as_saved.load_state_dict(dense.state_dict())
+    assert not as_saved.param_groups[0]["recursive"] and "inverse" not in as_saved.STATE

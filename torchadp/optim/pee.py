@@ -14,7 +14,8 @@ from .base import matrix as _matrix
 from .discretize import foh_coefficients
 from .off_trajectory import OffTrajectorySamples
 
-__all__ = ["ParameterEstimationError", "law_step", "least_squares_step", "prediction_residual_of",
+__all__ = ["ParameterEstimationError", "law_step", "least_squares_step",
+           "recursive_least_squares_step", "prediction_residual_of",
            "regression_sample", "regressor_filter_step", "eigenvalue_range"]
 
 
@@ -31,6 +32,13 @@ def _rank_two(sample0, sample1, c0, c1, p, extra=None):
         U = torch.cat([U, extra[..., :p].mT], -1)
         V = torch.cat([V, extra * ((c0 + c1) / extra.shape[1])], -2)
     return U, V
+
+
+def _sample_weights(c0, c1, extra=None):
+    """The weights of :func:`_rank_two`'s columns, a list of floats."""
+    if extra is None:
+        return [c0, c1]
+    return [c0, c1] + [(c0 + c1) / extra.shape[1]] * extra.shape[1]
 
 
 def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False, extra=None):
@@ -287,6 +295,89 @@ def least_squares_step(theta, P, Q, gain, dt, floor, unrolled=False):
     return torch.linalg.solve_ex(M, rhs)[0]
 
 
+def recursive_least_squares_step(inverse, estimate, regulariser, turn, theta, U, weights,
+                                  targets, trace, floor, decay, unrolled=False):
+    """One sample of the least-squares form's estimate by recursive least squares, ``O(p^2)``.
+
+    Keeps ``R = (P + D)^-1`` and the regularised least-squares estimate
+    ``Z = R b`` through the filter step of :func:`regressor_filter_step`,
+    ``P_new = decay P + U diag(weights) U^T`` and ``Q_new = decay Q + U
+    diag(weights) targets``, by the Woodbury identity: ``O(p^2 g)`` for ``g``
+    columns, where a solve with ``P + delta I`` is ``O(p^3)``. The diagonal
+    regulariser ``D`` (``regulariser (B, p)``) forgets with ``P`` and is
+    topped up one coordinate a sample, in turn (``turn (B,)``), to ``floor
+    tr(P) / p``: a pseudo-observation ``theta_i = theta_hat_i`` of that
+    weight, so ``b = Q + (D theta_hat)`` lagged by the turns, and a direction
+    ``P`` does not excite keeps its value, as in :func:`least_squares_step`.
+    A run whose regulariser is zero (no data yet, or restarted) starts
+    afresh from ``D = delta I``, ``Z = theta``.
+
+    Parameters
+    ----------
+    inverse, estimate, regulariser, turn : Tensor (B, p, p), (B, p, n), (B, p), (B,)
+        ``R``, ``Z``, ``D``'s diagonal and the coordinate to top up, before the sample.
+    theta : Tensor (B, p, n)
+        The law's estimate, the pseudo-observations' value.
+    U, weights, targets : Tensor (B, p, g), (g,) or (B, g), (B, g, n)
+        The filter step's regressor columns, their weights and targets.
+    trace : Tensor (B,)
+        ``tr(P_new)``.
+    floor, decay : float
+        ``delta`` relative to ``tr(P) / p``; the filters' decay over the interval.
+    unrolled : bool, default False
+        The small solve written out (:func:`torchadp.compile.small.solve_unrolled`).
+
+    Returns
+    -------
+    (inverse, estimate, regulariser, turn) after the sample.
+    """
+    B, p, n = estimate.shape
+    graph = unrolled or small.compiling()
+    target = trace * (floor / p)
+    fresh = regulariser.amax(-1) <= 0
+    # a fresh run starts at the level of P's steady state were this sample's product to
+    # last, tr(P_1) / (1 - decay): a multiple of I that forgets with P, so D stays
+    # isotropic (and a direction the data do not excite keeps its value) until the
+    # trace outgrows it; a diagonal topped up in turn would couple that direction to the
+    # excited ones while it grows
+    delta = torch.where(target > 0, target / (1 - decay), torch.ones_like(target))
+    i = turn.long()
+    e = (torch.arange(p, device=U.device) == i[:, None]).to(U.dtype)  # (B, p): coordinate i
+    d_i = (regulariser * e).sum(-1)
+    top_up = torch.where(fresh, torch.zeros_like(target), (target - decay * d_i).clamp(min=0))
+    # the prior decay (P + D): R / decay; a fresh run's is delta I
+    if graph or bool(fresh.any()):
+        eye = torch.eye(p, dtype=U.dtype, device=U.device)
+        prior = torch.where(fresh[:, None, None], eye / delta[:, None, None], inverse / decay)
+        scale = 1.0
+    else:
+        prior, scale = inverse, 1.0 / decay
+    Z = torch.where(fresh[:, None, None], theta, estimate)
+    columns = torch.cat([U, e.unsqueeze(-1)], -1)  # (B, p, g + 1)
+    w = torch.stack([torch.full_like(top_up, c) for c in weights] + [top_up], -1)
+    y = torch.cat([targets, (theta * e.unsqueeze(-1)).sum(1, keepdim=True)], 1)
+    column_i = prior.gather(-1, i.view(B, 1, 1).expand(B, p, 1))
+    G = torch.cat([small.symmetric_product(prior, U), column_i], -1) * scale  # R~ [U, e_i]
+    S = small.matmul(columns.mT, G)
+    k = S.shape[-1]
+    H = torch.eye(k, dtype=U.dtype, device=U.device) + w.unsqueeze(-1) * S
+    W = torch.diag_embed(w)
+    X = small.solve_unrolled(H, W) if graph else torch.linalg.solve_ex(H, W)[0]
+    GX = small.matmul(G, (X + X.mT) * 0.5)  # (C^-1 + S)^-1, symmetric
+    if graph:
+        new_inverse = prior - (GX.unsqueeze(-1) * G.mT.unsqueeze(-3)).sum(-2)
+    else:
+        new_inverse = torch.baddbmm(prior, GX, G.mT, beta=scale, alpha=-1)
+    # exactly symmetric: the rounding's skew part otherwise accumulates (on 264 random
+    # features over 3 s, R was 10% off (P + D)^-1 and the fit's residual 100 times larger)
+    new_inverse = (new_inverse + new_inverse.mT) * 0.5
+    new_estimate = Z + small.matmul(GX, y - small.matmul(columns.mT, Z))
+    new_regulariser = torch.where(fresh[:, None], (delta * (target > 0))[:, None].expand(B, p),
+                                  regulariser * decay + top_up[:, None] * e)
+    new_turn = torch.where(fresh, torch.zeros_like(turn), torch.remainder(turn + 1, p))
+    return new_inverse, new_estimate, new_regulariser, new_turn
+
+
 def _in_gain_coordinates(gain):
     """``(to_z, to_b, S_of, back)`` of the law in the coordinates ``theta = L z`` of :func:`law_step`.
 
@@ -402,11 +493,24 @@ class ParameterEstimationError(AdaptiveLaw):
         is ``gain lambda``. For regressors with many nearly collinear features
         (a generic basis over several states), where ``lambda_min(P) /
         lambda_max(P)`` is 1e-8 and the scalar law never reaches those
-        directions. Its step is implicit Euler,
+        directions. ``gain`` must be a scalar or one per run (``krylov_dim``
+        does not apply). None: the paper's law.
+    recursive : bool or 'auto', default 'auto'
+        The least-squares form's step. False: implicit Euler,
         ``((1 + h gain) P + delta I) theta_new = (P + delta I) theta + h gain Q``
-        (:func:`least_squares_step`): one dense ``p x p`` solve a sample
-        (``krylov_dim`` does not apply); ``gain`` must be a scalar or one per
-        run. None: the paper's law.
+        (:func:`least_squares_step`), one dense ``p x p`` solve a sample,
+        ``O(p^3)``. True: recursive least squares
+        (:func:`recursive_least_squares_step`), ``O(p^2)``: the state also
+        holds ``R = (P + D)^-1`` and the regularised estimate ``Z = R (Q +
+        D theta)``, kept through each sample by the Woodbury identity, and
+        ``theta' = -gain (theta - Z)`` is integrated exactly. ``D`` is a
+        multiple of ``I`` from the first sample on, at the steady level
+        ``delta / (1 - exp(-ell h))``, forgetting with ``P``; once below
+        ``delta`` it is topped up one coordinate a sample. So early on the
+        recursive step regularises more than the dense one (by up to
+        ``1 / (ell t)``), and later by a diagonal within ``ell h p`` of
+        ``delta I``. ``'auto'``: recursive for more than
+        :data:`RECURSIVE_ABOVE` rows.
 
     Examples
     --------
@@ -422,7 +526,8 @@ class ParameterEstimationError(AdaptiveLaw):
     """
 
     def __init__(self, params, gain, ell: float = 1.0, lower=None, upper=None,
-                 krylov_dim="auto", off_trajectory=None, least_squares: float | None = None):
+                 krylov_dim="auto", off_trajectory=None, least_squares: float | None = None,
+                 recursive="auto"):
         if isinstance(ell, bool) or not (isinstance(ell, (int, float)) and math.isfinite(ell)
                                          and ell > 0):
             raise ValueError(f"ell must be a finite number > 0, got {ell!r}")
@@ -432,10 +537,18 @@ class ParameterEstimationError(AdaptiveLaw):
             if isinstance(gain, torch.Tensor) and gain.ndim == 2:
                 raise ValueError("gain must be a scalar or one per run with least_squares, got "
                                  "a matrix")
-            krylov_dim = None  # the form's step is a dense solve
+            krylov_dim = None  # the form's steps solve their own systems
+        if not (recursive == "auto" or isinstance(recursive, bool)):
+            raise ValueError(f"recursive must be True, False or 'auto', got {recursive!r}")
+        if recursive is True and least_squares is None:
+            raise ValueError("recursive=True is a step of the least-squares form: give "
+                             "least_squares too")
         super().__init__(params, dict(gain=gain, ell=float(ell), lower=lower, upper=upper,
                                       krylov_dim=krylov_dim, least_squares=least_squares))
         theta = self.estimate
+        if recursive == "auto":
+            recursive = least_squares is not None and theta.shape[1] > RECURSIVE_ABOVE
+        self.param_groups[0]["recursive"] = bool(recursive and least_squares is not None)
         self._gain = self._checked_gain(gain, theta)
         if krylov_dim == "auto":
             krylov_dim = KRYLOV_DIM if theta.shape[1] > KRYLOV_ABOVE else None
@@ -452,12 +565,18 @@ class ParameterEstimationError(AdaptiveLaw):
             if theta.ndim != 2:
                 raise ValueError("off_trajectory is for a critic's weight vector (B, l), got an "
                                  f"estimate of shape {tuple(theta.shape)}")
-            self.STATE = ParameterEstimationError.STATE + ("scale", "draws")
         self.off_trajectory = off_trajectory
+        self._set_state_keys()
 
     #: ``YY``: the targets' energy filtered as ``P``, ``Q`` are, ``int e^(-ell (t - s)) |y|^2``
     #: (``(B,)``; :meth:`prediction_residual`)
     STATE = ("PQ", "sample", "YY")
+
+    def _set_state_keys(self):
+        """:attr:`STATE` with the off-trajectory samples' and the recursive step's keys."""
+        self.STATE = (ParameterEstimationError.STATE
+                      + (("scale", "draws") if self.off_trajectory is not None else ())
+                      + (RECURSIVE_STATE if self.param_groups[0].get("recursive") else ()))
 
     @staticmethod
     def _checked_gain(gain, like):
@@ -486,6 +605,10 @@ class ParameterEstimationError(AdaptiveLaw):
         if self.off_trajectory is not None:
             state.update(scale=sample.new_zeros(sample.shape[0]),
                          draws=sample.new_zeros(sample.shape[0]))
+        if self.param_groups[0].get("recursive"):  # a zero regulariser: the first step starts it
+            B = sample.shape[0]
+            state.update(inverse=sample.new_zeros(B, p, p), ls_estimate=torch.zeros_like(theta),
+                         regulariser=sample.new_zeros(B, p), turn=sample.new_zeros(B))
         return state
 
     def filtered_matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -516,7 +639,8 @@ class ParameterEstimationError(AdaptiveLaw):
                                  dt=dt, lower=_as(group["lower"], theta),
                                  upper=_as(group["upper"], theta),
                                  unrolled=unrolled, krylov_dim=group.get("krylov_dim"),
-                                 least_squares=group.get("least_squares"))
+                                 least_squares=group.get("least_squares"),
+                                 recursive=group.get("recursive", False))
 
     def prediction_function(self, dt, unrolled=False):
         """The estimate one interval on, from the step's own equations.
@@ -549,7 +673,10 @@ class ParameterEstimationError(AdaptiveLaw):
         """``P``, ``Q`` of the runs in ``runs`` back to zero: (5)/(34) start afresh."""
         # a new tensor: a reference to the old state stays valid
         keep = (~runs).to(state["PQ"].dtype)
-        return {**state, "PQ": state["PQ"] * keep[:, None, None], "YY": state["YY"] * keep}
+        new = {**state, "PQ": state["PQ"] * keep[:, None, None], "YY": state["YY"] * keep}
+        if "regulariser" in state:  # the recursive step starts those runs afresh
+            new["regulariser"] = state["regulariser"] * keep[:, None]
+        return new
 
     def excitation_matrix(self, state):
         """``P`` (Remark 3, Lemma 3)."""
@@ -626,7 +753,17 @@ class ParameterEstimationError(AdaptiveLaw):
                                      dtype=state["sample"].dtype, device=state["sample"].device)
         # the gain lives in param_groups; rebuild its checked form from what was loaded
         self._gain = self._checked_gain(self.param_groups[0]["gain"], self.estimate)
+        # the step the state was saved with (a state saved before the recursive step: dense)
+        self.param_groups[0].setdefault("recursive", False)
+        self._set_state_keys()
 
+
+#: with recursive='auto', least-squares estimates with more rows than this take the
+#: recursive step (:func:`recursive_least_squares_step`)
+RECURSIVE_ABOVE = 32
+#: the recursive step's state: ``R = (P + D)^-1``, the least-squares estimate ``Z``, ``D``'s
+#: diagonal and the coordinate it tops up next
+RECURSIVE_STATE = ("inverse", "ls_estimate", "regulariser", "turn")
 
 #: with krylov_dim='auto', estimates with more rows than this take the Krylov step
 #: (measured on this project's CPU, one run: the dense step was faster at 136 rows,
@@ -649,7 +786,7 @@ CORRECTOR_DEPTH = 2
 
 def _interval(state, sample, theta, update=True, extra=None, *, coefficients, gain, dt, lower,
               upper, unrolled, krylov_dim=None, predict=False, memo=False, prediction=None,
-              least_squares=None):
+              least_squares=None, recursive=False):
     """See :meth:`ParameterEstimationError.interval_function`; ``predict``: the estimate alone
     (:meth:`ParameterEstimationError.prediction_function`); ``extra``: samples held over the
     interval (off the trajectory, :func:`_rank_two`). With the Krylov step, ``memo``: the
@@ -667,6 +804,16 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
     kept = {k: v for k, v in state.items() if k not in ("PQ", "sample")}  # scale, draws
     if "YY" in state and not predict:  # (a prediction hands on no state)
         kept["YY"] = _target_energy(state["YY"], sample_before, sample, decay, c0, c1, p, extra)
+    if recursive:  # the least-squares estimate follows P, Q whether theta moves or not
+        U, V = _rank_two(sample_before, sample, c0, c1, p, extra)
+        targets = torch.stack([sample_before[:, p:], sample[:, p:]], 1)
+        if extra is not None:
+            targets = torch.cat([targets, extra[..., p:]], 1)
+        R, Z, D, turn = recursive_least_squares_step(
+            state["inverse"], state["ls_estimate"], state["regulariser"], state["turn"],
+            _matrix(theta), U, _sample_weights(c0, c1, extra), targets,
+            PQ[..., :p].diagonal(dim1=-2, dim2=-1).sum(-1), least_squares, decay, unrolled)
+        kept.update(inverse=R, ls_estimate=Z, regulariser=D, turn=turn)
     space = None  # what a Krylov prediction leaves its corrector
     if not isinstance(update, torch.Tensor) and not update:
         return (theta, space) if predict and memo else theta if predict else (
@@ -702,6 +849,10 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
                                    memo=keep)
             if keep:
                 new, space = new[0], {**new[1], "U": U, "V": V}
+    elif recursive:  # theta' = -gain (theta - Z), exactly over the interval with Z held
+        th = _matrix(theta)
+        rate = -(math.expm1(-gain * dt) if isinstance(gain, float) else torch.expm1(-gain * dt))
+        new = th + (Z - th) * rate
     elif least_squares is not None:
         mid = (start + PQ) * 0.5
         new = least_squares_step(_matrix(theta), mid[..., :p], mid[..., p:], gain, dt,
