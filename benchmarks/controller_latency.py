@@ -24,6 +24,9 @@ paper's, ``Polynomial(2, 1) + RandomFourier(2, P - 2)`` (``p = P``; above
 :data:`~torchadp.runtime.step.COMPILE_MAX_FEATURES` the compiled sample calls
 torch.linalg's solves). ``--krylov-dim``: the identifier law's step in a Krylov space of
 ``K`` (``'none'``: the dense solve; default the law's ``'auto'``, dense up to 160 rows).
+``--least-squares FLOOR``: the identifier law's least-squares form
+(``least_squares=FLOOR``, its recursive step above 32 features; ``--recursive
+off`` for the dense one), its gain then ``--gain`` in 1/s (default 500).
 
 The calling thread runs on the first core this process may use, the search
 on the last (its default ``improve_cores``).
@@ -49,12 +52,14 @@ from models import na2014
 
 
 def build(compile: bool, dt: float = 1e-3, gamma1: float = 350.0, gamma2: float = 0.2,
-          improve_in: str | None = None, features: int | None = None, krylov_dim="auto"):
+          improve_in: str | None = None, features: int | None = None, krylov_dim="auto",
+          least_squares: float | None = None, recursive="auto"):
     """The paper's controller with its laws (the experiment's defaults), as a :class:`~torchadp.SampledController`.
 
     ``improve_in``: with the experiment's policy improvement instead of the critic law,
     its searches in a ``'thread'`` or a ``'process'``; ``features``: a generic regressor of
-    that many features (see the module docstring).
+    that many features (see the module docstring); ``least_squares``, ``recursive``: the
+    identifier law's least-squares form (``gamma1`` then its rate).
     """
     regressor = na2014.regressor() if features is None else (
         Polynomial(2, 1) + RandomFourier(2, features - 2, seed=0))
@@ -62,7 +67,8 @@ def build(compile: bool, dt: float = 1e-3, gamma1: float = 350.0, gamma2: float 
     critic = ta.Critic(na2014.critic_basis(), na2014.B, na2014.Q, na2014.R, W0=[1.0, 1.0, 1.0])
     controller = ta.TrackingController(ident, critic)
     identifier_law = ta.ParameterEstimationError([ident.C_hat], gain=gamma1,
-                                                 krylov_dim=krylov_dim)
+                                                 krylov_dim=krylov_dim,
+                                                 least_squares=least_squares, recursive=recursive)
     if improve_in is None:
         return ta.SampledController(controller, identifier_law,
                                     ta.ParameterEstimationError([critic.W_hat], gain=gamma2), dt,
@@ -123,11 +129,23 @@ def main(argv=None):
     parser.add_argument("--krylov-dim", type=_krylov_dim, default="auto",
                         help="the identifier law's Krylov space (an int, or 'none' for the "
                              "dense step; default: the law's 'auto')")
+    parser.add_argument("--least-squares", type=float, default=None, metavar="FLOOR",
+                        help="the identifier law's least-squares form with this floor")
+    parser.add_argument("--recursive", choices=("auto", "on", "off"), default="auto",
+                        help="its step: recursive (on), dense (off), or the law's choice")
+    parser.add_argument("--gain", type=float, default=None,
+                        help="the identifier's gain (default 350, with --least-squares 500 1/s)")
     parser.add_argument("--realtime", action="store_true",
                         help="keep real time (implied by a policy improvement)")
     args = parser.parse_args(argv)
     if args.features is not None and args.features < 3:
         parser.error(f"--features must be at least 3, got {args.features}")
+    if args.least_squares is not None and not args.least_squares > 0:
+        parser.error(f"--least-squares must be > 0, got {args.least_squares}")
+    if args.recursive != "auto" and args.least_squares is None:
+        parser.error("--recursive is a step of the least-squares form: give --least-squares")
+    gain = args.gain or (350.0 if args.least_squares is None else 500.0)
+    recursive = {"auto": "auto", "on": True, "off": False}[args.recursive]
     torch.set_num_threads(1)
     # every controller of one run keeps the same clock: pacing alone raises the tail
     # (cold caches between samples: p99 8 us back to back, 14 to 27 us in real time)
@@ -135,8 +153,9 @@ def main(argv=None):
     for r in range(args.rounds):
         for mode in args.improve:
             improve_in = None if mode == "none" else mode
-            controller = build(compile=not args.eager, improve_in=improve_in,
-                               features=args.features, krylov_dim=args.krylov_dim)
+            controller = build(compile=not args.eager, gamma1=gain, improve_in=improve_in,
+                               features=args.features, krylov_dim=args.krylov_dim,
+                               least_squares=args.least_squares, recursive=recursive)
             # the calling thread off the search's core (the last), every controller alike
             cores = os.sched_getaffinity(0)
             os.sched_setaffinity(0, {min(cores)})
