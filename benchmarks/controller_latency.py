@@ -109,9 +109,9 @@ def _print_latency(name, took):
 
 
 def _krylov_dim(text: str):
-    """``--krylov-dim``: a positive integer, or None for 'none' (the dense step)."""
-    if text == "none":
-        return None
+    """``--krylov-dim``: a positive integer, None for 'none' (the dense step), or 'auto'."""
+    if text in ("none", "auto"):
+        return None if text == "none" else text
     if not text.isdigit() or int(text) < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer or 'none', got {text!r}")
     return int(text)

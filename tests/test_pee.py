@@ -626,7 +626,8 @@ def test_recursive_step_written_out_is_the_library_step():
     P = X @ X.mT
     D = torch.rand(B, p, generator=g, dtype=torch.float64) + 0.1
     D[1] = 0  # run 1 starts afresh
-    args = (torch.linalg.inv(P + torch.diag_embed(D)), torch.randn(B, p, n, generator=g,
+    R0 = torch.linalg.inv(P + torch.diag_embed(D))
+    args = ((R0 + R0.mT) / 2, torch.randn(B, p, n, generator=g,  # symmetric, as the law's
             dtype=torch.float64), D, torch.tensor([3.0, 5.0], dtype=torch.float64),
             torch.randn(B, p, n, generator=g, dtype=torch.float64),
             torch.randn(B, p, 2, generator=g, dtype=torch.float64), [0.3, 0.2],
@@ -634,6 +635,8 @@ def test_recursive_step_written_out_is_the_library_step():
             torch.tensor([50.0, 60.0], dtype=torch.float64), 1e-2, 0.9)
     for a, b in zip(step(*args), step(*args, unrolled=True)):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    for R in (step(*args)[0], step(*args, unrolled=True)[0]):  # exactly, both forms
+        assert torch.equal(R, R.mT)
     R, Z, D_new, turn = step(*args)
     U, w = args[5], torch.tensor([0.3, 0.2], dtype=torch.float64)
     P_new = 0.9 * P * torch.tensor([1.0, 0.0], dtype=P.dtype)[:, None, None] + U @ torch.diag(

@@ -345,32 +345,37 @@ def recursive_least_squares_step(inverse, estimate, regulariser, turn, theta, U,
     e = (torch.arange(p, device=U.device) == i[:, None]).to(U.dtype)  # (B, p): coordinate i
     d_i = (regulariser * e).sum(-1)
     top_up = torch.where(fresh, torch.zeros_like(target), (target - decay * d_i).clamp(min=0))
-    # the prior decay (P + D): R / decay; a fresh run's is delta I
-    if graph or bool(fresh.any()):
-        eye = torch.eye(p, dtype=U.dtype, device=U.device)
-        prior = torch.where(fresh[:, None, None], eye / delta[:, None, None], inverse / decay)
-        scale = 1.0
-    else:
-        prior, scale = inverse, 1.0 / decay
     Z = torch.where(fresh[:, None, None], theta, estimate)
     columns = torch.cat([U, e.unsqueeze(-1)], -1)  # (B, p, g + 1)
     w = torch.stack([torch.full_like(top_up, c) for c in weights] + [top_up], -1)
     y = torch.cat([targets, (theta * e.unsqueeze(-1)).sum(1, keepdim=True)], 1)
-    column_i = prior.gather(-1, i.view(B, 1, 1).expand(B, p, 1))
-    G = torch.cat([small.symmetric_product(prior, U), column_i], -1) * scale  # R~ [U, e_i]
+    # G = R~ [U, e_i] of the prior R~ = (decay (P + D))^-1 = R / decay; delta^-1 I afresh
+    column_i = inverse.gather(-1, i.view(B, 1, 1).expand(B, p, 1))
+    G = torch.cat([small.symmetric_product(inverse, U), column_i], -1) / decay
+    G = torch.where(fresh[:, None, None], columns / delta[:, None, None], G)
     S = small.matmul(columns.mT, G)
     k = S.shape[-1]
     H = torch.eye(k, dtype=U.dtype, device=U.device) + w.unsqueeze(-1) * S
     W = torch.diag_embed(w)
     X = small.solve_unrolled(H, W) if graph else torch.linalg.solve_ex(H, W)[0]
     GX = small.matmul(G, (X + X.mT) * 0.5)  # (C^-1 + S)^-1, symmetric
-    if graph:
-        new_inverse = prior - (GX.unsqueeze(-1) * G.mT.unsqueeze(-3)).sum(-2)
+    # R_new = R~ - GX G^T, kept exactly symmetric: the rounding's skew part otherwise
+    # accumulates (on 264 random features over 3 s, R was 10% off (P + D)^-1 and the
+    # fit's residual 100 times larger)
+    if graph:  # one pass: R~ and the product's two halves summed alike, so symmetric
+        eye = torch.eye(p, dtype=U.dtype, device=U.device)
+        prior = torch.where(fresh[:, None, None], eye / delta[:, None, None], inverse / decay)
+        new_inverse = prior - 0.5 * ((GX.unsqueeze(-1) * G.mT.unsqueeze(-3)).sum(-2)
+                                     + (G.unsqueeze(-1) * GX.mT.unsqueeze(-3)).sum(-2))
     else:
-        new_inverse = torch.baddbmm(prior, GX, G.mT, beta=scale, alpha=-1)
-    # exactly symmetric: the rounding's skew part otherwise accumulates (on 264 random
-    # features over 3 s, R was 10% off (P + D)^-1 and the fit's residual 100 times larger)
-    new_inverse = (new_inverse + new_inverse.mT) * 0.5
+        if bool(fresh.any()):
+            eye = torch.eye(p, dtype=U.dtype, device=U.device)
+            prior = torch.where(fresh[:, None, None], eye / delta[:, None, None],
+                                inverse / decay)
+            new_inverse = torch.baddbmm(prior, GX, G.mT, alpha=-1)
+        else:
+            new_inverse = torch.baddbmm(inverse, GX, G.mT, beta=1 / decay, alpha=-1)
+        new_inverse = (new_inverse + new_inverse.mT) * 0.5
     new_estimate = Z + small.matmul(GX, y - small.matmul(columns.mT, Z))
     new_regulariser = torch.where(fresh[:, None], (delta * (target > 0))[:, None].expand(B, p),
                                   regulariser * decay + top_up[:, None] * e)
