@@ -95,8 +95,13 @@ class OnlineStep:
         self.graph = graph or unrolled
         self._identify = (None if identifier_law is None
                           else identifier_law.interval_function(dt, unrolled))
+        # a small critic's solves written out inside a graph of a large identifier's: a
+        # torch.linalg call there goes through the proxy executor (at p = 128 with the
+        # recursive identifier step, the critic's two solves were most of the sample)
+        critic_unrolled = unrolled or (self.graph and critic_law is not None and max(
+            critic_law.estimate.shape[1], controller.identifier.m) <= COMPILE_MAX_FEATURES)
         self._predict, self._correct = ((None, None) if critic_law is None
-                                        else critic_law.predictor_corrector(dt, unrolled))
+                                        else critic_law.predictor_corrector(dt, critic_unrolled))
 
     def __call__(self, state: dict, ref, feedforward, noise=None, probe=None):
         """``(state, out)`` one sample later: the plant moves, then the controller samples it.
