@@ -274,6 +274,22 @@ def test_unrolled_solve_and_definiteness_agree_with_linalg(p):
     assert torch.equal(positive_definite_unrolled(S), expected)
 
 
+def test_unrolled_factor_of_a_semi_definite_matrix():
+    """L L^T = X for positive definite X, and for X singular along a coordinate (a zero
+    weight of the recursive step), where torch.linalg.cholesky fails."""
+    from torchadp.compile.small import psd_factor_unrolled
+
+    g = torch.Generator().manual_seed(0)
+    M = torch.randn(4, 3, 3, generator=g, dtype=torch.float64)
+    X = M @ M.mT
+    X[2:, 2, :] = X[2:, :, 2] = 0
+    L = psd_factor_unrolled(X)
+    torch.testing.assert_close(L @ L.mT, X, rtol=0, atol=1e-14)
+    assert torch.equal(L, L.tril()) and bool((L[2:, 2, 2] == 0).all())
+    torch.testing.assert_close(L[:2], torch.linalg.cholesky(X[:2]), rtol=0, atol=1e-14)
+    assert bool((torch.linalg.cholesky_ex(X[2:]).info != 0).all())
+
+
 @pytest.mark.parametrize("columns", [1, 2, 9])
 def test_symmetric_product_is_the_matrix_product(columns):
     """``(X^T P)^T`` column by column up to ``THIN_COLUMNS``, one product above: ``P X`` for a

@@ -70,6 +70,28 @@ def solve_unrolled(D, r):
     return torch.stack(rows, dim=-2)[..., p:]
 
 
+def psd_factor_unrolled(X: torch.Tensor) -> torch.Tensor:
+    """Lower ``L`` with ``L L^T = X`` for a small symmetric positive semi-definite ``X (B, k, k)``.
+
+    Cholesky written out elementwise, a column with a zero pivot set to zero (a
+    singular ``X``, where ``torch.linalg.cholesky`` fails). ``k^3 / 6`` operations.
+    """
+    k = X.shape[-1]
+    tiny = torch.finfo(X.dtype).tiny
+    L = [[None] * k for _ in range(k)]
+    for j in range(k):
+        d = X[:, j, j] - sum((L[j][a] * L[j][a] for a in range(j)), torch.zeros_like(X[:, 0, 0]))
+        pivot = d.clamp(min=0).sqrt()
+        inv = torch.where(pivot > 0, 1 / pivot.clamp(min=tiny), torch.zeros_like(pivot))
+        L[j][j] = pivot
+        for i in range(j + 1, k):
+            L[i][j] = (X[:, i, j] - sum((L[i][a] * L[j][a] for a in range(j)),
+                                        torch.zeros_like(pivot))) * inv
+    zero = torch.zeros_like(X[:, 0, 0])
+    return torch.stack([torch.stack([L[i][j] if j <= i else zero for j in range(k)], -1)
+                        for i in range(k)], -2)
+
+
 def solve_normal(g: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """``g^+ v = (g^T g)^-1 g^T v``, ``(B, m)``, for ``g (B, n, m)`` of full column rank.
 

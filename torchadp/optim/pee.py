@@ -358,15 +358,16 @@ def recursive_least_squares_step(inverse, estimate, regulariser, turn, theta, U,
     H = torch.eye(k, dtype=U.dtype, device=U.device) + w.unsqueeze(-1) * S
     W = torch.diag_embed(w)
     X = small.solve_unrolled(H, W) if graph else torch.linalg.solve_ex(H, W)[0]
-    GX = small.matmul(G, (X + X.mT) * 0.5)  # (C^-1 + S)^-1, symmetric
-    # R_new = R~ - GX G^T, kept exactly symmetric: the rounding's skew part otherwise
+    X = (X + X.mT) * 0.5  # (C^-1 + S)^-1, symmetric
+    GX = small.matmul(G, X)
+    # R_new = R~ - G X G^T, kept exactly symmetric: the rounding's skew part otherwise
     # accumulates (on 264 random features over 3 s, R was 10% off (P + D)^-1 and the
     # fit's residual 100 times larger)
-    if graph:  # one pass: R~ and the product's two halves summed alike, so symmetric
+    if graph:  # one pass: R~ - M M^T with M = G L, L L^T = X, sums of the same products
+        M = small.matmul(G, small.psd_factor_unrolled(X))
         eye = torch.eye(p, dtype=U.dtype, device=U.device)
         prior = torch.where(fresh[:, None, None], eye / delta[:, None, None], inverse / decay)
-        new_inverse = prior - 0.5 * ((GX.unsqueeze(-1) * G.mT.unsqueeze(-3)).sum(-2)
-                                     + (G.unsqueeze(-1) * GX.mT.unsqueeze(-3)).sum(-2))
+        new_inverse = prior - (M.unsqueeze(-2) * M.unsqueeze(-3)).sum(-1)
     else:
         if bool(fresh.any()):
             eye = torch.eye(p, dtype=U.dtype, device=U.device)
