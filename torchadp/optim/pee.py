@@ -303,14 +303,17 @@ def recursive_least_squares_step(inverse, estimate, regulariser, turn, theta, U,
     ``Z = R b`` through the filter step of :func:`regressor_filter_step`,
     ``P_new = decay P + U diag(weights) U^T`` and ``Q_new = decay Q + U
     diag(weights) targets``, by the Woodbury identity: ``O(p^2 g)`` for ``g``
-    columns, where a solve with ``P + delta I`` is ``O(p^3)``. The diagonal
-    regulariser ``D`` (``regulariser (B, p)``) forgets with ``P`` and is
-    topped up one coordinate a sample, in turn (``turn (B,)``), to ``floor
-    tr(P) / p``: a pseudo-observation ``theta_i = theta_hat_i`` of that
-    weight, so ``b = Q + (D theta_hat)`` lagged by the turns, and a direction
-    ``P`` does not excite keeps its value, as in :func:`least_squares_step`.
-    A run whose regulariser is zero (no data yet, or restarted) starts
-    afresh from ``D = delta I``, ``Z = theta``.
+    columns, where a solve with ``P + delta I`` is ``O(p^3)``. A run whose
+    regulariser is zero (no data yet, or restarted) starts afresh from
+    ``D = delta_0 I``, ``Z = theta``, with ``delta_0 = floor tr(P_1) / (p (1 -
+    decay))``: the level of ``delta = floor tr(P) / p`` were the first
+    sample's product to last. The diagonal regulariser ``D`` (``regulariser
+    (B, p)``) forgets with ``P``, so it stays that multiple of ``I`` (and a
+    direction ``P`` does not excite keeps its value, as in
+    :func:`least_squares_step`) until ``delta`` outgrows it; from then on it
+    is topped up to ``delta`` one coordinate a sample, in turn (``turn
+    (B,)``): a pseudo-observation ``theta_i = theta_hat_i`` of that weight,
+    so ``b = Q + D theta_hat``, lagged by the turns.
 
     Parameters
     ----------
@@ -765,7 +768,11 @@ class ParameterEstimationError(AdaptiveLaw):
 
 
 #: with recursive='auto', least-squares estimates with more rows than this take the
-#: recursive step (:func:`recursive_least_squares_step`)
+#: recursive step (:func:`recursive_least_squares_step`). Compiled it is a few fused passes
+#: over ``R``; eagerly its 60-odd small operations cost about 300-400 us a sample at any
+#: size here (the dense step: 70 us at 32 rows, 192 at 108, 330 at 128, 574 at 200), so an
+#: eager run gains from 200 rows on, a compiled one well before (the generic-scaling table's
+#: 108-feature row: 1,940 samples a second against 1,390)
 RECURSIVE_ABOVE = 32
 #: the recursive step's state: ``R = (P + D)^-1``, the least-squares estimate ``Z``, ``D``'s
 #: diagonal and the coordinate it tops up next
