@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -160,7 +161,10 @@ def make_basis(plant_model, n, family, size, white, states, lengthscale, seed):
 
 
 def model_error(C_hat, basis, truth, states) -> float:
-    """``||C_hat^T f(x) - truth(x)|| / ||truth(x)||`` over ``states`` (root of sums)."""
+    """``||C_hat^T f(x) - truth(x)|| / ||truth(x)||`` over ``states`` (root of sums); NaN
+    without states."""
+    if states is None:
+        return math.nan
     with torch.no_grad():
         pred, true = basis(states) @ C_hat, truth(states)
     return float((pred - true).norm() / true.norm())
@@ -225,7 +229,8 @@ def run_row(spec: str, seed: int, settings: dict, logger: ta.Logger | None = Non
     C_hat = ident.C_hat.detach()[0]
     x = tr.x[:, 0]
     visited = x[tr.t >= T / 4]
-    tube = tube_states(visited, settings["tube"], seed=seed + 200)
+    # (a run that diverged before T / 4 visited nothing to measure)
+    tube = tube_states(visited, settings["tube"], seed=seed + 200) if len(visited) else None
     xd_rms = float(reference(tr.t)[0].square().sum(-1).mean().sqrt())
     e_rms = float(metrics.rms_last(tr.t, tr.e, 5.0)[0])
     W_hat = critic.W_hat.detach()[0]

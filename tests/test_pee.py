@@ -644,7 +644,8 @@ def test_recursive_step_written_out_is_the_library_step():
     D[1] = 0  # run 1 starts afresh
     R0 = torch.linalg.inv(P + torch.diag_embed(D))
     args = ((R0 + R0.mT) / 2, torch.randn(B, p, n, generator=g,  # symmetric, as the law's
-            dtype=torch.float64), D, torch.tensor([3.0, 5.0], dtype=torch.float64),
+            dtype=torch.float64), D, torch.randn(B, p, n, generator=g, dtype=torch.float64),
+            torch.tensor([3.0, 5.0], dtype=torch.float64),
             torch.randn(B, p, n, generator=g, dtype=torch.float64),
             torch.randn(B, p, 2, generator=g, dtype=torch.float64), [0.3, 0.2],
             torch.randn(B, 2, n, generator=g, dtype=torch.float64),
@@ -653,22 +654,27 @@ def test_recursive_step_written_out_is_the_library_step():
         torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
     for R in (step(*args)[0], step(*args, unrolled=True)[0]):  # exactly, both forms
         assert torch.equal(R, R.mT)
-    R, Z, D_new, turn = step(*args)
-    U, w = args[5], torch.tensor([0.3, 0.2], dtype=torch.float64)
+    R, Z, D_new, anchor, turn = step(*args)
+    U, w = args[6], torch.tensor([0.3, 0.2], dtype=torch.float64)
     P_new = 0.9 * P * torch.tensor([1.0, 0.0], dtype=P.dtype)[:, None, None] + U @ torch.diag(
         w) @ U.mT  # a fresh run's P was zero
     torch.testing.assert_close(R @ (P_new + torch.diag_embed(D_new)),
                                torch.eye(p, dtype=R.dtype).expand(B, p, p), rtol=0, atol=1e-10)
     assert turn.tolist() == [4.0, 0.0]
+    theta = args[5]  # run 0's coordinate 3 anchored anew at the estimate; run 1's all of them
+    torch.testing.assert_close(anchor[0, 3], theta[0, 3], rtol=0, atol=0)
+    torch.testing.assert_close(anchor[0, :3], args[3][0, :3], rtol=0, atol=0)
+    torch.testing.assert_close(anchor[1], theta[1], rtol=0, atol=0)
     torch.testing.assert_close(D_new[1], torch.full((p,), 1e-2 * 60.0 / p / (1 - 0.9),
                                                     dtype=D.dtype), rtol=1e-14, atol=0)
 
 
 def test_recursive_and_dense_least_squares_agree_and_hold_an_unexcited_direction():
-    """On data with one direction never excited (two equal features), both steps fit the
-    data alike; the dense step leaves that direction where it was to rounding, the
-    recursive one within 1% of the estimate (its regulariser is diagonal, not a multiple
-    of I, while it is topped up)."""
+    """Both steps reach the same estimate (to 1e-13 here); on data with one direction never
+    excited (two equal features) both fit the data, the dense step leaves that direction
+    where it was to rounding, the recursive one to 1e-4 of the estimate (8e-5: its
+    regulariser's anchor is renewed one coordinate a sample, so it mixes the estimate's
+    values of the last p samples)."""
     g = torch.Generator().manual_seed(1)
     p, dt = 6, 1e-3
     star = torch.randn(1, p, 2, generator=g, dtype=torch.float64)
@@ -678,13 +684,13 @@ def test_recursive_and_dense_least_squares_agree_and_hold_an_unexcited_direction
         phi[1, -1] = phi[1, 0]
         for law in laws:
             law.step(phi, (phi.unsqueeze(1) @ star).squeeze(1), dt)
-    torch.testing.assert_close(rec[0], dense[0], rtol=0, atol=1e-6)
+    torch.testing.assert_close(rec[0], dense[0], rtol=0, atol=1e-10)
     for law in laws:
         assert float(law.prediction_residual()[1]) < 1e-6
     v = torch.zeros(p, dtype=torch.float64)
     v[0], v[-1] = 2 ** -0.5, -(2 ** -0.5)
     assert float((v @ dense[1]).norm()) < 1e-5
-    assert float((v @ rec[1]).norm()) < 0.01 * float(rec[1].norm())
+    assert float((v @ rec[1]).norm()) < 1e-4 * float(rec[1].norm())
 
 
 def test_recursive_setting_is_checked():

@@ -295,8 +295,8 @@ def least_squares_step(theta, P, Q, gain, dt, floor, unrolled=False):
     return torch.linalg.solve_ex(M, rhs)[0]
 
 
-def recursive_least_squares_step(inverse, estimate, regulariser, turn, theta, U, weights,
-                                  targets, trace, floor, decay, unrolled=False):
+def recursive_least_squares_step(inverse, estimate, regulariser, anchor, turn, theta, U,
+                                  weights, targets, trace, floor, decay, unrolled=False):
     """One sample of the least-squares form's estimate by recursive least squares, ``O(p^2)``.
 
     Keeps ``R = (P + D)^-1`` and the regularised least-squares estimate
@@ -312,13 +312,18 @@ def recursive_least_squares_step(inverse, estimate, regulariser, turn, theta, U,
     direction ``P`` does not excite keeps its value, as in
     :func:`least_squares_step`) until ``delta`` outgrows it; from then on it
     is topped up to ``delta`` one coordinate a sample, in turn (``turn
-    (B,)``): a pseudo-observation ``theta_i = theta_hat_i`` of that weight,
-    so ``b = Q + D theta_hat``, lagged by the turns.
+    (B,)``): a pseudo-observation ``theta_i = theta_hat_i`` of that weight.
+    At its turn a coordinate's whole regulariser is anchored anew at the
+    estimate's value (``anchor``), so ``b = Q + D theta_a`` with ``theta_a``
+    the estimate at most ``p`` samples ago: the estimate goes on towards the
+    least-squares one in a direction excited below ``delta``, as the dense
+    step's does, where a ridge held at ``theta(0)`` would shrink it there.
 
     Parameters
     ----------
-    inverse, estimate, regulariser, turn : Tensor (B, p, p), (B, p, n), (B, p), (B,)
-        ``R``, ``Z``, ``D``'s diagonal and the coordinate to top up, before the sample.
+    inverse, estimate, regulariser, anchor, turn : Tensor (B, p, p), (B, p, n), (B, p), (B, p, n), (B,)
+        ``R``, ``Z``, ``D``'s diagonal, its anchor ``theta_a`` and the coordinate
+        to top up, before the sample.
     theta : Tensor (B, p, n)
         The law's estimate, the pseudo-observations' value.
     U, weights, targets : Tensor (B, p, g), (g,) or (B, g), (B, g, n)
@@ -332,7 +337,7 @@ def recursive_least_squares_step(inverse, estimate, regulariser, turn, theta, U,
 
     Returns
     -------
-    (inverse, estimate, regulariser, turn) after the sample.
+    (inverse, estimate, regulariser, anchor, turn) after the sample.
     """
     B, p, n = estimate.shape
     graph = unrolled or small.compiling()
@@ -381,10 +386,19 @@ def recursive_least_squares_step(inverse, estimate, regulariser, turn, theta, U,
             new_inverse = torch.baddbmm(inverse, GX, G.mT, beta=1 / decay, alpha=-1)
         new_inverse = (new_inverse + new_inverse.mT) * 0.5
     new_estimate = Z + small.matmul(GX, y - small.matmul(columns.mT, Z))
+    # coordinate i's regulariser (decay d_i) anchored anew at theta_i: b moves by decay d_i
+    # (theta_i - anchor_i) in row i, Z by R_new e_i times that, R_new e_i = G_i~ - G X G_i^T
+    row_i = G.gather(1, i.view(B, 1, 1).expand(B, 1, k))  # (B, 1, k)
+    R_e_i = G[..., -1:] - small.matmul(GX, row_i.mT)
+    shift = (y[:, -1:] - (anchor * e.unsqueeze(-1)).sum(1, keepdim=True)) * (
+        decay * torch.where(fresh, torch.zeros_like(d_i), d_i))[:, None, None]
+    new_estimate = new_estimate + R_e_i * shift
+    new_anchor = torch.where(fresh[:, None, None], theta,
+                             anchor + e.unsqueeze(-1) * (y[:, -1:] - anchor))
     new_regulariser = torch.where(fresh[:, None], (delta * (target > 0))[:, None].expand(B, p),
                                   regulariser * decay + top_up[:, None] * e)
     new_turn = torch.where(fresh, torch.zeros_like(turn), torch.remainder(turn + 1, p))
-    return new_inverse, new_estimate, new_regulariser, new_turn
+    return new_inverse, new_estimate, new_regulariser, new_anchor, new_turn
 
 
 def _in_gain_coordinates(gain):
@@ -515,11 +529,15 @@ class ParameterEstimationError(AdaptiveLaw):
         ``theta' = -gain (theta - Z)`` is integrated exactly. ``D`` is a
         multiple of ``I`` from the first sample on, at the steady level
         ``delta / (1 - exp(-ell h))``, forgetting with ``P``; once below
-        ``delta`` it is topped up one coordinate a sample. So early on the
-        recursive step regularises more than the dense one (by up to
-        ``1 / (ell t)``), and later by a diagonal within ``ell h p`` of
-        ``delta I``. ``'auto'``: recursive for more than
-        :data:`RECURSIVE_ABOVE` rows.
+        ``delta`` it is topped up one coordinate a sample. Its anchor
+        ``theta_a`` is renewed at the estimate one coordinate a sample, so
+        ``Z`` is the least-squares estimate regularised towards the estimate
+        of the last ``p`` samples, and the estimate goes on to the
+        least-squares one where the data excite a direction below ``delta``,
+        as the dense step's does (on a 6-weight test the two end 1e-13
+        apart). A direction the data never excite keeps its value to about
+        1e-4 of the estimate (the anchor mixes ``p`` samples' values).
+        ``'auto'``: recursive for more than :data:`RECURSIVE_ABOVE` rows.
 
     Examples
     --------
@@ -617,7 +635,8 @@ class ParameterEstimationError(AdaptiveLaw):
         if self.param_groups[0].get("recursive"):  # a zero regulariser: the first step starts it
             B = sample.shape[0]
             state.update(inverse=sample.new_zeros(B, p, p), ls_estimate=torch.zeros_like(theta),
-                         regulariser=sample.new_zeros(B, p), turn=sample.new_zeros(B))
+                         regulariser=sample.new_zeros(B, p), anchor=torch.zeros_like(theta),
+                         turn=sample.new_zeros(B))
         return state
 
     def filtered_matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -775,8 +794,8 @@ class ParameterEstimationError(AdaptiveLaw):
 #: 108-feature row: 1,940 samples a second against 1,390)
 RECURSIVE_ABOVE = 32
 #: the recursive step's state: ``R = (P + D)^-1``, the least-squares estimate ``Z``, ``D``'s
-#: diagonal and the coordinate it tops up next
-RECURSIVE_STATE = ("inverse", "ls_estimate", "regulariser", "turn")
+#: diagonal, its anchor and the coordinate it tops up next
+RECURSIVE_STATE = ("inverse", "ls_estimate", "regulariser", "anchor", "turn")
 
 #: with krylov_dim='auto', estimates with more rows than this take the Krylov step
 #: (measured on this project's CPU, one run: the dense step was faster at 136 rows,
@@ -822,11 +841,11 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
         targets = torch.stack([sample_before[:, p:], sample[:, p:]], 1)
         if extra is not None:
             targets = torch.cat([targets, extra[..., p:]], 1)
-        R, Z, D, turn = recursive_least_squares_step(
-            state["inverse"], state["ls_estimate"], state["regulariser"], state["turn"],
-            _matrix(theta), U, _sample_weights(c0, c1, extra), targets,
+        R, Z, D, anchor, turn = recursive_least_squares_step(
+            state["inverse"], state["ls_estimate"], state["regulariser"], state["anchor"],
+            state["turn"], _matrix(theta), U, _sample_weights(c0, c1, extra), targets,
             PQ[..., :p].diagonal(dim1=-2, dim2=-1).sum(-1), least_squares, decay, unrolled)
-        kept.update(inverse=R, ls_estimate=Z, regulariser=D, turn=turn)
+        kept.update(inverse=R, ls_estimate=Z, regulariser=D, anchor=anchor, turn=turn)
     space = None  # what a Krylov prediction leaves its corrector
     if not isinstance(update, torch.Tensor) and not update:
         return (theta, space) if predict and memo else theta if predict else (
