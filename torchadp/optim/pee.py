@@ -791,7 +791,7 @@ class ParameterEstimationError(AdaptiveLaw):
 #: over ``R``; eagerly its 60-odd small operations cost about 300-400 us a sample at any
 #: size here (the dense step: 70 us at 32 rows, 192 at 108, 330 at 128, 574 at 200), so an
 #: eager run gains from 200 rows on, a compiled one well before (the generic-scaling table's
-#: 108-feature row: 1,940 samples a second against 1,390)
+#: 108-feature row, 40 s compiled: 1,740 samples a second against 1,590 dense)
 RECURSIVE_ABOVE = 32
 #: the recursive step's state: ``R = (P + D)^-1``, the least-squares estimate ``Z``, ``D``'s
 #: diagonal, its anchor and the coordinate it tops up next
