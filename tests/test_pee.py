@@ -601,7 +601,8 @@ def _features(t, p):
 
 def test_recursive_least_squares_keeps_the_inverse_and_reaches_the_estimate():
     """R stays (P + D)^-1 through forgetting, top-ups and a restart; on exact data the
-    estimate reaches theta* and then closes on it at exactly exp(-gain dt) a sample."""
+    least-squares estimate Z reaches theta*, and theta closes on Z at exactly exp(-gain dt)
+    a sample."""
     g = torch.Generator().manual_seed(3)
     p, dt = 5, 1e-3
     star = torch.randn(1, p, 2, generator=g, dtype=torch.float64)

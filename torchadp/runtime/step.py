@@ -96,8 +96,8 @@ class OnlineStep:
         self._identify = (None if identifier_law is None
                           else identifier_law.interval_function(dt, unrolled))
         # a small critic's solves written out inside a graph of a large identifier's: a
-        # torch.linalg call there goes through the proxy executor (at p = 128 with the
-        # recursive identifier step, the critic's two solves were most of the sample)
+        # torch.linalg call there goes through the proxy executor (a compiled call at
+        # p = 128 with the recursive identifier step: 147 us with the critic's two, 125 without)
         critic_unrolled = unrolled or (self.graph and critic_law is not None and max(
             critic_law.estimate.shape[1], controller.identifier.m) <= COMPILE_MAX_FEATURES)
         self._predict, self._correct = ((None, None) if critic_law is None
