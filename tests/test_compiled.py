@@ -369,3 +369,42 @@ def test_a_chunk_of_large_laws_takes_the_library_solves_and_matches_eager(monkey
     assert (eager.W_hat[-1] - eager.W_hat[0]).abs().max() > 1e-3  # the critic learnt
     # 'auto' compiles such sizes too, for a long run (its package built in the background)
     assert scaling.build(6, {**settings, "T": 20.0})[0]._chunk is not None
+
+
+def test_the_recursive_least_squares_step_compiled_gives_the_eager_run():
+    """A 4-state converse-HJB plant learnt with 55 whitened random features by the
+    least-squares form's recursive step (and a critic law of 10 weights, written out in
+    the large identifier's graph): the compiled chunks give the eager run's states and
+    controls to 1e-12; C_hat to 1e-7 of itself, its directions excited near the
+    regulariser amplifying the rounding."""
+    import numpy as np
+    from experiments import generic_scaling as gs
+    from torchadp.bases import Polynomial
+
+    def loop(compile):
+        model, reference = gs.make_plant("converse", 4, 0), gs._reference("converse", 4)
+        basis = gs.make_basis(model, 4, "rff", 60, True, gs.box_states(reference, 0.6, 0.4),
+                              1.5, 0)
+        B, Q = model.input_gain(), torch.tensor(model.Q)
+        ident = ta.Identifier(torch.tensor(model.A), B, basis, k=1e-3)
+        critic = ta.Critic(Polynomial(4, 2, min_degree=2), B, Q, model.R,
+                           W0=gs._w0("converse", model, dict(gs.DEFAULTS)))
+        law = ta.ParameterEstimationError([ident.C_hat], gain=500.0, ell=0.02,
+                                          least_squares=1e-10)
+        assert law.param_groups[0]["recursive"] and ident.p == 55
+        probe = ta.SumOfSinusoids(0.4, (1, model.m), frequencies=np.geomspace(0.5, 60, 4),
+                                  seed=1)
+        return ta.OnlineLoop(model.dynamics(), ta.TrackingController(ident, critic), law,
+                             ta.ParameterEstimationError([critic.W_hat], gain=5.0),
+                             reference(torch.zeros(1))[0][0], 0.6, 1e-3, reference,
+                             probing=probe, compile=compile, chunk_steps=200,
+                             excitation_watch=None)
+
+    eager, compiled = loop(False).run(), loop(True).run()
+    assert compiled.extra["compiled_from_s"] is not None
+    for name in ("x", "u", "W_hat"):
+        torch.testing.assert_close(getattr(compiled, name), getattr(eager, name), rtol=0,
+                                   atol=1e-12, msg=name)
+    C = eager.C_hat
+    assert float((compiled.C_hat - C).abs().max()) < 1e-7 * float(C.abs().max())
+    assert float(C[-1].abs().max()) > 0.1  # the identifier learnt

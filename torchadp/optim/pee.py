@@ -668,7 +668,8 @@ class ParameterEstimationError(AdaptiveLaw):
                                  upper=_as(group["upper"], theta),
                                  unrolled=unrolled, krylov_dim=group.get("krylov_dim"),
                                  least_squares=group.get("least_squares"),
-                                 recursive=group.get("recursive", False))
+                                 recursive=bool(group.get("recursive"))
+                                 and group.get("least_squares") is not None)
 
     def prediction_function(self, dt, unrolled=False):
         """The estimate one interval on, from the step's own equations.
