@@ -838,7 +838,7 @@ def _interval(state, sample, theta, update=True, extra=None, *, coefficients, ga
     if "YY" in state and not predict:  # (a prediction hands on no state)
         kept["YY"] = _target_energy(state["YY"], sample_before, sample, decay, c0, c1, p, extra)
     if recursive:  # the least-squares estimate follows P, Q whether theta moves or not
-        U, V = _rank_two(sample_before, sample, c0, c1, p, extra)
+        U = _rank_two(sample_before, sample, c0, c1, p, extra)[0]
         targets = torch.stack([sample_before[:, p:], sample[:, p:]], 1)
         if extra is not None:
             targets = torch.cat([targets, extra[..., p:]], 1)
