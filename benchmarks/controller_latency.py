@@ -113,7 +113,8 @@ def _krylov_dim(text: str):
     if text in ("none", "auto"):
         return None if text == "none" else text
     if not text.isdigit() or int(text) < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer or 'none', got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a positive integer, 'none' or 'auto', "
+                                         f"got {text!r}")
     return int(text)
 
 

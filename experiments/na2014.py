@@ -316,8 +316,9 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
     Bn = s["batch"]
     input_set = (ta.InputGainSet.relative(B, s["learn_input"]) if s.get("learn_input")
                  else None)
-    identifier = ta.Identifier(A, B, (model.regressor() if regressor is None else regressor).to(**like), k=s["k"],
-                               batch_size=Bn, input_set=input_set)
+    f = model.regressor() if regressor is None else regressor
+    identifier = ta.Identifier(A, B, f.to(**like), k=s["k"], batch_size=Bn,
+                               input_set=input_set)
     critic = ta.Critic(model.critic_basis().to(**like), B, model.Q, model.R, W0=s["w0"],
                        batch_size=Bn)
     controller = ta.TrackingController(identifier, critic)

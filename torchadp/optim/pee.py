@@ -26,11 +26,12 @@ def _rank_two(sample0, sample1, c0, c1, p, extra=None):
     columns and rows add ``(c0 + c1) mean_j prod(extra_j)`` (the exact weight
     of a held input).
     """
+    w = _sample_weights(c0, c1, extra)
     U = torch.stack([sample0[:, :p], sample1[:, :p]], dim=-1)
-    V = torch.stack([sample0 * c0, sample1 * c1], dim=-2)
+    V = torch.stack([sample0 * w[0], sample1 * w[1]], dim=-2)
     if extra is not None:
         U = torch.cat([U, extra[..., :p].mT], -1)
-        V = torch.cat([V, extra * ((c0 + c1) / extra.shape[1])], -2)
+        V = torch.cat([V, extra * w[2]], -2)
     return U, V
 
 
