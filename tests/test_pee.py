@@ -644,6 +644,7 @@ def test_recursive_step_written_out_is_the_library_step():
     D = torch.rand(B, p, generator=g, dtype=torch.float64) + 0.1
     D[1] = 0  # run 1 starts afresh
     R0 = torch.linalg.inv(P + torch.diag_embed(D))
+    R0[1] = torch.eye(p)  # (a fresh run's R)
     args = ((R0 + R0.mT) / 2, torch.randn(B, p, n, generator=g,  # symmetric, as the law's
             dtype=torch.float64), D, torch.randn(B, p, n, generator=g, dtype=torch.float64),
             torch.tensor([3.0, 5.0], dtype=torch.float64),

@@ -6,6 +6,7 @@ import math
 
 import torch
 
+from ..compile import small
 from ..utils.validation import positive_tensor
 from .base import Basis
 
@@ -45,11 +46,16 @@ class RandomFourier(Basis):
                              torch.randn(n_features, n_inputs, generator=g, dtype=dtype) / ls)
         self.register_buffer("phases", 2 * math.pi * torch.rand(n_features, generator=g, dtype=dtype))
 
+    def _angles(self, x):
+        # elementwise in a graph: a library product there keeps a package's temporaries off
+        # the stack (torchadp.compile.inductor)
+        return small.linear(x, self.frequencies) + self.phases
+
     def _features(self, x):
-        return math.sqrt(2.0 / self.n_features) * torch.cos(x @ self.frequencies.T + self.phases)
+        return math.sqrt(2.0 / self.n_features) * torch.cos(self._angles(x))
 
     def _jacobian(self, x):
-        s = torch.sin(x @ self.frequencies.T + self.phases)  # (B, F)
+        s = torch.sin(self._angles(x))  # (B, F)
         return -math.sqrt(2.0 / self.n_features) * s[..., None] * self.frequencies
 
     def feature_names(self, input_names=None):

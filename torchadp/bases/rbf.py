@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from ..compile import small
 from ..utils.validation import positive_tensor
 from .base import Basis
 
@@ -68,8 +69,10 @@ class GaussianRBF(Basis):
     def _phi(self, d):
         """The features of the differences ``d (B, F, n)``."""
         # |d|^2 as a product with ones: a sum over the short last axis took 10 times as long
-        # (89 against 8 us at B = 63, F = 64, n = 2), the most of a real-time reference block
-        return torch.exp(-0.5 * ((d * d) @ d.new_ones(d.shape[-1])) / self.width**2)
+        # (89 against 8 us at B = 63, F = 64, n = 2), the most of a real-time reference block;
+        # in a graph the sum, elementwise (a library product keeps temporaries off the stack)
+        squared = (d * d).sum(-1) if small.compiling() else (d * d) @ d.new_ones(d.shape[-1])
+        return torch.exp(-0.5 * squared / self.width**2)
 
     def feature_names(self, input_names=None):
         self._input_names(input_names)

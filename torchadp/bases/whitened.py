@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from ..compile import small
 from ..utils.validation import positive_float
 from .base import Basis
 
@@ -72,14 +73,16 @@ class Whitened(Basis):
         self.register_buffer("map", (V[:, keep] * lam[keep].rsqrt()).to(phi.dtype))  # (F, k)
         self.n_features = int(keep.sum())
 
+    # (small.matmul: elementwise in a graph, see RandomFourier)
     def _features(self, x):
-        return self.basis._features(x) @ self.map
+        return small.matmul(self.basis._features(x).unsqueeze(-2), self.map).squeeze(-2)
 
     def _local_features(self, y, anchor):
-        return self.basis._local_features(y, anchor) @ self.map
+        return small.matmul(self.basis._local_features(y, anchor).unsqueeze(-2),
+                            self.map).squeeze(-2)
 
     def _jacobian(self, x):
-        return self.map.mT @ self.basis._jacobian(x)
+        return small.matmul(self.map.mT, self.basis._jacobian(x))
 
     def feature_names(self, input_names=None):
         self.basis.feature_names(input_names)  # checks the names

@@ -27,6 +27,14 @@ import functools
 import math
 
 OPTION = "aot_inductor.allow_stack_allocation"
+#: inductor's option whose value keys its graph cache by what this module changes
+MARKED = "unsafe_marked_cacheable_functions"
+#: the most bytes of temporaries a build puts on the stack (inductor's own limit is 100k
+#: numbers of any size). The sampled controller's sample at 128 features in float64 holds
+#: 0.85 MB: on the heap its 68 tensors took 30 of its 63 us a call in malloc and free (perf),
+#: on the stack the call took 34 us. A thread that runs such a build needs this much stack
+#: beyond its own (Linux gives a thread 8 MiB unless told otherwise)
+STACK_BYTES = 2 << 20
 
 
 def fresh_vec_isa() -> None:
@@ -105,7 +113,6 @@ def stack_allocation_options() -> dict:
         import torch
         from torch._inductor import config, ir
         from torch._inductor.codegen import common
-        from torch._inductor.codegen import cpp_wrapper_cpu_array_ref as array_ref
         from torch._inductor.codegen.cpp_utils import DTYPE_TO_CPP
         from torch._inductor.codegen.cpp_wrapper_cpu_array_ref import CppWrapperCpuArrayRef
         from torch._inductor.codegen.wrapper import AllocateLine, PythonWrapperCodegen
@@ -113,7 +120,6 @@ def stack_allocation_options() -> dict:
         return {}
     if not (hasattr(config.aot_inductor, "allow_stack_allocation")
             and hasattr(common, "device_codegens") and hasattr(ir, "ShapeAsConstantBuffer")
-            and hasattr(array_ref, "MAX_STACK_ALLOCATION_SIZE")
             and all(hasattr(CppWrapperCpuArrayRef, name) for name in (
                 "codegen_subgraph_prefix", "codegen_subgraph_suffix", "codegen_tensor_item",
                 "codegen_while_loop", "memory_plan_reuse",
@@ -143,14 +149,15 @@ def stack_allocation_options() -> dict:
             # subgraphs and fails on some bodies (an index out of range at two threads):
             # plan as torch's other wrappers do, then size the stack as it does
             PythonWrapperCodegen.memory_plan_reuse(self)
-            total = 0
+            total = 0  # bytes
             for line in self.lines:
                 if isinstance(line, AllocateLine) and line.node.get_device().type == "cpu":
                     shape = self.static_shape_for_buffer_or_none(line.node)
-                    total += math.prod(shape) if shape is not None else 0
+                    total += (math.prod(shape) * line.node.get_dtype().itemsize
+                              if shape is not None else 0)
             self.allow_stack_allocation = (self.allow_stack_allocation is not False
                                            and config.aot_inductor.allow_stack_allocation
-                                           and total <= array_ref.MAX_STACK_ALLOCATION_SIZE)
+                                           and total <= STACK_BYTES)
 
         def codegen_subgraph_prefix(self, subgraph, outer_inputs, outer_outputs):
             # a handle (a heap tensor) for each input the subgraph reads, not for all: a
@@ -224,4 +231,12 @@ def stack_allocation_options() -> dict:
         return {}
     common.device_codegens["cpu"] = dataclasses.replace(
         entry, cpp_wrapper_codegen=CpuWrapper(entry.cpp_wrapper_codegen))
-    return {OPTION: True}
+    # (a name no graph calls: it only keys inductor's cache by the stack's budget)
+    return {OPTION: True, MARKED: {"torchadp.stack_bytes": str(STACK_BYTES)}}
+
+
+def with_stack_allocation(options: dict) -> dict:
+    """``options`` with :func:`stack_allocation_options` (their cache keys merged)."""
+    stack = stack_allocation_options()
+    return {**options, **stack, **({MARKED: {**options.get(MARKED, {}), **stack[MARKED]}}
+                                   if MARKED in stack else {})}

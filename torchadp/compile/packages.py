@@ -355,7 +355,7 @@ def compile_program(program, options: dict, path: Path) -> None:
     """
     from torch._inductor import aoti_compile_and_package
 
-    from .inductor import batch_last, fresh_vec_isa, stack_allocation_options
+    from .inductor import batch_last, fresh_vec_isa, with_stack_allocation
 
     options = dict(options)
     runs = options.pop(BATCH_LAST, 0)
@@ -373,11 +373,11 @@ def compile_program(program, options: dict, path: Path) -> None:
                                              inductor_configs=configs)
             os.replace(built, path)
 
-    stack = stack_allocation_options()
+    stacked = with_stack_allocation(options)
     try:
-        write({**options, **stack})
+        write(stacked)
     except Exception:  # noqa: BLE001  (the stack leans on inductor's internals)
-        if not stack:
+        if stacked == options:
             raise
         write(options)
 

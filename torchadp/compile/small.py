@@ -29,6 +29,17 @@ def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return a @ b
 
 
+def outer_sum(U: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
+    """``U @ V`` for ``U (B, p, g)``, ``V (B, g, q)`` of a few terms, as their ``g`` outer
+    products added up elementwise (in a graph: a sum over ``g`` there is a reduction,
+    which a join copies, where these terms fuse with what reads them)."""
+    terms = [U[..., j, None] * V[..., j, None, :] for j in range(U.shape[-1])]
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    return total
+
+
 #: up to this many columns a large matrix is multiplied column by column (below)
 THIN_COLUMNS = 8
 

@@ -57,7 +57,7 @@ def regressor_filter_step(PQ, sample0, sample1, decay, c0, c1, unrolled=False, e
     """
     U, V = _rank_two(sample0, sample1, c0, c1, PQ.shape[1], extra)
     if unrolled or small.compiling():
-        return PQ * decay + (U.unsqueeze(-1) * V.unsqueeze(-3)).sum(-2)
+        return PQ * decay + small.outer_sum(U, V)
     return torch.baddbmm(PQ, U, V, beta=decay)
 
 
@@ -306,7 +306,7 @@ def recursive_least_squares_step(inverse, estimate, regulariser, anchor, turn, t
     diag(weights) targets``, by the Woodbury identity: ``O(p^2 g)`` for ``g``
     columns, where a solve with ``P + delta I`` is ``O(p^3)``. A run whose
     regulariser is zero (no data yet, or restarted) starts afresh from
-    ``D = delta_0 I``, ``Z = theta``, with ``delta_0 = floor tr(P_1) / (p (1 -
+    ``D = delta_0 I``, ``Z = theta``; its ``inverse`` must then be ``I``, with ``delta_0 = floor tr(P_1) / (p (1 -
     decay))``: the level of ``delta = floor tr(P) / p`` were the first
     sample's product to last. The diagonal regulariser ``D`` (``regulariser
     (B, p)``) forgets with ``P``, so it stays that multiple of ``I`` (and a
@@ -350,6 +350,9 @@ def recursive_least_squares_step(inverse, estimate, regulariser, anchor, turn, t
     # trace outgrows it; a diagonal topped up in turn would couple that direction to the
     # excited ones while it grows
     delta = torch.where(target > 0, target / (1 - decay), torch.ones_like(target))
+    # a fresh run's R is I (initial_state, restart_state), so its prior (delta_0 I)^-1 is R
+    # scaled as the prior R / decay of a run under way is: no p x p identity is formed
+    scale = torch.where(fresh, 1 / delta, torch.full_like(delta, 1 / decay))[:, None, None]
     i = turn.long()
     e = (torch.arange(p, device=U.device) == i[:, None]).to(U.dtype)  # (B, p): coordinate i
     d_i = (regulariser * e).sum(-1)
@@ -358,10 +361,9 @@ def recursive_least_squares_step(inverse, estimate, regulariser, anchor, turn, t
     columns = torch.cat([U, e.unsqueeze(-1)], -1)  # (B, p, g + 1)
     w = torch.stack([torch.full_like(top_up, c) for c in weights] + [top_up], -1)
     y = torch.cat([targets, (theta * e.unsqueeze(-1)).sum(1, keepdim=True)], 1)
-    # G = R~ [U, e_i] of the prior R~ = (decay (P + D))^-1 = R / decay; delta^-1 I afresh
+    # G = R~ [U, e_i] of the prior R~ = (decay (P + D))^-1 = R / decay
     column_i = inverse.gather(-1, i.view(B, 1, 1).expand(B, p, 1))
-    G = torch.cat([small.symmetric_product(inverse, U), column_i], -1) / decay
-    G = torch.where(fresh[:, None, None], columns / delta[:, None, None], G)
+    G = torch.cat([small.symmetric_product(inverse, U), column_i], -1) * scale
     S = small.matmul(columns.mT, G)
     k = S.shape[-1]
     H = torch.eye(k, dtype=U.dtype, device=U.device) + w.unsqueeze(-1) * S
@@ -372,19 +374,12 @@ def recursive_least_squares_step(inverse, estimate, regulariser, anchor, turn, t
     # R_new = R~ - G X G^T, kept exactly symmetric: the rounding's skew part otherwise
     # accumulates (on 264 random features over 3 s, R was 10% off (P + D)^-1 and the
     # fit's residual 100 times larger)
-    if graph:  # one pass: R~ - M M^T with M = G L, L L^T = X, sums of the same products
-        M = small.matmul(G, small.psd_factor_unrolled(X))
-        eye = torch.eye(p, dtype=U.dtype, device=U.device)
-        prior = torch.where(fresh[:, None, None], eye / delta[:, None, None], inverse / decay)
-        new_inverse = prior - (M.unsqueeze(-2) * M.unsqueeze(-3)).sum(-1)
+    if graph:  # one pass: R~ - M M^T, M = G L with L L^T = X, sums of the same products;
+        # M^T (k, p) is formed, so the pass reads its rows contiguously
+        Mt = small.matmul(small.psd_factor_unrolled(X).mT, G.mT)
+        new_inverse = inverse * scale - small.outer_sum(Mt.mT, Mt)
     else:
-        if bool(fresh.any()):
-            eye = torch.eye(p, dtype=U.dtype, device=U.device)
-            prior = torch.where(fresh[:, None, None], eye / delta[:, None, None],
-                                inverse / decay)
-            new_inverse = torch.baddbmm(prior, GX, G.mT, alpha=-1)
-        else:
-            new_inverse = torch.baddbmm(inverse, GX, G.mT, beta=1 / decay, alpha=-1)
+        new_inverse = torch.baddbmm(inverse * scale, GX, G.mT, alpha=-1)
         new_inverse = (new_inverse + new_inverse.mT) * 0.5
     new_estimate = Z + small.matmul(GX, y - small.matmul(columns.mT, Z))
     # coordinate i's regulariser (decay d_i) anchored anew at theta_i: b moves by decay d_i
@@ -635,7 +630,7 @@ class ParameterEstimationError(AdaptiveLaw):
                          draws=sample.new_zeros(sample.shape[0]))
         if self.param_groups[0].get("recursive"):  # a zero regulariser: the first step starts it
             B = sample.shape[0]
-            state.update(inverse=sample.new_zeros(B, p, p), ls_estimate=torch.zeros_like(theta),
+            state.update(inverse=_identities(B, p, sample), ls_estimate=torch.zeros_like(theta),
                          regulariser=sample.new_zeros(B, p), anchor=torch.zeros_like(theta),
                          turn=sample.new_zeros(B))
         return state
@@ -704,8 +699,10 @@ class ParameterEstimationError(AdaptiveLaw):
         # a new tensor: a reference to the old state stays valid
         keep = (~runs).to(state["PQ"].dtype)
         new = {**state, "PQ": state["PQ"] * keep[:, None, None], "YY": state["YY"] * keep}
-        if "regulariser" in state:  # the recursive step starts those runs afresh
+        if "regulariser" in state:  # the recursive step starts those runs afresh, R = I
+            R = state["inverse"]
             new["regulariser"] = state["regulariser"] * keep[:, None]
+            new["inverse"] = torch.where(runs[:, None, None], _identities(*R.shape[:2], R), R)
         return new
 
     def excitation_matrix(self, state):
@@ -786,6 +783,14 @@ class ParameterEstimationError(AdaptiveLaw):
         # the step the state was saved with (a state saved before the recursive step: dense)
         self.param_groups[0].setdefault("recursive", False)
         self._set_state_keys()
+        if "regulariser" in state:  # a fresh run's R is I (a state saved before held 0)
+            R, fresh = state["inverse"], state["regulariser"].amax(-1) <= 0
+            state["inverse"] = torch.where(fresh[:, None, None], _identities(*R.shape[:2], R), R)
+
+
+def _identities(B, p, like):
+    """``(B, p, p)`` identities like ``like``: a fresh run's ``R`` of the recursive step."""
+    return torch.eye(p, dtype=like.dtype, device=like.device).expand(B, p, p).clone()
 
 
 #: with recursive='auto', least-squares estimates with more rows than this take the

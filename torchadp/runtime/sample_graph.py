@@ -40,7 +40,7 @@ def sample_function(step, packing, rows, bounds, gated: bool, n: int):
         if gated:
             flags.append(out["learning"])
         rest = [new["u"].T] + [f.to(flat.dtype)[None] for f in flags]
-        return torch.cat([packing.pack(new, flat.dtype)] + rest, dim=0)
+        return torch.cat(packing.pieces(new, flat.dtype) + rest, dim=0)
 
     return sample
 

@@ -29,7 +29,7 @@ import torch
 
 from ..compile import internals, small
 from ..compile import packages as aot
-from ..compile.inductor import OPTION, stack_allocation_options
+from ..compile.inductor import OPTION, with_stack_allocation
 from ..optim.base import regression_sample
 from ..utils import threads as _threads
 
@@ -314,9 +314,13 @@ class Packing:
 
     def pack(self, tensors: dict, dtype: torch.dtype) -> torch.Tensor:
         """``(*lead[:-1], width, B)``: the tensors flattened, one above the other."""
-        return torch.cat([_laid_out(tensors[k], self.lead)
-                          .reshape(*tensors[k].shape[:self.lead], -1).movedim(-1, -2)
-                          .to(dtype) for k in self.slices], dim=-2)
+        return torch.cat(self.pieces(tensors, dtype), dim=-2)
+
+    def pieces(self, tensors: dict, dtype: torch.dtype) -> list:
+        """What :meth:`pack` joins, each ``(*lead[:-1], rows, B)``: for a join of more (one
+        join writes its pieces in place; a join of a join copies the inner one)."""
+        return [_laid_out(tensors[k], self.lead).reshape(*tensors[k].shape[:self.lead], -1)
+                .movedim(-1, -2).to(dtype) for k in self.slices]
 
     def unpack(self, flat: torch.Tensor) -> dict:
         """The tensors of ``flat (..., width, B)``, views where the dtype is the flat one's."""
@@ -542,8 +546,9 @@ class CompiledChunk:
 
     def _jit(self, graph):
         if self.options is None:
-            self.options = {**INDUCTOR_OPTIONS, **({} if self.step.unrolled else LARGE),
-                            **stack_allocation_options()} if self.device.type == "cpu" else {}
+            self.options = with_stack_allocation(
+                {**INDUCTOR_OPTIONS, **({} if self.step.unrolled else LARGE)}
+            ) if self.device.type == "cpu" else {}
         # dynamo keeps compiled graphs per code object: a fresh copy of the code per chunk
         # keeps many loops in one process under its recompile limit, and lets a loop's
         # graph go with the loop
