@@ -733,3 +733,37 @@ def test_a_recursive_law_continues_from_its_saved_state_exactly():
     as_saved = ParameterEstimationError([theta.clone()], gain=50.0, least_squares=1e-8)
     as_saved.load_state_dict(dense.state_dict())
     assert not as_saved.param_groups[0]["recursive"] and "inverse" not in as_saved.STATE
+
+
+def test_a_fresh_recursive_run_holds_the_identity():
+    """The recursive step starts a run afresh from ``R = I`` (its prior is then ``R`` scaled,
+    as a run under way's is): at the first sample, after a restart of that run alone, and
+    from a saved state that held ``R = 0`` for a fresh run."""
+    theta = torch.zeros(2, 40, 2, dtype=torch.float64)
+    law = ParameterEstimationError([theta], gain=50.0, least_squares=1e-8)
+    eye = torch.eye(40, dtype=torch.float64).expand(2, 40, 40)
+    for i in range(3):
+        phi = _features(i * 1e-3, 40).expand(2, 40)
+        law.step(phi, phi[:, :2] * 2.0, 1e-3)
+    kept = law._state()["inverse"][0].clone()
+    assert not torch.equal(kept, eye[0])
+    law.restart(torch.tensor([False, True]))
+    state = law._state()
+    assert torch.equal(state["inverse"][0], kept) and torch.equal(state["inverse"][1], eye[1])
+    saved = law.state_dict()
+    saved["state"][0]["inverse"] = torch.zeros_like(state["inverse"])
+    loaded = ParameterEstimationError([theta.clone()], gain=50.0, least_squares=1e-8)
+    loaded.load_state_dict(saved)
+    R = loaded._state()["inverse"]
+    assert torch.equal(R[1], eye[1]) and not bool(R[0].any())  # run 0 was under way
+
+
+def test_outer_sum_is_the_matrix_product():
+    """``small.outer_sum``: ``U @ V`` of a few terms, as their outer products added in turn."""
+    from torchadp.compile.small import outer_sum
+
+    g = torch.Generator().manual_seed(1)
+    U, V = torch.randn(3, 7, 4, generator=g), torch.randn(3, 4, 9, generator=g)
+    torch.testing.assert_close(outer_sum(U, V), U @ V, rtol=1e-14, atol=1e-14)
+    symmetric = outer_sum(U, U.mT)  # the same products in the same order: exactly symmetric
+    assert torch.equal(symmetric, symmetric.mT)
