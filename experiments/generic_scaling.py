@@ -236,8 +236,7 @@ def run_row(spec: str, seed: int, settings: dict, logger: ta.Logger | None = Non
     W_hat = critic.W_hat.detach()[0]
     regret = regret_w0 = None
     if plant != "pendulums":
-        regret = model.policy_regret(W_hat)
-        regret_w0 = model.policy_regret(tr.W_hat[0, 0])
+        regret, regret_w0 = model.policy_regret(torch.stack([W_hat, tr.W_hat[0, 0]]))
     taken = sum(int(any(h["taken"])) for h in improvement.history)
     return {"row": spec, "seed": seed, "plant": plant, "n": n, "p": basis.n_features,
             "l": n * (n + 1) // 2,

@@ -91,7 +91,7 @@ DEFAULTS = dict(T=20.0, dt=1e-3, k=1e-3, ell=1.0, gamma1=350.0, gamma2=0.2, x0=[
                 threads="auto", compile="auto", probe_amplitude=0.5, probe_until=15.0,
                 critic="improvement", improve_every=1.0, improve_gate=0.5,
                 improve_gate_on="bound", off_trajectory=0,
-                input_gain=None, learn_input=0.0)
+                input_gain=None, learn_input=0.0, least_squares=None)
 #: settings a scenario sets unless their flags are given (the paper's scenarios: DEFAULTS)
 SCENARIO_GAINS = {"probing": {"critic": "law", "gamma1": 3000.0, "gamma2": 1.0,
                               "critic_gate": None,
@@ -157,6 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gamma1", type=float, default=SCENARIO_DEFAULT,
                    help=f"identifier gain (7): {d['gamma1']:g}, {probing['gamma1']:g} with "
                         f"--scenario probing")
+    p.add_argument("--least-squares", type=number_or_none, default=d["least_squares"],
+                   metavar="DELTA",
+                   help="the identifier law in its least-squares form (ParameterEstimationError"
+                        "(least_squares=DELTA), recursive above 32 features), --gamma1 then a "
+                        "rate in 1/s; 'none' (default): the paper's law")
     p.add_argument("--gamma2", type=float, default=SCENARIO_DEFAULT,
                    help=f"critic gain (38): {d['gamma2']:g}, {probing['gamma2']:g} with "
                         f"--scenario probing")
@@ -283,6 +288,10 @@ def settings_from_args(args) -> dict:
         raise ValueError(f"--x0-box must be a finite number > 0, got {s['x0_box']!r}")
     if s["noise"] < 0 or not math.isfinite(s["noise"]):
         raise ValueError(f"--noise must be a finite amplitude >= 0, got {s['noise']!r}")
+    if s["least_squares"] is not None and not (math.isfinite(s["least_squares"])
+                                               and s["least_squares"] > 0):
+        raise ValueError(f"--least-squares must be a finite number > 0 or 'none', got "
+                         f"{s['least_squares']!r}")
     if s["off_trajectory"] < 0:
         raise ValueError(f"--off-trajectory must be a count >= 0, got {s['off_trajectory']!r}")
     for key in ("batch", "log_every"):
@@ -323,6 +332,7 @@ def build(settings: dict, logger: ta.Logger | None = None, checkpoint_path=None,
                        batch_size=Bn)
     controller = ta.TrackingController(identifier, critic)
     id_law = ta.ParameterEstimationError([identifier.C_hat], gain=s["gamma1"], ell=s["ell"],
+                                         least_squares=s.get("least_squares"),
                                          **identifier.bounds)
     critic_law = improvement = None
     if s.get("critic", "law") == "law":  # checkpoints from before the option: the law

@@ -128,7 +128,7 @@ class ConverseHJBPlant:
         return -self._scale(x) * (x @ K.T)
 
     def policy_regret(self, W, basis=None, starts=None, T: float = 10.0,
-                      dt: float = 1e-2) -> float:
+                      dt: float = 1e-2):
         """``sum J(W) / sum V*(x0) - 1`` over ``starts``: the critic policy's excess cost.
 
         The policy of weights ``W (l,)`` in ``basis`` (default
@@ -137,25 +137,31 @@ class ConverseHJBPlant:
         ``J = int_0^T x^T Q x + u^T R u dt + V*(x(T))``, the tail by ``V*``
         (so ``W*`` scores 0 up to the integration's error, whatever ``T``).
         ``starts (S, n)`` default: 64 seeded points on the sphere of radius
-        0.5. ``inf`` where the closed loop blows up.
+        0.5. ``inf`` where the closed loop blows up. ``W (k, l)``: the regrets of
+        the ``k`` policies, a list, integrated together (one batch of ``k S`` starts).
         """
         basis = self.critic_basis() if basis is None else basis
-        x = sphere_states(self.n, 64, 0.5) if starts is None else torch.as_tensor(
+        x0 = sphere_states(self.n, 64, 0.5) if starts is None else torch.as_tensor(
             starts, dtype=torch.float64)
-        W = torch.as_tensor(W, dtype=torch.float64).reshape(-1)
+        weights = torch.as_tensor(W, dtype=torch.float64)
+        several = weights.ndim == 2
+        weights = weights.reshape(-1 if several else 1, weights.shape[-1])
+        k, S = len(weights), len(x0)
+        x = x0.repeat(k, 1)
+        W_of = weights.repeat_interleave(S, 0).unsqueeze(-1)  # (k S, l, 1): each start's policy
         Q, R = torch.tensor(self.Q), torch.tensor(self.R)
         half_RinvB0t = 0.5 * torch.tensor(np.linalg.solve(self.R, self.B0.T))
         f = self.dynamics()
 
         def policy(x):
-            return -self._scale(x) * ((basis.jacobian(x).mT @ W) @ half_RinvB0t.T)
+            return -self._scale(x) * ((basis.jacobian(x).mT @ W_of)[..., 0] @ half_RinvB0t.T)
 
         def rate(x):
             u = policy(x)
             cost = (x @ Q * x).sum(-1) + (u @ R * u).sum(-1)
             return f(x, u), cost
 
-        V0, J = self.value(x).sum(), torch.zeros(len(x), dtype=torch.float64)
+        V0, J = self.value(x0).sum(), torch.zeros(len(x), dtype=torch.float64)
         with torch.no_grad():
             for _ in range(round(T / dt)):
                 k1, c1 = rate(x)
@@ -164,8 +170,10 @@ class ConverseHJBPlant:
                 k4, c4 = rate(x + dt * k3)
                 x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
                 J = J + dt / 6 * (c1 + 2 * c2 + 2 * c3 + c4)
-        total = (J + self.value(x)).sum()
-        return float(total / V0 - 1) if torch.isfinite(total) else float("inf")
+        totals = (J + self.value(x)).view(k, S).sum(-1)
+        regrets = [float(total / V0 - 1) if torch.isfinite(total) else float("inf")
+                   for total in totals]
+        return regrets if several else regrets[0]
 
 
 def sphere_states(n: int, count: int, radius: float, seed: int = 0) -> torch.Tensor:

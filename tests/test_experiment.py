@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from experiments import na2014
+from torchadp.bases import RandomFourier
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,6 +65,15 @@ def test_a_box_of_initial_states_is_drawn_per_run_from_the_seed():
     assert torch.equal(na2014.initial_states(na2014.DEFAULTS, like), torch.zeros(2, **like))
 
 
+def test_least_squares_flag_gives_the_identifier_law_its_least_squares_form():
+    def law(*flags):
+        s = na2014.settings_from_args(na2014.build_parser().parse_args(list(flags)))
+        return na2014.build(s, regressor=RandomFourier(2, 40, seed=0)).identifier_law
+    group = law("--least-squares", "1e-4", "--gamma1", "50").param_groups[0]
+    assert group["least_squares"] == 1e-4 and group["recursive"] and group["gain"] == 50.0
+    assert law().param_groups[0]["least_squares"] is None  # the paper's law by default
+
+
 def test_each_scenario_has_its_gains_and_flags_override_them():
     def settings(*flags):
         return na2014.settings_from_args(na2014.build_parser().parse_args(list(flags)))
@@ -107,6 +117,7 @@ def test_a_generic_regressor_and_a_residual_gate_reach_the_loop():
     (["--scenario", "loud"], "scenario"),
     (["--x0", "1"], "x0"),
     (["--x0-box", "0"], "--x0-box"),
+    (["--least-squares", "0"], "--least-squares"),
     (["--critic-lower", "0", "0", "2", "--critic-upper", "1", "1", "1"], "--critic-lower"),
     (["--critic-lower", "nan", "0", "0"], "--critic-lower"),
     (["--batch", "0"], "batch"),

@@ -443,3 +443,16 @@ def test_a_torch_older_than_the_compiled_paths_runs_auto_eagerly_and_refuses_com
         loop = experiment.build(settings, compile=False)
         ta.SampledController(loop.controller, loop.identifier_law, None, 1e-3, na2014.reference,
                              compile=True)
+
+
+@pytest.mark.parametrize("threads,records", [("auto", 5), (2, 4), (None, 3), ("auto", 1)])
+def test_records_eigenvalue_ranges_shared_among_threads_are_the_ranges(threads, records):
+    """A large excitation matrix's records are split among threads: the same ranges, in order."""
+    from torchadp.optim.base import eigenvalue_range
+    from torchadp.runtime.loop import SPLIT_RANGES_ABOVE, records_ranges
+
+    g = torch.Generator().manual_seed(records)
+    X = torch.randn(records, 2, SPLIT_RANGES_ABOVE + 1, 40, generator=g, dtype=torch.float64)
+    P = X @ X.mT
+    for got, want in zip(records_ranges(P, threads), eigenvalue_range(P)):
+        assert got.shape == (records, 2) and torch.equal(got, want)

@@ -157,6 +157,9 @@ def test_converse_hjb_policy_regret_is_zero_at_the_optimum_and_positive_elsewher
     W = plant.critic_weights()
     assert abs(plant.policy_regret(W)) < 1e-6
     assert 0.01 < plant.policy_regret(1.3 * W) < plant.policy_regret(2.0 * W)
+    # several policies in one batch: each one's regret, as alone
+    assert plant.policy_regret(torch.stack([1.3 * W, 2.0 * W])) == pytest.approx(
+        [plant.policy_regret(1.3 * W), plant.policy_regret(2.0 * W)], rel=1e-12)
     # V*(x(T)) as the tail: a short horizon scores the optimum as a long one does
     assert abs(plant.policy_regret(W, T=1.0)) < 1e-6
     with pytest.raises(ValueError, match="spread"):

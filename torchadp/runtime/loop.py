@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from pathlib import Path
 from typing import Callable
@@ -35,6 +36,22 @@ __all__ = ["OnlineLoop", "Trajectory", "simulate"]
 #: with compile='auto', runs shorter than this stay eager (a compile, even from
 #: the disk cache, costs seconds; an eager step 0.5 to 0.7 ms)
 COMPILE_MIN_STEPS = 10_000
+#: records of excitation matrices with more rows than this have their eigenvalue solves
+#: (O(p^3) each: 1.3 ms at p = 200 here, 2,000 of them in a 20 s run recording every 10
+#: samples) shared among the cores, while the loop waits for them
+SPLIT_RANGES_ABOVE = 32
+
+
+def records_ranges(P: torch.Tensor, threads="auto"):
+    """:func:`eigenvalue_range` of records' ``P (R, B, p, p)``: with more than
+    :data:`SPLIT_RANGES_ABOVE` rows, the records shared among the process's cores
+    (``threads`` as :class:`OnlineLoop` takes it), the caller waiting for them."""
+    count = _threads.workers(threads, P.shape[0]) if P.shape[-1] > SPLIT_RANGES_ABOVE else 1
+    if count == 1:
+        return eigenvalue_range(P)
+    parts = _threads.in_parallel([functools.partial(eigenvalue_range, part)
+                                  for part in P.tensor_split(count)])
+    return tuple(torch.cat(values) for values in zip(*parts))
 
 
 def _wants_compile(compile, steps, off_trajectory=None) -> bool:
@@ -223,6 +240,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
                            callback=callback, callback_every=callback_every)
         B, n, m, p, l = ident.batch_size, ident.n, ident.m, ident.p, critic.l
         self.threads, self.tiles = _threads.choose(threads, B), 1
+        self._thread_setting = threads  # (the records' eigenvalue solves share the cores too)
         if not carry_over:
             self.sampled.warn_on_carry_over(policy_improvement)
         self.N = N = max(1, round(self.T / dt))
@@ -401,7 +419,8 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         if steps:
             idx = torch.tensor([(i - first + 1) // stride - 1 for i in steps],
                                device=self.x.device)
-            ranges = {name: eigenvalue_range(ys[name][idx]) if name in ys else None
+            ranges = {name: records_ranges(ys[name][idx], self._thread_setting)
+                      if name in ys else None
                       for name in ("P1", "P2")}
             diagnostics = {k: ys[k][idx] for k in ys
                            if k.endswith("_residual") or k == "identifier_M"}
