@@ -306,9 +306,11 @@ def recursive_least_squares_step(inverse, estimate, regulariser, anchor, turn, t
     diag(weights) targets``, by the Woodbury identity: ``O(p^2 g)`` for ``g``
     columns, where a solve with ``P + delta I`` is ``O(p^3)``. A run whose
     regulariser is zero (no data yet, or restarted) starts afresh from
-    ``D = delta_0 I``, ``Z = theta``; its ``inverse`` must then be ``I``, with ``delta_0 = floor tr(P_1) / (p (1 -
+    ``D = delta_0 I``, ``Z = theta``, with ``delta_0 = floor tr(P_1) / (p (1 -
     decay))``: the level of ``delta = floor tr(P) / p`` were the first
-    sample's product to last. The diagonal regulariser ``D`` (``regulariser
+    sample's product to last; its ``inverse`` must then be ``I`` (as
+    :meth:`ParameterEstimationError.initial_state` and ``restart_state`` leave
+    it). The diagonal regulariser ``D`` (``regulariser
     (B, p)``) forgets with ``P``, so it stays that multiple of ``I`` (and a
     direction ``P`` does not excite keeps its value, as in
     :func:`least_squares_step`) until ``delta`` outgrows it; from then on it

@@ -48,22 +48,21 @@ def tiles(threads, batch_size: int, least: int = TILE_RUNS) -> int:
     None: one (torch's intra-op threads inside the chunk's kernels instead).
     Then the largest count at most that which divides ``batch_size``.
     """
-    want = workers(threads, batch_size // least if threads == "auto" else batch_size,
-                   batch_size)
+    want = workers(threads, batch_size // least if threads == "auto" else batch_size)
     return next(t for t in range(want, 0, -1) if batch_size % t == 0)
 
 
-def workers(threads, jobs: int, batch_size: int | None = None) -> int:
-    """How many threads share ``jobs`` equal pieces of work: ``'auto'`` one per core the
-    process may use, an integer that many (:func:`choose` of ``batch_size``), None one;
-    at most ``jobs``, at least one."""
+def workers(threads, jobs: int) -> int:
+    """How many threads share ``jobs`` pieces of work: ``'auto'`` one per core the
+    process may use, an integer that many (checked by :func:`choose`), None one; at most
+    ``jobs``, at least one."""
     if threads is None:
         return 1
     if threads == "auto":
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
             os.cpu_count() or 1)
         return max(min(cores, jobs), 1)
-    return max(min(choose(threads, jobs if batch_size is None else batch_size), jobs), 1)
+    return max(min(choose(threads, jobs), jobs), 1)
 
 
 class _Worker(threading.Thread):
