@@ -217,3 +217,19 @@ def test_a_bad_generic_regressor_for_the_hardware_in_the_loop_run_names_the_flag
     with pytest.raises(SystemExit):
         hil.build_parser().parse_args(["--regressor", spec])
     assert "--regressor" in capsys.readouterr().err
+
+
+def test_the_excitation_watch_staged_between_samples_reports_as_the_call_does(run):
+    """Between samples the watch reads the packed state (no sync) and gives its verdict at
+    the next housekeeping: the same reports, of the same samples, one call later."""
+    watch = ta.ExcitationWatch(threshold=2.0, window=0.005)  # every sample reads as low
+    called, between = (sampled(excitation_watch=watch, watch_every=10) for _ in range(2))
+    for i in range(60):
+        called(i * DT, run.x[i, 0])
+        between(i * DT, run.x[i, 0])
+        between.housekeeping()
+    kinds = [r.kind for r in called.reports]
+    assert kinds and set(kinds) == {"excitation"}
+    assert [(r.step, r.kind, r.text) for r in between.reports] == [
+        (r.step, r.kind, r.text) for r in called.reports]
+    assert torch.equal(between.C_hat, called.C_hat)  # the watch changed nothing

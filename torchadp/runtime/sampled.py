@@ -12,6 +12,7 @@ import torch
 from .. import compile as compiling
 from ..monitor.guard import ExcitationMonitor, ExcitationWatch, FaultGuard
 from ..monitor.loggers import Logger, NullLogger
+from ..optim.base import eigenvalue_range
 from ..utils import validation as check
 from .controller_state import ControllerState
 from .improving import SearchWorker, snapshot
@@ -201,6 +202,7 @@ class SampledController(ControllerState):
         self.packaged = None  # the compiled sample's package, where it runs from one
         self._packing = self._buffer = self._run = self._inputs_numpy = None
         self._checked, self._housekeeper, self._watched = guard is not None, False, 0
+        self._verdict = None  # a staged excitation watch's eigenvalues, its verdict to come
         self.improvement, self._worker, self._search = policy_improvement, None, None
         self.search_s = []  # each search's wall time in the worker, s
         self._improve_at = math.inf  # the next sample at which the call does the improvement's work
@@ -352,16 +354,36 @@ class SampledController(ControllerState):
         if self.on_report is not None:
             self.on_report(report)
 
-    def _watch_excitation(self, i):
+    def _watch_excitation(self, i, staged=False):
+        """The excitation watch at sample ``i``, read from the packed state (no sync).
+
+        ``staged`` (between samples): the eigenvalues now, the watch's verdict at the
+        next call (:meth:`_watch_verdict`): at 64 features the whole took 1.6 ms in a
+        real-time loop, more than a sample's slack at 1 kHz.
+        """
         self._watched = i
-        self.sync()
-        ranges = {name: None if law is None or law.eigenvalue_range() is None
-                  else tuple(v[None] for v in law.eigenvalue_range())
-                  for name, law in (("P1", self.identifier_law), ("P2", self.critic_law))}
+        laws = [(key, name, getattr(self, name)) for key, name in (
+            ("P1", "identifier_law"), ("P2", "critic_law"))]
+        state = self._packing.unpack(self._state, {"C_hat"} | {
+            f"{name}.{k}" for _, name, law in laws if law is not None for k in law.STATE})
+        ranges = {}
+        for key, name, law in laws:
+            P = None if law is None else law.excitation_matrix(
+                {k: state[f"{name}.{k}"] for k in law.STATE})
+            ranges[key] = None if P is None else tuple(v[None] for v in eigenvalue_range(P))
         learning = None if self.learning is None else self.learning[None]
+        self._verdict = (i, ranges, learning, state["C_hat"].clone())
+        if not staged:
+            self._watch_verdict()
+
+    def _watch_verdict(self):
+        """The reports of the excitation watch :meth:`_watch_excitation` left (if any)."""
+        if self._verdict is None:
+            return
+        (i, ranges, learning, C_hat), self._verdict = self._verdict, None
         for name, step, runs, text in self.monitor.update([i], self.dt, ranges, learning):
             self._report(step, step * self.dt, "excitation", text, runs=runs)
-        runs = self.input_bound_news(self.inplace["C_hat"])
+        runs = self.input_bound_news(C_hat)
         if runs:
             self._report(i, i * self.dt, "input_gain", "the learnt input matrix B_hat has "
                          "reached the boundary of its input_set: the identifier law holds it "
@@ -491,8 +513,10 @@ class SampledController(ControllerState):
         self._housekeeper = True
         if self.index is None:
             return
-        if self.index - self._watched >= self.watch_every and self.watch is not None:
-            self._watch_excitation(self.index)
+        if self._verdict is not None:
+            self._watch_verdict()
+        elif self.index - self._watched >= self.watch_every and self.watch is not None:
+            self._watch_excitation(self.index, staged=True)
         self._blocks.prepare(self.index)
         if self.improvement is not None:
             self._improvement_work(self.index)

@@ -322,11 +322,13 @@ class Packing:
         return [_laid_out(tensors[k], self.lead).reshape(*tensors[k].shape[:self.lead], -1)
                 .movedim(-1, -2).to(dtype) for k in self.slices]
 
-    def unpack(self, flat: torch.Tensor) -> dict:
-        """The tensors of ``flat (..., width, B)``, views where the dtype is the flat one's."""
+    def unpack(self, flat: torch.Tensor, keys=None) -> dict:
+        """The tensors of ``flat (..., width, B)`` (those of ``keys`` only, if given), views
+        where the dtype is the flat one's."""
         lead = (*flat.shape[:-2], flat.shape[-1])
         return {k: flat.narrow(-2, start, width).movedim(-2, -1).reshape(*lead, *shape).to(dtype)
-                for k, (start, width, shape, dtype) in self.slices.items()}
+                for k, (start, width, shape, dtype) in self.slices.items()
+                if keys is None or k in keys}
 
 
 def _rows_of(tensors: dict, rows: slice, B: int, dim: int = 0) -> dict:
