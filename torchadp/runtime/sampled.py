@@ -108,7 +108,9 @@ class SampledController(ControllerState):
         ``p = 128`` a call took a median of 292 us compiled, 1.8 ms eagerly
         (the law's ``p x p`` step is most of it; docs/real-plant.md).
     excitation_watch : ExcitationWatch or None, default ExcitationWatch()
-        Checked every ``watch_every`` samples (eigenvalues: kept off most samples).
+        Checked every ``watch_every`` samples (eigenvalues: kept off most samples); by
+        :meth:`housekeeping` in two halves, the eigenvalues and, a sample later, the
+        verdict.
     logger : Logger, optional
     on_report : callable, optional
         Called with each :class:`Report`, inside the call that met it.
@@ -505,7 +507,8 @@ class SampledController(ControllerState):
         """Work that need not delay a control: call it after sending each control, when idle.
 
         It evaluates the reference's next block before it is needed and runs
-        the excitation watch when due. Once it has been called, the
+        the excitation watch when due (its eigenvalues, then at the next call its
+        verdict, each well within a sample at 1 kHz). Once it has been called, the
         controller leaves the watch to it; the next block it leaves to it
         while it is ready in time (otherwise a call evaluates it: a latency of
         about a millisecond at the paper's example).
