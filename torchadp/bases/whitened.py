@@ -73,16 +73,20 @@ class Whitened(Basis):
         self.register_buffer("map", (V[:, keep] * lam[keep].rsqrt()).to(phi.dtype))  # (F, k)
         self.n_features = int(keep.sum())
 
-    # (small.matmul: elementwise in a graph, see RandomFourier)
+    def _mapped(self, features):
+        # elementwise in a graph (see RandomFourier); eagerly the library's product
+        if small.compiling():
+            return small.matmul(features.unsqueeze(-2), self.map).squeeze(-2)
+        return features @ self.map
+
     def _features(self, x):
-        return small.matmul(self.basis._features(x).unsqueeze(-2), self.map).squeeze(-2)
+        return self._mapped(self.basis._features(x))
 
     def _local_features(self, y, anchor):
-        return small.matmul(self.basis._local_features(y, anchor).unsqueeze(-2),
-                            self.map).squeeze(-2)
+        return self._mapped(self.basis._local_features(y, anchor))
 
     def _jacobian(self, x):
-        return small.matmul(self.map.mT, self.basis._jacobian(x))
+        return small.matmul(self.map.mT, self.basis._jacobian(x))  # (eagerly map^T @ J)
 
     def feature_names(self, input_names=None):
         self.basis.feature_names(input_names)  # checks the names
