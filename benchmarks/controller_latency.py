@@ -143,9 +143,12 @@ def main(argv=None):
         parser.error(f"--features must be at least 3, got {args.features}")
     if args.least_squares is not None and not args.least_squares > 0:
         parser.error(f"--least-squares must be > 0, got {args.least_squares}")
+    if args.gain is not None and not args.gain > 0:
+        parser.error(f"--gain must be > 0, got {args.gain}")
     if args.recursive != "auto" and args.least_squares is None:
         parser.error("--recursive is a step of the least-squares form: give --least-squares")
-    gain = args.gain or (350.0 if args.least_squares is None else 500.0)
+    gain = args.gain if args.gain is not None else (
+        350.0 if args.least_squares is None else 500.0)
     recursive = {"auto": "auto", "on": True, "off": False}[args.recursive]
     torch.set_num_threads(1)
     # every controller of one run keeps the same clock: pacing alone raises the tail

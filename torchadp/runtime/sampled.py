@@ -364,15 +364,12 @@ class SampledController(ControllerState):
         real-time loop, more than a sample's slack at 1 kHz.
         """
         self._watched = i
-        laws = [(key, name, getattr(self, name)) for key, name in (
-            ("P1", "identifier_law"), ("P2", "critic_law"))]
         state = self._packing.unpack(self._state, {"C_hat"} | {
-            f"{name}.{k}" for _, name, law in laws if law is not None for k in law.STATE})
-        ranges = {}
-        for key, name, law in laws:
-            P = None if law is None else law.excitation_matrix(
-                {k: state[f"{name}.{k}"] for k in law.STATE})
-            ranges[key] = None if P is None else tuple(v[None] for v in eigenvalue_range(P))
+            f"{name}.{k}" for name in ("identifier_law", "critic_law")
+            if (law := getattr(self, name)) is not None for k in law.STATE})
+        matrices = self.step_over(1).excitation_matrices(state)
+        ranges = {key: tuple(v[None] for v in eigenvalue_range(matrices[key]))
+                  if key in matrices else None for key in ("P1", "P2")}
         learning = None if self.learning is None else self.learning[None]
         self._verdict = (i, ranges, learning, state["C_hat"].clone())
         if not staged:
