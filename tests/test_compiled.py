@@ -408,3 +408,30 @@ def test_the_recursive_least_squares_step_compiled_gives_the_eager_run():
     C = eager.C_hat
     assert float((compiled.C_hat - C).abs().max()) < 1e-7 * float(C.abs().max())
     assert float(C[-1].abs().max()) > 0.1  # the identifier learnt
+
+
+def test_records_solved_beside_the_loop_are_those_solved_in_it(monkeypatch):
+    # without a watch or a logger the recorder alone reads the records' eigenvalues: large
+    # ones (here all: the threshold forced to 0) are solved beside the next chunk
+    from torchadp.utils import threads
+
+    settings = _settings(T=0.9)
+    runs, solved = {}, []
+    beside = threads.beside
+    monkeypatch.setattr(threads, "beside", lambda call: solved.append(call) or beside(call))
+    for later in (False, True):
+        if later:
+            monkeypatch.setattr(loop_module, "SPLIT_RANGES_ABOVE", 0)
+        seen = []
+        loop = experiment.build(settings, compile=True, chunk_steps=CHUNK, excitation_watch=None,
+                                callback_every=0.25, callback=lambda loop: seen.append(
+                                    loop.recorded().excitation_identifier.clone()))
+        runs[later] = loop.run(), seen
+        assert bool(solved) == later
+    (whole, seen_now), (later, seen_later) = runs[False], runs[True]
+    for name in ("excitation_identifier", "excitation_critic", "x", "W_hat"):
+        assert torch.equal(getattr(later, name), getattr(whole, name)), name
+    assert torch.isfinite(later.excitation_identifier).all()
+    # what a callback reads mid-run is booked: no placeholder left
+    assert all(torch.equal(a, b) for a, b in zip(seen_later, seen_now)) and len(seen_now) == 3
+    assert all(torch.isfinite(a).all() for a in seen_later)

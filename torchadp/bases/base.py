@@ -103,6 +103,16 @@ class Basis(nn.Module):
         """
         return None
 
+    def linear_map(self) -> tuple["Basis", torch.Tensor | None]:
+        """``(inner, M)`` with ``features(x) = inner(x) @ M`` for every ``x``; ``(self, None)`` by default.
+
+        A basis that maps other features linearly (:class:`~torchadp.bases.Whitened`)
+        says so here, so that a model ``C^T features(x)`` evaluated many times
+        (the policy improvement's rollouts) takes ``(M C)^T inner(x)``: the
+        map goes into the weights once, not into every evaluation.
+        """
+        return self, None
+
     def _jacobian(self, x: torch.Tensor) -> torch.Tensor:
         def single(yi, anchor):  # d/dy at y = anchor, the basis held where the anchor put it
             return self._local_features(yi.unsqueeze(0), anchor.unsqueeze(0)).squeeze(0)

@@ -88,6 +88,10 @@ class Whitened(Basis):
     def _jacobian(self, x):
         return small.matmul(self.map.mT, self.basis._jacobian(x))  # (eagerly map^T @ J)
 
+    def linear_map(self):
+        inner, M = self.basis.linear_map()
+        return inner, self.map if M is None else M @ self.map
+
     def feature_names(self, input_names=None):
         self.basis.feature_names(input_names)  # checks the names
         return [f"white{i}" for i in range(self.n_features)]

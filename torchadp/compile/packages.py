@@ -210,6 +210,11 @@ def export(graph, args: tuple):
         def forward(self, *inputs):
             return graph(*inputs)
 
+    # a graph with a torch.func transform in it (a vector-Jacobian product) says how it is
+    # traced to aten operations: dynamo's export does not take the transform (torch 2.13)
+    aten_graph = getattr(graph, "aten_graph", None)
+    if aten_graph is not None:
+        graph = aten_graph(*args)
     # an export that fails may leave the grad mode changed: restored on the way out
     with torch.set_grad_enabled(torch.is_grad_enabled()):
         program = torch.export.export(Chunk(), args, strict=True)

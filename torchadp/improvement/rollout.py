@@ -11,8 +11,10 @@ from ..compile import packages as aot
 from ..compile import small
 from ..utils import threads as _threads
 from ..utils import validation as check
-from . import sensitivity
+from . import adjoint, sensitivity
 from .base import PolicyImprovement
+from .stages import (identified_model, rollout_figures, rollout_input_matrix, rollout_rate,
+                     rollout_step, value_gradient)
 
 #: rollouts in one evaluation of the improvement's objective at most (runs beyond go in
 #: groups): each holds about 40 kB of autograd graph (1024 runs of 256 starts in one: 11 GB)
@@ -175,61 +177,16 @@ def closed_loop_cost(dynamics, controller, W, C_hat, e0, t0, reference, horizon:
         stays finite, so that a descent can leave it; a truth that must be
         admissible takes ``inf`` there).
     """
-    ident, critic = controller.identifier, controller.critic
     Bn, S = W.shape[0], t0.shape[-1]
     e0, xd, us, steps, dt = rollout_tables(controller, C_hat, e0, t0, reference, horizon, dt,
                                            runs)
-    value_gradient = _value_gradient(critic.basis, W, S)
-    learnt = rollout_input_matrix(ident, C_hat, S)
-
-    def rate(j, x):  # x' and the running cost at stage time j
-        e = x - xd[j]
-        g = ident.input_matrix(x) if learnt is None else learnt
-        dV = value_gradient(e)                                  # (B S, n): dV/de
-        ue = -small.linear(dV if g is None else (dV.unsqueeze(1) @ g).squeeze(1),
-                           critic.feedback_gain(g))
-        running = (small.linear(e, critic.Q) * e).sum(-1) + (small.linear(ue, critic.R)
-                                                            * ue).sum(-1)
-        return dynamics(x, us[j] + ue), running
-
+    rate = rollout_rate(controller, dynamics, value_gradient(controller.critic.basis, W, S),
+                        rollout_input_matrix(controller.identifier, C_hat, S))
     x, cost = xd[0] + e0, e0.new_zeros(Bn * S)
     for i in range(steps):
-        k1, c1 = rate(2 * i, x)
-        k2, c2 = rate(2 * i + 1, x + (0.5 * dt) * k1)
-        k3, c3 = rate(2 * i + 1, x + (0.5 * dt) * k2)
-        k4, c4 = rate(2 * i + 2, x + dt * k3)
-        x = x + (dt / 6) * (k1 + 2 * (k2 + k3) + k4)
-        cost = cost + (dt / 6) * (c1 + 2 * (c2 + c3) + c4)
-    norm0 = (e0 * e0).sum(-1)
-    e_end = x - xd[-1]
-    finite = (torch.isfinite(x).all(-1) & torch.isfinite(cost)).reshape(Bn, S).all(-1)
-    stable = ((e_end * e_end).sum(-1) <= decay ** 2 * norm0).reshape(Bn, S).all(-1) & finite
-    J = (cost / norm0).reshape(Bn, S).mean(-1)
+        x, cost = rollout_step(rate, x, cost, dt, xd[2 * i:2 * i + 3], us[2 * i:2 * i + 3])
+    J, stable, finite = rollout_figures(x, cost, e0, xd[-1], Bn, decay)
     return torch.where(finite, J, torch.full_like(J, math.inf)), stable
-
-
-def rollout_input_matrix(ident, C_hat, S: int):
-    """A learnt ``B_hat`` of each run's ``C_hat`` for each of its ``S`` rollouts, ``(B S, n, m)``;
-    None where the input matrix is known (constant, or ``g(x)`` of the state)."""
-    if not ident.learns_input:
-        return None
-    return ident.input_matrix(None, C_hat).repeat_interleave(S, 0)
-
-
-def _value_gradient(basis, W, S):
-    """``e -> W^T grad Phi(e)``, ``(B S, n) -> (B S, n)``, for the weights ``W (B, l)`` of each run.
-
-    A quadratic basis gives it as one product per run (``e (M + M^T)``,
-    batched over the run's ``S`` starts: a batch of tiny matrices is slow).
-    """
-    T = basis.quadratic_form()
-    if T is None:
-        W_rep = W.repeat_interleave(S, 0)
-        return lambda e: (W_rep.unsqueeze(-1) * basis.jacobian(e)).sum(1)
-    M = torch.einsum("bf,fij->bij", W, T.to(W))
-    M = M + M.mT  # symmetric: e M = (M e)^T
-    Bn, n = M.shape[0], M.shape[1]
-    return lambda e: torch.bmm(e.view(Bn, S, n), M).view(Bn * S, n)
 
 
 def _per_run(r, K, S, Bn, n):
@@ -329,9 +286,10 @@ class ModelPolicyImprovement(PolicyImprovement):
     Minimises :math:`\hat J(W)`, the closed loop's cost on the *identified*
     plant ``x' = A x + B u + C_hat^T f(x)`` (``g(x)`` for ``B`` where the
     plant has one), by :func:`closed_loop_cost` (RK4, autograd through it;
-    for a quadratic critic and a constant ``B``, with packages on, the same
-    cost and gradient by forward sensitivities in one packaged graph:
-    :mod:`~torchadp.improvement.sensitivity`) and a batched BFGS
+    with packages on, the same cost and gradient packaged: for a quadratic
+    critic and a constant ``B`` by forward sensitivities in one graph,
+    :mod:`~torchadp.improvement.sensitivity`, else by a packaged RK4 step
+    and its adjoint, :mod:`~torchadp.improvement.adjoint`) and a batched BFGS
     (:func:`bfgs`), warm-started from the current ``W_hat``;
     :class:`PolicyImprovement` decides when, and takes a result only where
     :math:`\hat J` is finite and lower.
@@ -390,8 +348,8 @@ class ModelPolicyImprovement(PolicyImprovement):
         on it). ``'auto'``: one per core the process may use, at most one per
         tile (the paper's run: 256 rollouts, so two on two cores).
     compile : True, False or 'auto', default 'auto'
-        The packaged sensitivities (:mod:`.sensitivity`, where they apply and
-        packages are on): ``True`` builds the package at the first
+        The packaged cost and gradient (:mod:`.sensitivity` where they apply,
+        else :mod:`.adjoint`; packages on): ``True`` builds the package at the first
         improvement and waits for it; ``'auto'`` takes it once it is stored,
         building it in a background process meanwhile
         (:func:`torchadp.aot.build_later`) and differentiating by autograd
@@ -451,37 +409,35 @@ class ModelPolicyImprovement(PolicyImprovement):
     def objective(self, controller, W, t, reference, scale, runs):
         ident = controller.identifier
         C_hat = ident.C_hat.detach()[runs]
-        S, R, n = self.count, W.shape[0], ident.n
-
-        learnt = rollout_input_matrix(ident, C_hat, S)
-
-        def model(x, u):  # A x + C_hat^T f(x) + B u, the product with C_hat batched per run
-            unknown = torch.bmm(ident.regressor(x).view(R, S, -1), C_hat).view(R * S, n)
-            return (small.linear(x, ident.A) + unknown
-                    + ident.input_effect(u, ident.input_matrix(x) if learnt is None else learnt))
-
+        model = identified_model(ident, C_hat, self.count,
+                                 rollout_input_matrix(ident, C_hat, self.count))
         e0, t0 = self.starts(ident.n, t, scale)
         return closed_loop_cost(model, controller, W, C_hat, e0, t0, reference, self.horizon,
                                 self.dt, self.decay, runs)[0]
 
     def _packaged(self, controller):
-        """The objective with its gradient as a package (:mod:`.sensitivity`), or None.
+        """The objective with its gradient as packages, or None (autograd then).
 
-        None where packages are off (:func:`torchadp.aot.cache_dir`),
-        ``compile=False``, or the controller is not one the sensitivities
-        serve: then autograd.
+        The forward sensitivities in one graph (:mod:`.sensitivity`) where they
+        serve the controller, else a packaged RK4 step and its adjoint
+        (:mod:`.adjoint`). None where packages are off
+        (:func:`torchadp.aot.cache_dir`) or ``compile=False``.
         """
-        if (not self.compile or not compiling.supported() or aot.cache_dir() is None
-                or not sensitivity.applies(controller)):
+        if not self.compile or not compiling.supported() or aot.cache_dir() is None:
             return None
         if self._fast is None or self._fast[0] is not controller:
             steps = max(1, round(self.horizon / self.dt))
-            rollouts = min(ROLLOUTS // self.count, controller.critic.batch_size) * self.count
-            # at most one thread per tile
-            threads = _threads.tiles(self.threads, rollouts, least=sensitivity.TILE_ROLLOUTS)
-            self._fast = controller, sensitivity.Packaged(controller, self.horizon / steps,
-                                                          self.decay, threads, rollouts,
-                                                          wait=self.compile is True)
+            wait = self.compile is True
+            if sensitivity.applies(controller):
+                rollouts = min(ROLLOUTS // self.count, controller.critic.batch_size) * self.count
+                # at most one thread per tile
+                threads = _threads.tiles(self.threads, rollouts, least=sensitivity.TILE_ROLLOUTS)
+                fast = sensitivity.Packaged(controller, self.horizon / steps, self.decay,
+                                            threads, rollouts, wait=wait)
+            else:
+                fast = adjoint.Adjoint(controller, self.count, self.horizon / steps, self.decay,
+                                       wait=wait)
+            self._fast = controller, fast
         return self._fast[1]
 
     def prepare(self, controller, reference) -> None:

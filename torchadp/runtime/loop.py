@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -241,6 +242,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         B, n, m, p, l = ident.batch_size, ident.n, ident.m, ident.p, critic.l
         self.threads, self.tiles = _threads.choose(threads, B), 1
         self._thread_setting = threads  # (the records' eigenvalue solves share the cores too)
+        self._ranges_later = []  # (name, steps, Future): see _records_ranges
         if not carry_over:
             self.sampled.warn_on_carry_over(policy_improvement)
         self.N = N = max(1, round(self.T / dt))
@@ -318,6 +320,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
 
     def recorded(self) -> Trajectory:
         """A copy of the :class:`Trajectory` recorded so far (its samples up to :attr:`time`)."""
+        self._book_ranges()
         part = self.rec.trimmed(self._records_taken)
         part.steps, part.wall_s = max(self.step, 0), self._wall()
         return part
@@ -373,6 +376,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
             self.logger.flush()
             raise
         finally:
+            self._book_ranges()
             self.wall_s += time.perf_counter() - start
             self._started = None
             self._leave_inference()
@@ -419,15 +423,37 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         if steps:
             idx = torch.tensor([(i - first + 1) // stride - 1 for i in steps],
                                device=self.x.device)
-            ranges = {name: records_ranges(ys[name][idx], self._thread_setting)
-                      if name in ys else None
-                      for name in ("P1", "P2")}
+            self._book_ranges()  # the previous chunk's: one chunk's solves beside the loop
+            ranges = {name: self._records_ranges(name, steps, ys[name][idx]) if name in ys
+                      else None for name in ("P1", "P2")}
             diagnostics = {k: ys[k][idx] for k in ys
                            if k.endswith("_residual") or k == "identifier_M"}
             self._book(steps, ys["x"][idx], ys["u"][idx], ys["C_hat"][idx], ys["W_hat"][idx],
                        ranges, ys["learning"][idx] if "learning" in ys else None, diagnostics)
         self._done_through(last)
         return True
+
+    def _records_ranges(self, name, steps, P):
+        """``(lambda_min, lambda_max)`` of the records' excitation matrices ``P (R, B, p, p)``.
+
+        Where only the recorder reads them (no excitation watch, no logger) and
+        they are large (:data:`SPLIT_RANGES_ABOVE`), they are solved beside the
+        next chunk (:func:`torchadp.utils.threads.beside`) and booked when it
+        ends, or when the records are read (:meth:`_book_ranges`), NaN placeholders meanwhile: the same
+        values, off the loop's path. Else now (:func:`records_ranges`).
+        """
+        if self.watch is not None or self.log.active or P.shape[-1] <= SPLIT_RANGES_ABOVE:
+            return records_ranges(P, self._thread_setting)
+        self._ranges_later.append((name, steps, _threads.beside(
+            functools.partial(eigenvalue_range, P))))
+        placeholder = P.new_full(P.shape[:2], math.nan)
+        return placeholder, placeholder
+
+    def _book_ranges(self):
+        """Book the records' eigenvalue ranges solved beside the loop (:meth:`_records_ranges`)."""
+        later, self._ranges_later = self._ranges_later, []
+        for name, steps, future in later:
+            self.recorder.book_excitation(name, steps, future.result()[0])
 
     def _after_step(self, i, xm, bad):
         if self.guard is not None:
@@ -446,6 +472,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         if self.checkpoint_steps and i > 0 and i % self.checkpoint_steps == 0:
             self.save_checkpoint()
         if self.callback is not None and i > 0 and i % self.callback_steps == 0:
+            self._book_ranges()  # (the callback may read the records)
             self.callback(self)
 
     def _improve(self, i):

@@ -52,6 +52,7 @@ class CheckpointState:
 
     def state_dict(self) -> dict:
         """Everything needed to continue this run exactly (see the class docstring)."""
+        self._book_ranges()  # (records solved beside the loop: booked first)
         noise = self.measurement_noise
         return {
             "metadata": self.metadata, "step": self.step, "x": self.x, "wall_s": self._wall(),

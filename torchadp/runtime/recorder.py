@@ -95,6 +95,14 @@ class Recorder:
             e = x[idx] - xd[ref_idx]
             self.error_scale = torch.maximum(self.error_scale, e.norm(dim=-1).amax(0))
 
+    def book_excitation(self, name: str, steps, lam) -> None:
+        """Record ``lam (R, B)``, ``lambda_min`` of ``P1`` or ``P2`` (``name``) at the samples
+        ``steps``, afterwards: :meth:`book` took them with placeholders."""
+        rows = self.rows(steps)
+        ks = index_of([steps[r] // self.every for r in rows], lam.device)
+        field = "excitation_identifier" if name == "P1" else "excitation_critic"
+        getattr(self.trajectory, field)[ks] = lam[index_of(rows, lam.device)]
+
     def state_dict(self, samples: int | None = None) -> dict:
         """The recorded signals; with ``samples``, their first ``samples`` records only (copies:
         a checkpoint holds what was recorded, not the room kept for the rest of the run), and

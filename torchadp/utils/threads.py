@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import os
 import queue
 import threading
@@ -100,25 +99,42 @@ def in_parallel(calls: list) -> list:
     """
     if len(calls) <= 1:
         return [call() for call in calls]
-    grad, threads = torch.is_grad_enabled(), torch.get_num_threads()
-
-    def run(call):
-        torch.set_num_threads(threads)
-        with torch.set_grad_enabled(grad):  # thread-local, and a guard of a compiled graph
-            return call()
-
     workers = getattr(_workers, "threads", [])
     workers += [_Worker() for _ in range(len(calls) - 1 - len(workers))]
     _workers.threads = workers
-    rest = []
-    for worker, call in zip(workers, calls[1:]):
-        rest.append(Future())
-        worker.calls.put((functools.partial(run, call), rest[-1]))
+    rest = [_put(worker, call) for worker, call in zip(workers, calls[1:])]
     try:
         first = calls[0]()
     finally:
         wait(rest)
     return [first, *(future.result() for future in rest)]  # a thread's error raised here
+
+
+def beside(call) -> Future:
+    """``call`` (a callable without arguments) started in a thread of its own, its
+    :class:`~concurrent.futures.Future` returned at once: work that goes on beside this
+    thread's (it must release the GIL to gain anything). The thread is kept for this
+    thread's later calls, which run one after another in it, with this thread's intra-op
+    thread count and grad mode (as :func:`in_parallel`'s); it is not one of
+    :func:`in_parallel`'s, so their calls do not wait behind it."""
+    worker = getattr(_workers, "beside", None)
+    if worker is None:
+        worker = _workers.beside = _Worker()
+    return _put(worker, call)
+
+
+def _put(worker, call) -> Future:
+    """``call`` queued on ``worker`` with this thread's intra-op threads and grad mode."""
+    grad, threads = torch.is_grad_enabled(), torch.get_num_threads()
+
+    def run():
+        torch.set_num_threads(threads)
+        with torch.set_grad_enabled(grad):  # thread-local, and a guard of a compiled graph
+            return call()
+
+    future = Future()
+    worker.calls.put((run, future))
+    return future
 
 
 @contextmanager
