@@ -438,9 +438,13 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
 
         Where only the recorder reads them (no excitation watch, no logger) and
         they are large (:data:`SPLIT_RANGES_ABOVE`), they are solved beside the
-        next chunk (:func:`torchadp.utils.threads.beside`) and booked when it
-        ends, or when the records are read (:meth:`_book_ranges`), NaN placeholders meanwhile: the same
-        values, off the loop's path. Else now (:func:`records_ranges`).
+        next chunk (:func:`torchadp.utils.threads.beside`: ``eigvalsh`` releases
+        the GIL), and booked when it ends or the records are read
+        (:meth:`_book_ranges`), NaN placeholders meanwhile: the same values,
+        off the loop's path. Else now (:func:`records_ranges`). (LAPACK's
+        ``?syevr`` for ``lambda_min`` alone takes 1.7 ms at ``p = 264`` against
+        ``eigvalsh``'s 4.1, but scipy's wrapper holds the GIL: the converse
+        row took 1,104 samples a second so against 1,268.)
         """
         if self.watch is not None or self.log.active or P.shape[-1] <= SPLIT_RANGES_ABOVE:
             return records_ranges(P, self._thread_setting)
