@@ -97,8 +97,7 @@ class Adjoint:
         (:func:`.sensitivity.stage_tables`) copied once, contiguous, and the weights of the
         regressor's inner features (:func:`~.stages.identified_model`)."""
         ident = self.controller.identifier
-        _, M = ident.regressor.linear_map()
-        C_inner = C_hat if M is None else M.to(C_hat) @ C_hat
+        C_inner = stages.inner_weights(ident, C_hat)[1]
         learnt = stages.rollout_input_matrix(ident, C_hat, self.S)
         return (C_inner, e0, xd.contiguous(), us.contiguous(),
                 () if learnt is None else (learnt,))

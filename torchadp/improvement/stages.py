@@ -60,11 +60,16 @@ def identified_model(ident, C_hat, S: int, learnt=None):
     its ``S`` rollouts (``learnt``: their input matrices, :func:`rollout_input_matrix`).
 
     A regressor ``f = inner M`` (:meth:`~torchadp.bases.Basis.linear_map`, a
-    whitening) is evaluated as ``(M C_hat)^T inner(x)``: the map goes into the
-    weights once, not into each rollout's every stage.
+    whitening) is evaluated as ``(M C_hat)^T inner(x)`` (:func:`inner_weights`):
+    the map goes into the weights once, not into each rollout's every stage.
     """
+    return inner_model(ident, *inner_weights(ident, C_hat), S, learnt)
+
+
+def inner_weights(ident, C_hat):
+    """``(inner, M C_hat)``: the regressor's inner features and their weights (``linear_map``)."""
     inner, M = ident.regressor.linear_map()
-    return inner_model(ident, inner, C_hat if M is None else M.to(C_hat) @ C_hat, S, learnt)
+    return inner, C_hat if M is None else M.to(C_hat) @ C_hat
 
 
 def inner_model(ident, inner, C_inner, S: int, learnt=None):
