@@ -55,3 +55,25 @@ def linear_setup(batch_size=1, W0=(1.0, 0.0, 1.0), gamma2=5.0):
 
 
 C_TRUE = lambda: torch.tensor(na2014.C_TRUE)
+
+
+def autograd_and_packaged_proposals(controller, runs, scale, cache, before=None):
+    """``[(improvement, proposal)]`` of one search twice: by autograd (packages off), then
+    packaged (in ``cache``); ``before(improvement)`` runs before the packaged one's search.
+
+    The search: ``ModelPolicyImprovement(horizon=1, dt=0.1, count=8, iterations=4,
+    compile=True)`` from the critic's ``W_hat`` at ``t = 0.5`` of the paper's reference.
+    """
+    from torchadp.improvement import ModelPolicyImprovement
+
+    W = controller.critic.W_hat.detach().clone()
+    found = []
+    for where in (None, cache):
+        ta.aot.set_cache_dir(where)
+        improvement = ModelPolicyImprovement(horizon=1.0, dt=0.1, count=8, iterations=4,
+                                             compile=True)
+        if where is not None and before is not None:
+            before(improvement)
+        found.append((improvement, improvement.propose(controller, W.clone(), 0.5,
+                                                       na2014.reference, scale, runs)))
+    return found

@@ -10,6 +10,7 @@ import torch
 
 import torchadp as ta
 from models import na2014
+from problems import autograd_and_packaged_proposals
 from torchadp.bases import GaussianRBF, Polynomial, RandomFourier, Whitened
 from torchadp.improvement import ModelPolicyImprovement, adjoint, sensitivity
 from torchadp.improvement.stages import identified_model
@@ -87,16 +88,10 @@ def test_a_whitened_regressor_is_its_inner_features_mapped():
 @pytest.mark.packages
 def test_a_packaged_adjoint_improvement_proposes_what_the_autograd_one_does(package_cache):
     controller, _, runs, scale = _inputs("state-gain")
-    W = controller.critic.W_hat.detach().clone()
-    proposals = []
-    for cache in (None, package_cache):
-        ta.aot.set_cache_dir(cache)
-        improvement = ModelPolicyImprovement(horizon=1.0, dt=0.1, count=8, iterations=4,
-                                             compile=True)
-        proposals.append(improvement.propose(controller, W.clone(), 0.5, na2014.reference,
-                                             scale, runs))
-        fast = improvement._fast
-        assert (fast is not None) == (cache is not None)
+    found = autograd_and_packaged_proposals(controller, runs, scale, package_cache)
+    assert [improvement._fast is not None for improvement, _ in found] == [False, True]
+    fast = found[1][0]._fast
+    proposals = [proposal for _, proposal in found]
     assert isinstance(fast[1], adjoint.Adjoint) and None not in fast[1].built.values()
     assert len(list(package_cache.glob("*.pt2"))) == 2  # the step and its adjoint
     for autograd, packaged in zip(*proposals):

@@ -8,7 +8,7 @@ import torch
 
 import torchadp as ta
 from models import na2014
-from problems import paper_setup, riccati
+from problems import autograd_and_packaged_proposals, paper_setup, riccati
 from torchadp.bases import Custom, GaussianRBF, Polynomial
 from torchadp.improvement import (ModelPolicyImprovement, PolicyImprovement, bfgs,
                                   closed_loop_cost, start_directions)
@@ -152,25 +152,24 @@ def test_a_packaged_improvement_proposes_what_the_autograd_one_does(package_cach
         monkeypatch.setattr(sensitivity.Packaged, "SIMD_ROLLOUTS", 16)
     controller, _, runs, scale, _, _ = _sensitivity_inputs(batch=2, count=8)
     W = controller.critic.W_hat.detach().clone()
-    proposals = []
-    for cache in (None, package_cache):
-        ta.aot.set_cache_dir(cache)
-        improvement = ModelPolicyImprovement(horizon=1.0, dt=0.1, count=8, iterations=4,
-                                             compile=True)
-        if cache is not None:
-            # prepared as the loop does before its first chunk: another process builds it,
-            # and the proposal waits for that package instead of building one itself
-            improvement.prepare(controller, na2014.reference)
-            assert list(package_cache.glob("*.lock"))
 
-            def fails(*args):
-                raise AssertionError("built in this process")
-            monkeypatch.setattr(ta.aot, "build", fails)
-        proposals.append(improvement.propose(controller, W.clone(), 0.5, na2014.reference,
-                                             scale, runs))
+    def prepared(improvement):
+        # prepared as the loop does before its first chunk: another process builds it,
+        # and the proposal waits for that package instead of building one itself
+        improvement.prepare(controller, na2014.reference)
+        assert list(package_cache.glob("*.lock"))
+
+        def fails(*args):
+            raise AssertionError("built in this process")
+        monkeypatch.setattr(ta.aot, "build", fails)
+
+    found = autograd_and_packaged_proposals(controller, runs, scale, package_cache, prepared)
+    for (improvement, _), cache in zip(found, (None, package_cache)):
         fast = improvement._fast
         assert (fast is not None and None not in fast[1].built.values()) == (cache is not None)
         assert fast is None or fast[1].written_out == large
+    improvement = found[1][0]
+    proposals = [proposal for _, proposal in found]
     assert not list(package_cache.glob("*.lock"))
     assert len(list(package_cache.glob("*.pt2"))) == 1
     for autograd, packaged in zip(*proposals):

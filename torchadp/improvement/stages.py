@@ -11,10 +11,10 @@ import torch
 from ..compile import small
 
 
-def rollout_rate(controller, dynamics, value_gradient, learnt):
+def rollout_rate(controller, dynamics, grad_value, learnt):
     """``rate(x, xd, us) -> (x', running cost)`` of the rollouts under the critic's policy.
 
-    ``value_gradient``: ``e -> W^T grad Phi(e)`` (:func:`value_gradient`);
+    ``grad_value``: ``e -> W^T grad Phi(e)`` (:func:`value_gradient`);
     ``learnt``: each rollout's learnt input matrix, or None
     (:func:`rollout_input_matrix`).
     """
@@ -23,7 +23,7 @@ def rollout_rate(controller, dynamics, value_gradient, learnt):
     def rate(x, xd, us):
         e = x - xd
         g = ident.input_matrix(x) if learnt is None else learnt
-        dV = value_gradient(e)                                  # (B S, n): dV/de
+        dV = grad_value(e)                                      # (B S, n): dV/de
         ue = -small.linear(dV if g is None else (dV.unsqueeze(1) @ g).squeeze(1),
                            critic.feedback_gain(g))
         running = (small.linear(e, critic.Q) * e).sum(-1) + (small.linear(ue, critic.R)

@@ -39,7 +39,8 @@ __all__ = ["OnlineLoop", "Trajectory", "simulate"]
 COMPILE_MIN_STEPS = 10_000
 #: records of excitation matrices with more rows than this have their eigenvalue solves
 #: (O(p^3) each: 1.3 ms at p = 200 here, 2,000 of them in a 20 s run recording every 10
-#: samples) shared among the cores, while the loop waits for them
+#: samples) off the loop's thread: beside the next chunk where only the recorder reads
+#: them, else shared among the cores while the loop waits (OnlineLoop._records_ranges)
 SPLIT_RANGES_ABOVE = 32
 
 
