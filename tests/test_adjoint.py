@@ -57,11 +57,42 @@ def test_the_adjoint_gives_the_cost_and_gradient_autograd_gives(case):
     adj = adjoint.Adjoint(controller, improvement.count, 0.1, improvement.decay)
     tables = adj.split(*improvement._stage_tables(controller, 0.5, na2014.reference, scale,
                                                   runs))
-    J2, stable, grad2 = adjoint.evaluate(adj.forward, adj.backward, W.detach(), tables,
+    J2, stable, grad2 = adjoint.evaluate(adj.forward, adj.backward, W.detach(), tables[0],
                                          improvement.count, improvement.decay)
     torch.testing.assert_close(J2, J.detach(), rtol=1e-12, atol=0)
     torch.testing.assert_close(grad2, grad, rtol=1e-10, atol=1e-14)
     assert grad.abs().max() > 1e-2 and stable.dtype == torch.bool
+
+
+def test_tiles_of_the_starts_in_threads_give_what_one_tile_gives(monkeypatch):
+    import threading
+
+    ran = set()
+
+    def packaged(graph, sample, args, sample_args, options, key=None, runners=1, path=None,
+                 wait=True):
+        def run(*inputs):  # the eager step in the package's place (packages are off here)
+            ran.add(threading.get_ident())
+            return graph(*inputs)
+        return run, None
+
+    monkeypatch.setattr(ta.aot, "packaged", packaged)
+    controller, improvement, runs, scale = _inputs("learnt-input", count=12)
+    W = torch.tensor([[0.7, 0.3, 1.4], [1.0, 0.9, 0.8]])
+    tables = improvement._stage_tables(controller, 0.5, na2014.reference, scale, runs)
+    whole = None
+    for threads in (1, 2, 3):
+        adj = adjoint.Adjoint(controller, 12, 0.1, improvement.decay, threads)
+        tiles = adj.split(*tables)
+        assert len(tiles) == threads and tiles[0][1].shape == (2 * 12 // threads, 2)
+        ran.clear()
+        found = adj(W, tiles)
+        assert len(ran) == threads
+        whole = found if whole is None else whole
+        for got, want in zip(found, whole):
+            torch.testing.assert_close(got, want, rtol=1e-13, atol=1e-15)
+    with pytest.raises(ValueError, match="threads must divide the starts"):
+        adjoint.Adjoint(controller, 12, 0.1, improvement.decay, 5)
 
 
 def test_a_whitened_regressor_is_its_inner_features_mapped():

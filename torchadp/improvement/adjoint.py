@@ -24,9 +24,12 @@ autograd gives, by the same operations (a test holds them to 1e-10).
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from ..compile import packages as aot
+from ..utils import threads as _threads
 from . import stages
 
 
@@ -81,26 +84,42 @@ class Adjoint:
 
     The same interface as :class:`.sensitivity.Packaged`: :meth:`split` makes
     an evaluation's ``W``-free inputs once for all its BFGS iterations,
-    ``__call__(W, tables)`` gives ``(J, stable, dJ/dW)`` per run, or None
+    ``__call__(W, tiles)`` gives ``(J, stable, dJ/dW)`` per run, or None
     where packages are off or could not be built, and (``wait=False``) while
     they are built in a background process: the caller differentiates by
-    autograd then.
+    autograd then. Each run's ``S`` starts are split into ``threads`` equal
+    blocks, tiles evaluated at once in as many threads (the packages' C++
+    releases the GIL) and added up: ``threads`` must divide ``S``.
     """
 
-    def __init__(self, controller, S: int, dt: float, decay: float, wait: bool = True):
+    def __init__(self, controller, S: int, dt: float, decay: float, threads: int = 1,
+                 wait: bool = True):
+        if S % threads:
+            raise ValueError(f"threads must divide the starts ({S}), got {threads}")
         self.controller, self.S, self.decay, self.wait = controller, S, decay, wait
-        self.forward, self.backward = step_functions(controller, S, dt)
+        self.threads = threads
+        self.forward, self.backward = step_functions(controller, S // threads, dt)
         self.built, self._paths = {}, {}
 
-    def split(self, C_hat, e0, xd, us) -> tuple:
-        """``(C_inner, e0, xd, us, learnt)``: the stage tables ``xd (K, 3, R S, n)``, ``us``
-        (:func:`.sensitivity.stage_tables`) copied once, contiguous, and the weights of the
-        regressor's inner features (:func:`~.stages.identified_model`)."""
+    def split(self, C_hat, e0, xd, us) -> list:
+        """The tiles, each ``(C_inner, e0, xd, us, learnt)``: a block of each run's starts of
+        the stage tables ``xd (K, 3, R S, n)``, ``us`` (:func:`.sensitivity.stage_tables`)
+        and of ``e0``, each copied once, contiguous, and the weights of the regressor's inner
+        features (:func:`~.stages.identified_model`)."""
         ident = self.controller.identifier
         C_inner = stages.inner_weights(ident, C_hat)[1]
         learnt = stages.rollout_input_matrix(ident, C_hat, self.S)
-        return (C_inner, e0, xd.contiguous(), us.contiguous(),
-                () if learnt is None else (learnt,))
+        R, T = C_hat.shape[0], self.threads
+
+        def blocks(table, dim):  # the rollouts' dimension (R S) -> T of (R S / T)
+            dim %= table.ndim
+            parts = table.unflatten(dim, (R, T, self.S // T))
+            return [parts.select(dim + 1, k).flatten(dim, dim + 1).contiguous()
+                    for k in range(T)]
+
+        return [(C_inner, *tile[:3], tile[3:]) for tile in zip(
+            blocks(e0, 0), blocks(xd, -2), blocks(us, -2),
+            *([] if learnt is None else [blocks(learnt, 0)]))]
 
     def _inputs(self, W, tables):
         """One step's inputs of each package (the first step's: what their keys record)."""
@@ -116,7 +135,7 @@ class Adjoint:
 
     def prepare(self, W, *tables) -> None:
         """Start building both packages for these shapes (:func:`torchadp.aot.prepare`)."""
-        args = self._inputs(W, self.split(*tables))
+        args = self._inputs(W, self.split(*tables)[0])
         key = self._key(args[0])
         for which in ("forward", "backward"):
             self._paths[key, which] = aot.prepare(*self._package_args(args, which),
@@ -137,27 +156,36 @@ class Adjoint:
                 if (key, which) not in self._paths:  # a fingerprint runs a step: taken once
                     self._paths[key, which] = aot.package_path(*package[1:4], package[4],
                                                                package[5])
-                built = aot.packaged(*package, path=self._paths[key, which], wait=self.wait)
+                built = aot.packaged(*package, runners=self.threads,
+                                     path=self._paths[key, which], wait=self.wait)
                 if built is aot.PENDING:  # asked again at the next evaluation
                     return None
                 runs.append(None if built is None else built[0])
             self.built[key] = None if None in runs else runs
         return self.built[key]
 
-    def __call__(self, W, tables):
+    def __call__(self, W, tiles):
         """``(J, stable, dJ/dW)``, each per run, of the weights ``W (R, l)`` on :meth:`split`'s
-        tables; None where the packages are not to hand."""
-        runs = self._runs(W, tables)
+        tiles; None where the packages are not to hand."""
+        runs = self._runs(W, tiles[0])
         if runs is None:
             return None
-        return evaluate(*runs, W, tables, self.S, self.decay)
+        parts = _threads.in_parallel([functools.partial(evaluate, *runs, W, tile, self.S,
+                                                        self.decay) for tile in tiles])
+        if len(parts) == 1:
+            return parts[0]
+        J, stable, grad = (torch.stack(figures) for figures in zip(*parts))
+        # (a tile's J is the mean over its starts, its gradient a part of the whole's)
+        return J.mean(0), stable.all(0), grad.sum(0)
 
 
 def evaluate(forward, backward, W, tables, S: int, decay: float):
     """``(J, stable, dJ/dW)`` per run: ``forward`` from the starts, then ``backward`` from the end.
 
     ``forward``, ``backward``: :func:`step_functions`' (or their packages);
-    ``tables``: :meth:`Adjoint.split`'s; ``S`` starts a run.
+    ``tables``: a tile of :meth:`Adjoint.split`'s; ``S`` starts a run in all the tiles
+    (each rollout's weight in its run's ``J`` is ``1 / (S |e0|^2)``). ``J`` is the mean over
+    the tile's starts, ``dJ/dW`` the tile's part of the whole's.
     """
     C_inner, e0, xd, us, learnt = tables
     x, cost = xd[0, 0] + e0, e0.new_zeros(e0.shape[0])

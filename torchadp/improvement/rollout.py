@@ -346,7 +346,9 @@ class ModelPolicyImprovement(PolicyImprovement):
         at most 128 rollouts (blocks of runs and of their starts), shared
         among them (:class:`.sensitivity.Packaged`; the numbers do not depend
         on it). ``'auto'``: one per core the process may use, at most one per
-        tile (the paper's run: 256 rollouts, so two on two cores).
+        tile (the paper's run: 256 rollouts, so two on two cores). The
+        adjoint's (:class:`.adjoint.Adjoint`) split each run's starts into
+        blocks of at least 128, one a thread (the numbers agree to rounding).
     compile : True, False or 'auto', default 'auto'
         The packaged cost and gradient (:mod:`.sensitivity` where they apply,
         else :mod:`.adjoint`; packages on): ``True`` builds the package at the first
@@ -434,9 +436,11 @@ class ModelPolicyImprovement(PolicyImprovement):
                 threads = _threads.tiles(self.threads, rollouts, least=sensitivity.TILE_ROLLOUTS)
                 fast = sensitivity.Packaged(controller, self.horizon / steps, self.decay,
                                             threads, rollouts, wait=wait)
-            else:
+            else:  # each run's starts in blocks, one a thread, at least TILE_ROLLOUTS each
+                threads = _threads.tiles(self.threads, self.count,
+                                         least=sensitivity.TILE_ROLLOUTS)
                 fast = adjoint.Adjoint(controller, self.count, self.horizon / steps, self.decay,
-                                       wait=wait)
+                                       threads, wait=wait)
             self._fast = controller, fast
         return self._fast[1]
 
