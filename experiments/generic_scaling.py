@@ -81,6 +81,7 @@ from models.linear import quadratic_weights
 from torchadp import metrics
 from torchadp.bases import Polynomial, RandomFourier, Whitened
 from torchadp.improvement import ModelPolicyImprovement
+from torchadp.utils.threads import intra_op
 
 from ._cli import COMPILE, Parser, number_or_none, remove_new
 from .scaling import _zero_reference
@@ -324,7 +325,10 @@ def main(argv=None) -> int:
     """The command. Packages a row asks for (``--compile auto``) start building when the
     command ends, not when the row's loop does: beside its held-out figures and the
     next rows they would slow them (:func:`torchadp.aot.deferred`)."""
-    with ta.aot.deferred():
+    # each row is one run (B = 1): its loop takes one thread ('auto'), and so does what is
+    # outside it. The true plant's regret at torch's default threads beside a background
+    # package build took 29 s, its two threads waiting on the busy core for each other
+    with ta.aot.deferred(), intra_op(1):
         return _main(argv)
 
 
