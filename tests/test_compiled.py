@@ -6,6 +6,8 @@ experiment, B = 1, chunks of 400 samples. A run that ends in a part-filled chunk
 needs a second, masked graph: only the tests of that chunk run one.
 """
 
+import functools
+
 import pytest
 import torch
 
@@ -429,9 +431,19 @@ def test_records_solved_beside_the_loop_are_those_solved_in_it(monkeypatch):
         runs[later] = loop.run(), seen
         assert bool(solved) == later
     (whole, seen_now), (later, seen_later) = runs[False], runs[True]
-    for name in ("excitation_identifier", "excitation_critic", "x", "W_hat"):
+    for name in ("x", "W_hat"):
         assert torch.equal(getattr(later, name), getattr(whole, name)), name
+    # beside the loop by the warm-started solve (torchadp.utils.eigen), in it by eigvalsh:
+    # the same to the solve's tolerance (and eigvalsh's rounding, a few eps ||P||)
+    from torchadp.utils import eigen
+
+    largest = max(float(torch.linalg.matrix_norm(call.args[0]).max()) for call in solved)
+    close = functools.partial(torch.testing.assert_close, rtol=2 * eigen.RTOL,
+                              atol=2 * eigen.ATOL_EPS * torch.finfo(torch.float64).eps * largest)
+    for name in ("excitation_identifier", "excitation_critic"):
+        close(getattr(later, name), getattr(whole, name), msg=name)
     assert torch.isfinite(later.excitation_identifier).all()
     # what a callback reads mid-run is booked: no placeholder left
-    assert all(torch.equal(a, b) for a, b in zip(seen_later, seen_now)) and len(seen_now) == 3
-    assert all(torch.isfinite(a).all() for a in seen_later)
+    assert len(seen_now) == len(seen_later) == 3
+    for a, b in zip(seen_later, seen_now):
+        close(a, b)

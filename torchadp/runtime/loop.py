@@ -21,6 +21,7 @@ from ..monitor.loggers import Logger, NullLogger
 from ..optim import AdaptiveLaw
 from ..optim.base import eigenvalue_range
 from ..utils import threads as _threads
+from ..utils.eigen import smallest_eigenvalues
 from ..utils import validation as check
 from .bookkeeping import Bookkeeping
 from .chunked import ChunkRunner
@@ -244,6 +245,7 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         self.threads, self.tiles = _threads.choose(threads, B), 1
         self._thread_setting = threads  # (the records' eigenvalue solves share the cores too)
         self._ranges_later = []  # (name, steps, Future): see _records_ranges
+        self._eigen_starts = {}  # name: the last record's WarmStart (see _records_ranges)
         if not carry_over:
             self.sampled.warn_on_carry_over(policy_improvement)
         self.N = N = max(1, round(self.T / dt))
@@ -438,27 +440,33 @@ class OnlineLoop(CheckpointState, Bookkeeping, FaultHandling):
         """``(lambda_min, lambda_max)`` of the records' excitation matrices ``P (R, B, p, p)``.
 
         Where only the recorder reads them (no excitation watch, no logger) and
-        they are large (:data:`SPLIT_RANGES_ABOVE`), they are solved beside the
-        next chunk (:func:`torchadp.utils.threads.beside`: ``eigvalsh`` releases
-        the GIL), and booked when it ends or the records are read
-        (:meth:`_book_ranges`), NaN placeholders meanwhile: the same values,
-        off the loop's path. Else now (:func:`records_ranges`). (LAPACK's
-        ``?syevr`` for ``lambda_min`` alone takes 1.7 ms at ``p = 264`` against
-        ``eigvalsh``'s 4.1, but scipy's wrapper holds the GIL: the converse
-        row took 1,104 samples a second so against 1,268.)
+        they are large (:data:`SPLIT_RANGES_ABOVE`), ``lambda_min`` alone is
+        solved beside the next chunk (:func:`torchadp.utils.threads.beside`),
+        each record warm-started from the one before
+        (:func:`torchadp.utils.eigen.smallest_eigenvalues`: within ``1e-10`` of
+        itself or ``4 eps ||P||_F``, at a third of ``eigvalsh``'s cost at ``p =
+        264``; torch's Cholesky and QR release the GIL), and booked when that
+        chunk ends or the records are read (:meth:`_book_ranges`), NaN
+        placeholders meanwhile. Else now, by ``eigvalsh``
+        (:func:`records_ranges`). (LAPACK's ``?syevr`` for ``lambda_min`` alone
+        takes 1.7 ms at ``p = 264`` against ``eigvalsh``'s 4.1, but scipy's
+        wrapper holds the GIL: the converse row took 1,104 samples a second so
+        against 1,268.)
         """
         if self.watch is not None or self.log.active or P.shape[-1] <= SPLIT_RANGES_ABOVE:
             return records_ranges(P, self._thread_setting)
         self._ranges_later.append((name, steps, _threads.beside(
-            functools.partial(eigenvalue_range, P))))
+            functools.partial(smallest_eigenvalues, P, self._eigen_starts.get(name)))))
         placeholder = P.new_full(P.shape[:2], math.nan)
         return placeholder, placeholder
 
     def _book_ranges(self):
-        """Book the records' eigenvalue ranges solved beside the loop (:meth:`_records_ranges`)."""
+        """Book the records' ``lambda_min`` solved beside the loop (:meth:`_records_ranges`),
+        and keep each name's warm start for its next chunk's."""
         later, self._ranges_later = self._ranges_later, []
         for name, steps, future in later:
-            self.recorder.book_excitation(name, steps, future.result()[0])
+            lam, self._eigen_starts[name] = future.result()
+            self.recorder.book_excitation(name, steps, lam)
 
     def _after_step(self, i, xm, bad):
         if self.guard is not None:
