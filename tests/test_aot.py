@@ -124,6 +124,27 @@ def test_a_graph_with_lead_joins_builds_its_joins_rows_first_to_the_same_values(
     torch.testing.assert_close(program.module()(x, xs), graph(x, xs), rtol=0, atol=0)
 
 
+def test_small_matrix_products_become_a_multiply_and_a_sum_and_large_ones_stay():
+    # an extern mm in a graph turns its stack allocation off: the plants' x @ A.T
+    aten = torch.ops.aten
+    torch.manual_seed(0)
+    A = torch.randn(8, 8, dtype=torch.float64)
+
+    def graph(x, batch, large):  # 64 and 4 * 2 * 4 * 4 multiply-adds; 4 * 64 * 64 * 32
+        return x @ A.T, batch @ A[:4, :4], large.mT @ large
+
+    args = (torch.randn(1, 8, dtype=torch.float64), torch.randn(4, 2, 4, dtype=torch.float64),
+            torch.randn(4, 32, 64, dtype=torch.float64))
+    program = aot.export(graph, args)
+    nodes = list(program.graph_module.graph.nodes)
+    assert [tuple(n.meta["val"].shape) for n in nodes if n.target in aot.PRODUCTS] == [
+        (4, 64, 64)]
+    assert sum(n.target is aten.sum.dim_IntList for n in nodes) == 2
+    for got, expected in zip(program.module()(*args), graph(*args)):
+        assert got.shape == expected.shape
+        torch.testing.assert_close(got, expected, rtol=1e-15, atol=1e-14)
+
+
 def test_batch_last_lays_buffers_of_that_many_rows_out_rows_fastest_while_open():
     from torch._inductor import ir
 

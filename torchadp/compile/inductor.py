@@ -35,6 +35,11 @@ MARKED = "unsafe_marked_cacheable_functions"
 #: on the stack the call took 34 us. A thread that runs such a build needs this much stack
 #: beyond its own (Linux gives a thread 8 MiB unless told otherwise)
 STACK_BYTES = 2 << 20
+#: a temporary larger than this stays on the heap, the others go on the stack. A sample of
+#: the generic-scaling table's 264-feature chunk holds four temporaries of 0.55 to 1.2 MB
+#: (the filters, the least-squares inverse) and some ninety of a few numbers: all on the
+#: heap, malloc and free took 30% of its time (perf)
+STACK_BUFFER_BYTES = 64 << 10
 
 
 def fresh_vec_isa() -> None:
@@ -144,17 +149,25 @@ def stack_allocation_options() -> dict:
         def create(*args, **kwargs):
             return StackCarryWrapper()
 
+        def _stack_bytes(self, buffer):
+            """The bytes ``buffer`` takes on the stack; None: it stays on the heap (a
+            dynamic shape, or more than :data:`STACK_BUFFER_BYTES`)."""
+            shape = self.static_shape_for_buffer_or_none(buffer)
+            size = None if shape is None else math.prod(shape) * buffer.get_dtype().itemsize
+            return size if size is not None and size <= STACK_BUFFER_BYTES else None
+
+        def can_stack_allocate_buffer(self, buffer):
+            return (super().can_stack_allocate_buffer(buffer)
+                    and self._stack_bytes(buffer) is not None)
+
         def memory_plan_reuse(self):
             # the array-ref wrapper's own planning keeps one peak estimate across the loop's
             # subgraphs and fails on some bodies (an index out of range at two threads):
-            # plan as torch's other wrappers do, then size the stack as it does
+            # plan as torch's other wrappers do, then size the stack as it does, of the
+            # buffers that go there
             PythonWrapperCodegen.memory_plan_reuse(self)
-            total = 0  # bytes
-            for line in self.lines:
-                if isinstance(line, AllocateLine) and line.node.get_device().type == "cpu":
-                    shape = self.static_shape_for_buffer_or_none(line.node)
-                    total += (math.prod(shape) * line.node.get_dtype().itemsize
-                              if shape is not None else 0)
+            total = sum(self._stack_bytes(line.node) or 0 for line in self.lines
+                        if isinstance(line, AllocateLine) and line.node.get_device().type == "cpu")
             self.allow_stack_allocation = (self.allow_stack_allocation is not False
                                            and config.aot_inductor.allow_stack_allocation
                                            and total <= STACK_BYTES)
@@ -232,7 +245,7 @@ def stack_allocation_options() -> dict:
     common.device_codegens["cpu"] = dataclasses.replace(
         entry, cpp_wrapper_codegen=CpuWrapper(entry.cpp_wrapper_codegen))
     # (a name no graph calls: it only keys inductor's cache by the stack's budget)
-    return {OPTION: True, MARKED: {"torchadp.stack_bytes": str(STACK_BYTES)}}
+    return {OPTION: True, MARKED: {"torchadp.stack_bytes": f"{STACK_BYTES}/{STACK_BUFFER_BYTES}"}}
 
 
 def with_stack_allocation(options: dict) -> dict:

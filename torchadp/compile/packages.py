@@ -49,6 +49,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import hashlib
+import math
 import os
 import platform
 import sys
@@ -232,6 +233,7 @@ def export(graph, args: tuple):
             for arg in [a for a in node.args[3] if getattr(a, "name", None) in small]:
                 _inline(program.graph_module, node, list(node.args[3]).index(arg),
                         small[arg.name])
+    _small_products(program.graph_module)
     if getattr(graph, "lead_joins", False):
         _lead_joins(program.graph_module)
     program.graph_module.recompile()
@@ -256,13 +258,7 @@ def _lead_joins(module) -> None:
         if not isinstance(owner, torch.fx.GraphModule):
             continue
         graph = owner.graph
-
-        def add(op, args, like):  # a node, with the value inductor reads its shape from
-            made = graph.call_function(op, args)
-            with like.fake_mode:
-                made.meta["val"] = op(*torch.fx.node.map_arg(args, lambda n: n.meta["val"]))
-            return made
-
+        add = functools.partial(_call, graph)
         for node in list(graph.nodes):
             if node.op != "call_function" or node.target not in (aten.stack.default,
                                                                   aten.cat.default):
@@ -282,6 +278,60 @@ def _lead_joins(module) -> None:
                 back = add(aten.permute.default, (joined, [out.ndim - 1, *range(out.ndim - 1)]),
                            out)
             node.replace_all_uses_with(back)
+            graph.erase_node(node)
+        owner.recompile()
+
+
+def _call(graph, op, args, like):
+    """A new node ``op(*args)`` of ``graph``, with the value inductor reads its shape from
+    (made under the fake mode of ``like``, a node's value)."""
+    made = graph.call_function(op, args)
+    with like.fake_mode:
+        made.meta["val"] = op(*torch.fx.node.map_arg(args, lambda n: n.meta["val"]))
+    return made
+
+
+#: a matrix product of at most this many multiply-adds is written as a multiply and a sum
+#: (:func:`_small_products`)
+SMALL_PRODUCT = 4096
+#: the products it rewrites (a module's ``@`` is ``matmul`` in an exported graph); with
+#: both operands matrices or batches of them
+PRODUCTS = (torch.ops.aten.matmul.default, torch.ops.aten.mm.default, torch.ops.aten.bmm.default)
+
+
+def _small_products(module) -> None:
+    """Each small ``mm``/``bmm`` of ``module``'s graphs (its loops' too) as a multiply and a sum.
+
+    Inductor calls torch's ``mm`` for a matrix product on CPU: at a plant's
+    ``(1, 8) @ (8, 8)`` that is a dispatcher call for 64 multiply-adds, and any
+    such call turns the graph's stack allocation off (AOTInductor's array-ref
+    wrapper takes no extern kernel), leaving each of a sample's temporaries to
+    ``malloc`` (:mod:`torchadp.compile.inductor`). Written as ``sum(a[..., :, :,
+    None] * b[..., None, :, :], -2)``, a product of at most
+    :data:`SMALL_PRODUCT` multiply-adds fuses with its neighbours: the same
+    products, summed in the order of inductor's reduction.
+    """
+    aten = torch.ops.aten
+    for owner in module.modules():
+        if not isinstance(owner, torch.fx.GraphModule):
+            continue
+        graph = owner.graph
+        add = functools.partial(_call, graph)
+        for node in list(graph.nodes):
+            if node.op != "call_function" or node.target not in PRODUCTS:
+                continue
+            a, b = node.args
+            va, vb, out = a.meta.get("val"), b.meta.get("val"), node.meta.get("val")
+            if va is None or vb is None or out is None or va.ndim < 2 or vb.ndim < 2 or not all(
+                    isinstance(d, int) for d in (*va.shape, *vb.shape)):
+                continue
+            if math.prod(out.shape) * va.shape[-1] > SMALL_PRODUCT:
+                continue
+            with graph.inserting_before(node):
+                product = add(aten.mul.Tensor, (add(aten.unsqueeze.default, (a, -1), va),
+                                                add(aten.unsqueeze.default, (b, -3), vb)), va)
+                summed = add(aten.sum.dim_IntList, (product, [-2]), va)
+            node.replace_all_uses_with(summed)
             graph.erase_node(node)
         owner.recompile()
 
