@@ -31,8 +31,12 @@ C shim by ``ctypes``, with                                               tiles o
 ``from_tensors`` (:mod:`.packages`)                                      budget); the loader is the fall-back
 ``torch._inductor`` codegen classes: a CPU    ``aot_inductor.allow_      AOTInductor's own stack allocation does not
 C++ wrapper with stack-allocated temporaries  stack_allocation`` alone   compile a ``scan`` whose carry is on the
-(:mod:`.inductor`)                                                       stack; without it a sample of the paper's
-                                                                         chunk took 35 us, with it 1.7
+(:mod:`.inductor`), the small ones only                                  stack, and puts all of a graph's temporaries
+beside large ones on the heap                                            there or none; without it a sample of the
+                                                                         paper's chunk took 35 us, with it 1.7; the
+                                                                         264-feature chunk's 90 small temporaries
+                                                                         (and 4 of 0.5-1.2 MB) went to ``malloc``,
+                                                                         30% of its time
 ``torch._inductor.ir`` layouts (runs last,    none                       inductor chooses layouts itself; a chunk of
 :func:`.inductor.batch_last`)                                            1024 runs laid out runs last takes half the
                                                                          time
