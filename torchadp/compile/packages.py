@@ -254,31 +254,41 @@ def _lead_joins(module) -> None:
     rows of rollouts or runs, in SIMD.
     """
     aten = torch.ops.aten
+
+    def rows_first(node, add):
+        parts = list(node.args[0])
+        vals = [part.meta.get("val") for part in parts]
+        out = node.meta.get("val")
+        if out is None or any(v is None or v.ndim == 0 for v in vals):
+            return None
+        dim = (node.args[1] if len(node.args) > 1 else node.kwargs.get("dim", 0)) % out.ndim
+        if dim == 0:  # (along a later dimension the parts share their first size)
+            return None
+        moved = [add(aten.permute.default, (part, [*range(1, v.ndim), 0]), v)
+                 for part, v in zip(parts, vals)]
+        joined = add(node.target, (moved, dim - 1), out)
+        return add(aten.permute.default, (joined, [out.ndim - 1, *range(out.ndim - 1)]), out)
+
+    _rewrite(module, (aten.stack.default, aten.cat.default), rows_first)
+
+
+def _rewrite(module, targets, rewrite) -> None:
+    """Each call of one of ``targets`` in ``module``'s graphs (its loops' too) replaced by
+    what ``rewrite(node, add)`` makes before it (``add(op, args, like)``: :func:`_call`);
+    left as it is where that returns None."""
     for owner in module.modules():
         if not isinstance(owner, torch.fx.GraphModule):
             continue
         graph = owner.graph
         add = functools.partial(_call, graph)
         for node in list(graph.nodes):
-            if node.op != "call_function" or node.target not in (aten.stack.default,
-                                                                  aten.cat.default):
-                continue
-            parts = list(node.args[0])
-            vals = [part.meta.get("val") for part in parts]
-            out = node.meta.get("val")
-            if out is None or any(v is None or v.ndim == 0 for v in vals):
-                continue
-            dim = (node.args[1] if len(node.args) > 1 else node.kwargs.get("dim", 0)) % out.ndim
-            if dim == 0:  # (along a later dimension the parts share their first size)
+            if node.op != "call_function" or node.target not in targets:
                 continue
             with graph.inserting_before(node):
-                moved = [add(aten.permute.default, (part, [*range(1, v.ndim), 0]), v)
-                         for part, v in zip(parts, vals)]
-                joined = add(node.target, (moved, dim - 1), out)
-                back = add(aten.permute.default, (joined, [out.ndim - 1, *range(out.ndim - 1)]),
-                           out)
-            node.replace_all_uses_with(back)
-            graph.erase_node(node)
+                made = rewrite(node, add)
+            if made is not None:
+                node.replace_all_uses_with(made)
+                graph.erase_node(node)
         owner.recompile()
 
 
@@ -312,28 +322,20 @@ def _small_products(module) -> None:
     products, summed in the order of inductor's reduction.
     """
     aten = torch.ops.aten
-    for owner in module.modules():
-        if not isinstance(owner, torch.fx.GraphModule):
-            continue
-        graph = owner.graph
-        add = functools.partial(_call, graph)
-        for node in list(graph.nodes):
-            if node.op != "call_function" or node.target not in PRODUCTS:
-                continue
-            a, b = node.args
-            va, vb, out = a.meta.get("val"), b.meta.get("val"), node.meta.get("val")
-            if va is None or vb is None or out is None or va.ndim < 2 or vb.ndim < 2 or not all(
-                    isinstance(d, int) for d in (*va.shape, *vb.shape)):
-                continue
-            if math.prod(out.shape) * va.shape[-1] > SMALL_PRODUCT:
-                continue
-            with graph.inserting_before(node):
-                product = add(aten.mul.Tensor, (add(aten.unsqueeze.default, (a, -1), va),
-                                                add(aten.unsqueeze.default, (b, -3), vb)), va)
-                summed = add(aten.sum.dim_IntList, (product, [-2]), va)
-            node.replace_all_uses_with(summed)
-            graph.erase_node(node)
-        owner.recompile()
+
+    def multiply_and_sum(node, add):
+        a, b = node.args
+        va, vb, out = a.meta.get("val"), b.meta.get("val"), node.meta.get("val")
+        if va is None or vb is None or out is None or va.ndim < 2 or vb.ndim < 2 or not all(
+                isinstance(d, int) for d in (*va.shape, *vb.shape)):
+            return None
+        if math.prod(out.shape) * va.shape[-1] > SMALL_PRODUCT:
+            return None
+        product = add(aten.mul.Tensor, (add(aten.unsqueeze.default, (a, -1), va),
+                                        add(aten.unsqueeze.default, (b, -3), vb)), va)
+        return add(aten.sum.dim_IntList, (product, [-2]), va)
+
+    _rewrite(module, PRODUCTS, multiply_and_sum)
 
 
 #: a loop body's constant tensors of at most this many entries are written into its code
