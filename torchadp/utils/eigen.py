@@ -2,7 +2,7 @@
 
 The records of a long run ask for ``lambda_min(P1)`` every few samples, and
 ``P1`` moves little between two records. ``eigvalsh`` pays a full
-tridiagonalisation each time (2.6-3.2 ms at ``p = 264`` here). A block of
+tridiagonalisation each time (2.3-3.2 ms at ``p = 264`` here). A block of
 approximate lowest eigenvectors carried from the last matrix, one step of
 inverse iteration with the last matrix's Cholesky factor, Rayleigh-Ritz on the
 new matrix, and one Cholesky that certifies the result cost 0.65-1.0 ms there.
@@ -32,8 +32,9 @@ class WarmStart(NamedTuple):
     """What one call of :func:`smallest_eigenvalue` hands the next.
 
     ``vectors (..., p, k)``: orthonormal, near the lowest eigenvectors;
-    ``factor (..., p, p)``: a Cholesky factor of the last matrix shifted by
-    less than its ``lambda_min`` (the inverse iteration's operator).
+    ``factor (..., p, p)``: a Cholesky factor of the last matrix, scaled to
+    ``||P||_F = 1`` and shifted by less than its ``lambda_min`` (the inverse
+    iteration's operator).
     """
 
     vectors: torch.Tensor
