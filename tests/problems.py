@@ -77,3 +77,22 @@ def autograd_and_packaged_proposals(controller, runs, scale, cache, before=None)
         found.append((improvement, improvement.propose(controller, W.clone(), 0.5,
                                                        na2014.reference, scale, runs)))
     return found
+
+
+def eager_packages(monkeypatch, run_sample=False):
+    """``ta.aot.packaged`` replaced by the eager graph (or its ``sample``, ``run_sample``) in
+    the package's place (packages are off in the tests); returns the set of the threads
+    that ran one, filled as they run."""
+    import threading
+
+    ran = set()
+
+    def packaged(graph, sample, args, sample_args, options, key=None, runners=1, path=None,
+                 wait=True):
+        def run(*inputs):
+            ran.add(threading.get_ident())
+            return (sample if run_sample else graph)(*inputs)
+        return run, None
+
+    monkeypatch.setattr(ta.aot, "packaged", packaged)
+    return ran

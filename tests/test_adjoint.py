@@ -10,7 +10,7 @@ import torch
 
 import torchadp as ta
 from models import na2014
-from problems import autograd_and_packaged_proposals
+from problems import autograd_and_packaged_proposals, eager_packages
 from torchadp.bases import GaussianRBF, Polynomial, RandomFourier, Whitened
 from torchadp.improvement import ModelPolicyImprovement, adjoint, sensitivity
 from torchadp.improvement.stages import identified_model
@@ -65,18 +65,7 @@ def test_the_adjoint_gives_the_cost_and_gradient_autograd_gives(case):
 
 
 def test_tiles_of_the_starts_in_threads_give_what_one_tile_gives(monkeypatch):
-    import threading
-
-    ran = set()
-
-    def packaged(graph, sample, args, sample_args, options, key=None, runners=1, path=None,
-                 wait=True):
-        def run(*inputs):  # the eager step in the package's place (packages are off here)
-            ran.add(threading.get_ident())
-            return graph(*inputs)
-        return run, None
-
-    monkeypatch.setattr(ta.aot, "packaged", packaged)
+    ran = eager_packages(monkeypatch)  # the eager step in the package's place
     controller, improvement, runs, scale = _inputs("learnt-input", count=12)
     W = torch.tensor([[0.7, 0.3, 1.4], [1.0, 0.9, 0.8]])
     tables = improvement._stage_tables(controller, 0.5, na2014.reference, scale, runs)

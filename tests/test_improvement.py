@@ -8,7 +8,7 @@ import torch
 
 import torchadp as ta
 from models import na2014
-from problems import autograd_and_packaged_proposals, paper_setup, riccati
+from problems import autograd_and_packaged_proposals, eager_packages, paper_setup, riccati
 from torchadp.bases import Custom, GaussianRBF, Polynomial
 from torchadp.improvement import (ModelPolicyImprovement, PolicyImprovement, bfgs,
                                   closed_loop_cost, start_directions)
@@ -96,21 +96,10 @@ def test_sensitivities_give_the_cost_and_gradient_autograd_gives(graph, written_
 
 
 def test_an_evaluation_split_among_threads_gives_what_one_thread_gives(monkeypatch):
-    import threading
-
     from torchadp.improvement import sensitivity
 
     W = torch.tensor([[0.7, 0.3, 1.4], [1.0, 0.9, 0.8]])
-    ran = set()
-
-    def packaged(graph, sample, args, sample_args, options, key=None, runners=1, path=None,
-                 wait=True):
-        def run(*inputs):  # the eager rollouts in the package's place (packages are off here)
-            ran.add(threading.get_ident())
-            return sample(*inputs)
-        return run, None
-
-    monkeypatch.setattr(ta.aot, "packaged", packaged)
+    ran = eager_packages(monkeypatch, run_sample=True)  # the eager rollouts in their place
     # 2 runs of 8 starts: tiles of at most 16, 4, 6 and 1 rollouts are 1, 4 (4 starts of a
     # run), 4 and 16 parts of them; of 22 starts and at most 8 rollouts, 11 tiles of both runs'
     # starts 2 by 2 (blocks of runs and of starts at once)
